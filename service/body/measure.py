@@ -1,0 +1,249 @@
+"""Automatic body measurements, defined once on a reference (mean) mesh and evaluated on any body.
+
+Every measurement reads fixed "points" that are linear combinations of vertices (ring points on mesh
+edges, landmark vertices, joint-cube centres). Because registered bodies keep vertex order, the same
+points keep their anatomical meaning on every body, and each measurement is a smooth-almost-everywhere
+function of the vertices with an analytic Jacobian.
+
+Kinds:
+- girth: perimeter of the convex hull (a tape bridges concavities) of ring points projected on the
+  ring's plane (horizontal for the torso, as in the reference; perpendicular to the limb for limbs).
+- vertical: difference of vertical coordinates (stature, inside leg).
+- path: summed 3-D distances between landmarks (arm length, shoulder width).
+- mass: enclosed volume of the closed body surface (divergence theorem) times a stated density.
+
+All functions are pure numpy, batched over leading dimensions: vertices are [..., V, 3] in metres.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+BODY_DENSITY_KG_M3 = 1010.0  # whole-body density of adults, lungs at rest (Siri-style two-compartment range)
+HULL_DIRECTIONS = 512  # support directions for the hull: vertices skipped have exterior angles < 0.7 deg
+M_TO_CM = 100.0
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One measurement: which points it reads and how it combines them."""
+
+    name: str
+    kind: str  # girth | vertical | path | mass
+    unit: str  # cm | kg
+    description: str
+    iso_term: str
+    idx: np.ndarray = field(repr=False)  # [P, K] vertex indices of each point
+    w: np.ndarray = field(repr=False)  # [P, K] weights of each point (rows sum to 1)
+    axes: np.ndarray | None = field(default=None, repr=False)  # girth: [2, 3] plane axes
+    triangles: np.ndarray | None = field(default=None, repr=False)  # mass: [T, 3] closed surface
+
+    def points(self, vertices: np.ndarray) -> np.ndarray:
+        """[..., P, 3] points of this measurement."""
+        return np.einsum("...pkc,pk->...pc", vertices[..., self.idx, :], self.w)
+
+
+# ---------------------------------------------------------------------------------------------
+# Values and gradients per kind. Each gradient function returns d value / d points, [..., P, 3].
+
+
+def _hull_support(p2: np.ndarray) -> np.ndarray:
+    """Indices [..., A] of the support point for each of A directions: the hull in angular order."""
+    ang = np.linspace(0.0, 2.0 * np.pi, HULL_DIRECTIONS, endpoint=False)
+    dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # [A, 2]
+    return np.argmax(np.einsum("...pc,ac->...ap", p2, dirs), axis=-1)
+
+
+def _hull_edges(p2: np.ndarray):
+    """Consecutive hull vertices (a -> b), their difference vectors and lengths."""
+    sup = _hull_support(p2)
+    nxt = np.roll(sup, -1, axis=-1)
+    pa = np.take_along_axis(p2, sup[..., None], axis=-2)
+    pb = np.take_along_axis(p2, nxt[..., None], axis=-2)
+    d = pb - pa
+    length = np.linalg.norm(d, axis=-1)
+    return sup, nxt, d, length
+
+
+def girth_value(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    p2 = m.points(vertices) @ m.axes.T
+    return _hull_edges(p2)[3].sum(axis=-1) * M_TO_CM
+
+
+def girth_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    p2 = m.points(vertices) @ m.axes.T
+    sup, nxt, d, length = _hull_edges(p2)
+    u = np.where(length[..., None] > 1e-12, d / np.maximum(length, 1e-12)[..., None], 0.0)
+    g2 = _scatter_rows(nxt, u, p2.shape) - _scatter_rows(sup, u, p2.shape)
+    return (g2 @ m.axes * M_TO_CM)[..., None, :] * m.w[..., None]
+
+
+def _scatter_rows(index: np.ndarray, values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Batched out[..., index[..., a], :] += values[..., a, :] with one bincount per column."""
+    rows = shape[-2]
+    batch = int(np.prod(shape[:-2], dtype=np.int64))
+    flat_i = (index.reshape(batch, -1) + rows * np.arange(batch)[:, None]).ravel()
+    flat_v = values.reshape(-1, values.shape[-1])
+    cols = [np.bincount(flat_i, flat_v[:, c], minlength=batch * rows) for c in range(values.shape[-1])]
+    return np.stack(cols, axis=-1).reshape(shape[:-1] + (values.shape[-1],))
+
+
+def _is_extreme(row: np.ndarray) -> bool:
+    """Vertical rows with negative weights mean "extreme over these vertices", not a weighted landmark."""
+    return bool(row[0] < 0)
+
+
+def vertical_value(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    """Row 0 is the top, row 1 the bottom: a landmark, or the max (top) / min (bottom) of a vertex set."""
+    ends = []
+    for row, pick in ((0, np.max), (1, np.min)):
+        ys = vertices[..., m.idx[row], 1]
+        ends.append(pick(ys, axis=-1) if _is_extreme(m.w[row]) else ys @ m.w[row])
+    return (ends[0] - ends[1]) * M_TO_CM
+
+
+def vertical_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    g = np.zeros(vertices.shape[:-2] + m.idx.shape + (3,))
+    for row, (arg, sign) in enumerate(((np.argmax, 1.0), (np.argmin, -1.0))):
+        if _is_extreme(m.w[row]):
+            k = arg(vertices[..., m.idx[row], 1], axis=-1)
+            np.put_along_axis(g[..., row, :, 1], k[..., None], sign, axis=-1)
+        else:
+            g[..., row, :, 1] = sign * m.w[row]
+    return g * M_TO_CM
+
+
+def path_value(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    p = m.points(vertices)
+    return np.linalg.norm(np.diff(p, axis=-2), axis=-1).sum(axis=-1) * M_TO_CM
+
+
+def path_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    p = m.points(vertices)
+    d = np.diff(p, axis=-2)
+    u = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    g = np.zeros(p.shape)
+    g[..., 1:, :] += u
+    g[..., :-1, :] -= u
+    return (g * M_TO_CM)[..., None, :] * m.w[..., None]
+
+
+def mass_value(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[..., m.triangles[:, i], :] for i in range(3))
+    volume = np.einsum("...tc,...tc->...", a, np.cross(b, c)) / 6.0
+    return volume * BODY_DENSITY_KG_M3
+
+
+def mass_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:
+    """d mass / d corner, [..., T, 3 corners, 3]: each corner's gradient is the cross product of the
+    other two corners over 6 (divergence theorem)."""
+    a, b, c = (vertices[..., m.triangles[:, i], :] for i in range(3))
+    g = np.stack([np.cross(b, c), np.cross(c, a), np.cross(a, b)], axis=-2) / 6.0
+    return g * BODY_DENSITY_KG_M3
+
+
+_VALUE = {"girth": girth_value, "vertical": vertical_value, "path": path_value, "mass": mass_value}
+# Gradients per entry of the measurement's index array: [..., *idx.shape, 3].
+_GRAD = {"girth": girth_grad, "vertical": vertical_grad, "path": path_grad, "mass": mass_grad}
+
+
+@dataclass(frozen=True)
+class MeasurementSet:
+    """The ordered measurements of a model."""
+
+    measurements: tuple[Measurement, ...]
+    vertex_count: int
+
+    @property
+    def names(self) -> list[str]:
+        return [m.name for m in self.measurements]
+
+    def __getitem__(self, name: str) -> Measurement:
+        for m in self.measurements:
+            if m.name == name:
+                return m
+        raise KeyError(name)
+
+    def check_topology(self, vertices: np.ndarray) -> None:
+        if vertices.shape[-2] != self.vertex_count or vertices.shape[-1] != 3:
+            raise ValueError(
+                f"mesh has {vertices.shape[-2]} vertices; this model measures meshes of the template "
+                f"topology with {self.vertex_count} vertices in the template's order"
+            )
+
+    def evaluate(self, vertices: np.ndarray, names: list[str] | None = None) -> np.ndarray:
+        """[..., M] values (cm, kg) of the named measurements (all by default)."""
+        self.check_topology(vertices)
+        ms = self.measurements if names is None else [self[n] for n in names]
+        return np.stack([_VALUE[m.kind](m, vertices) for m in ms], axis=-1)
+
+    def evaluate_dict(self, vertices: np.ndarray) -> dict[str, float]:
+        return {n: float(v) for n, v in zip(self.names, self.evaluate(vertices))}
+
+    def jacobian(self, vertices: np.ndarray, names: list[str] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per measurement, (vertex indices [n], d value / d those vertices [..., n, 3]).
+
+        Sparse so that refinement can project it onto PCA components cheaply."""
+        self.check_topology(vertices)
+        out = []
+        for m in self.measurements if names is None else [self[n] for n in names]:
+            entries = m.triangles if m.kind == "mass" else m.idx
+            used, inverse = np.unique(entries.ravel(), return_inverse=True)
+            per_entry = _GRAD[m.kind](m, vertices).reshape(*vertices.shape[:-2], -1, 3)
+            index = np.broadcast_to(inverse, per_entry.shape[:-1])
+            out.append((used, _scatter_rows(index, per_entry, vertices.shape[:-2] + (len(used), 3))))
+        return out
+
+    def dense_jacobian(self, vertices: np.ndarray) -> np.ndarray:
+        """[M, V, 3] for one body: the plain form, for tests and small problems."""
+        out = np.zeros((len(self.measurements),) + vertices.shape)
+        for k, (idx, g) in enumerate(self.jacobian(vertices)):
+            out[k, idx] = g
+        return out
+
+    def table(self) -> list[dict[str, str]]:
+        return [
+            {"name": m.name, "unit": m.unit, "kind": m.kind, "definition": m.description, "iso_8559_1": m.iso_term}
+            for m in self.measurements
+        ]
+
+    # -- persistence: plain arrays + JSON, so the server needs no training code -------------------
+    def to_arrays(self) -> dict[str, Any]:
+        arrays: dict[str, Any] = {}
+        meta = []
+        for i, m in enumerate(self.measurements):
+            arrays[f"m{i}_idx"] = m.idx
+            arrays[f"m{i}_w"] = m.w
+            if m.axes is not None:
+                arrays[f"m{i}_axes"] = m.axes
+            if m.triangles is not None:
+                arrays[f"m{i}_tri"] = m.triangles
+            meta.append({k: getattr(m, k) for k in ("name", "kind", "unit", "description", "iso_term")})
+        arrays["meta"] = np.array(json.dumps({"measurements": meta, "vertex_count": self.vertex_count}))
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: Any) -> "MeasurementSet":
+        meta = json.loads(str(arrays["meta"]))
+        ms = []
+        for i, info in enumerate(meta["measurements"]):
+            ms.append(Measurement(
+                **info,
+                idx=np.asarray(arrays[f"m{i}_idx"]),
+                w=np.asarray(arrays[f"m{i}_w"]),
+                axes=np.asarray(arrays[f"m{i}_axes"]) if f"m{i}_axes" in arrays else None,
+                triangles=np.asarray(arrays[f"m{i}_tri"]) if f"m{i}_tri" in arrays else None,
+            ))
+        return cls(tuple(ms), int(meta["vertex_count"]))
+
+    def save(self, path) -> None:
+        np.savez(path, **self.to_arrays())
+
+    @classmethod
+    def load(cls, path) -> "MeasurementSet":
+        with np.load(path, allow_pickle=False) as z:
+            return cls.from_arrays({k: z[k] for k in z.files})
