@@ -1,0 +1,230 @@
+"""`bodies train`: population (or scans) -> PCA -> measured samples -> forests -> ONNX -> report.
+
+Every stage is cached under `<out>/.stages/` by a hash of its inputs, so an interrupted or repeated
+run resumes where it stopped and a changed parameter recomputes only what depends on it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+from tqdm import tqdm
+
+from service.body.assets import ANNY_SHA256, load_assets
+from service.body.definitions import define_measurements
+from service.body.measure import MeasurementSet
+from service.body.template import load_template
+from service.training.forest import ForestParams, fit_forest, fit_linear
+from service.training.onnx_export import forest_to_onnx, linear_to_onnx
+from service.training.pca import ShapeSpace, fit_pca
+
+REFERENCE_SIX = ["height", "chest_girth", "waist_girth", "hip_girth", "leg_length", "shoulder_girth"]
+INPUT_SETS = {"reference6": REFERENCE_SIX, "reference6_weight": REFERENCE_SIX + ["weight"]}
+SAMPLE_CHUNK = 500
+PIPELINE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    population: int = 1000
+    scans: str | None = None
+    units: str | None = None
+    align: bool = False
+    components: int = 25
+    samples: int = 10000
+    test_targets: int = 1000
+    trees: int = 50
+    depth: int = 15
+    split_trials: int = 13
+    min_leaf: int = 30
+    seed: int = 0
+    jobs: int = 2
+    report: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+class Stages:
+    """Content-addressed stage cache: `run(name, key_parts, fn)` returns fn()'s arrays, cached."""
+
+    def __init__(self, root: Path):
+        self.root = root / ".stages"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.timings: dict[str, float] = {}
+        self.keys: dict[str, str] = {}
+
+    def run(self, name: str, parts: dict, fn) -> dict[str, np.ndarray]:
+        key = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        self.keys[name] = key
+        path = self.root / f"{name}-{key}.npz"
+        start = time.perf_counter()
+        if path.exists():
+            with np.load(path, allow_pickle=False) as z:
+                out = {k: z[k] for k in z.files}
+            tqdm.write(f"[{name}] cached ({path.name})")
+        else:
+            out = fn()
+            tmp = path.with_suffix(".part.npz")
+            np.savez(tmp, **out)
+            tmp.replace(path)
+        self.timings[name] = time.perf_counter() - start
+        return out
+
+
+def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
+    if cfg.scans:
+        from service.training.scans import load_scans
+
+        def load():
+            bodies, names = load_scans(cfg.scans, cfg.units, cfg.align)
+            return {"vertices": bodies.astype(np.float32), "names": np.array(names)}
+
+        files = sorted(str(p.stat().st_mtime_ns) + p.name for p in Path(cfg.scans).iterdir())
+        return stages.run("population", {"scans": files, "units": cfg.units, "align": cfg.align}, load)
+
+    from service.training.population import sample_population
+
+    def sample():
+        assets = load_assets()
+        template = load_template()
+        base = template.base_vertices.copy()
+        base[:, 1] -= base[: template.body_vertex_count, 1].min()
+        pop = sample_population(assets, define_measurements(template, base), cfg.population, cfg.seed)
+        return {"vertices": pop.vertices.astype(np.float32), "sex": pop.sex,
+                **{f"slider_{k}": v for k, v in pop.sliders.items()}}
+
+    return stages.run("population", {"n": cfg.population, "seed": cfg.seed, "assets": ANNY_SHA256,
+                                     "v": PIPELINE_VERSION}, sample)
+
+
+def sample_weights(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    """Weights [n, k] ~ N(0, 1) truncated at 3 SD per component.
+
+    Truncated normal rather than uniform: a uniform 25-D box puts nearly all samples in its corners
+    (typical Mahalanobis norm ~ sqrt(25 * 3) = 8.7), far from any real body, while the truncated normal
+    covers the same +-3 sigma range with the density of the shape space itself."""
+    w = rng.standard_normal((n, k))
+    bad = np.abs(w) > 3
+    while bad.any():
+        w[bad] = rng.standard_normal(int(bad.sum()))
+        bad = np.abs(w) > 3
+    return w
+
+
+def measure_weights(space: ShapeSpace, ms: MeasurementSet, weights: np.ndarray, desc: str) -> np.ndarray:
+    """Measurements [n, M] of decoded bodies, decoded in chunks so memory stays bounded."""
+    out = np.zeros((len(weights), len(ms.names)))
+    for lo in tqdm(range(0, len(weights), SAMPLE_CHUNK), desc=desc, unit="chunk"):
+        out[lo : lo + SAMPLE_CHUNK] = ms.evaluate(space.decode(weights[lo : lo + SAMPLE_CHUNK]))
+    return out
+
+
+def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
+    """Run (or resume) every stage and write the model folder; returns the manifest."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stages = Stages(out)
+    t0 = time.perf_counter()
+    stages.run("assets", {"sha": ANNY_SHA256}, lambda: {"sha256": np.array(ANNY_SHA256)})
+    load_assets()
+    pop = _bodies(cfg, stages)
+    pca = stages.run("pca", {"pop": stages.keys["population"]}, lambda: fit_pca(pop["vertices"]).to_arrays())
+    space = ShapeSpace.from_arrays(pca)
+    k = min(cfg.components, len(space.sd))
+    template = load_template()
+    ms = define_measurements(template, space.mean.reshape(-1, 3).astype(np.float64))
+
+    def samples():
+        rng = np.random.default_rng(cfg.seed + 1)
+        w = sample_weights(rng, cfg.samples + cfg.test_targets, k)
+        return {"weights": w, "values": measure_weights(space, ms, w, "measure samples")}
+
+    smp = stages.run("samples", {"pca": stages.keys["pca"], "k": k, "n": cfg.samples, "test": cfg.test_targets,
+                                 "seed": cfg.seed, "v": PIPELINE_VERSION}, samples)
+    w_all, m_all = smp["weights"], smp["values"]
+    w_train, m_train = w_all[: cfg.samples], m_all[: cfg.samples]
+    params = ForestParams(cfg.trees, cfg.depth, cfg.split_trials, cfg.min_leaf, seed=cfg.seed, n_jobs=cfg.jobs)
+
+    def forests():
+        arrays = {}
+        for name, inputs in tqdm(INPUT_SETS.items(), desc="forests", unit="forest"):
+            cols = [ms.names.index(i) for i in inputs]
+            forest = fit_forest(m_train[:, cols], w_train, params)
+            linear = fit_linear(m_train[:, cols], w_train)
+            arrays[f"forest_{name}"] = np.frombuffer(forest_to_onnx(forest), dtype=np.uint8)
+            arrays[f"linear_{name}"] = np.frombuffer(linear_to_onnx(linear), dtype=np.uint8)
+        return arrays
+
+    maps = stages.run("forest", {"samples": stages.keys["samples"], "params": asdict(params),
+                                 "sets": INPUT_SETS}, forests)
+    start_export = time.perf_counter()
+    manifest = _write_model(out, cfg, space, k, ms, w_train, m_train, maps)
+    stages.timings["export"] = time.perf_counter() - start_export
+    if cfg.report:
+        from service.training.report import write_report
+
+        start_report = time.perf_counter()
+        write_report(out, w_all[cfg.samples :], m_all[cfg.samples :], stages.timings)
+        stages.timings["report"] = time.perf_counter() - start_report
+    stages.timings["total"] = time.perf_counter() - t0
+    (out / "timings.json").write_text(json.dumps(stages.timings, indent=2))
+    return manifest
+
+
+def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: MeasurementSet,
+                 w: np.ndarray, m: np.ndarray, maps: dict[str, np.ndarray]) -> dict:
+    np.save(out / "pca_mean.npy", space.mean)
+    np.save(out / "pca_components.npy", space.components)
+    np.save(out / "pca_sd.npy", space.sd)
+    np.save(out / "pca_explained_variance_ratio.npy", space.explained_variance_ratio)
+    ms.save(out / "measurements.npz")
+    for name, blob in maps.items():
+        (out / f"{name}.onnx").write_bytes(blob.tobytes())
+    mean_body = ms.evaluate(space.mean.reshape(-1, 3).astype(np.float64))
+    full = np.concatenate([w, m], axis=1)
+    cov = np.cov(full, rowvar=False)
+    np.savez(out / "stats.npz", mean_w=w.mean(axis=0), mean_m=m.mean(axis=0), cov_wm=cov[:k, k:],
+             cov_mm=cov[k:, k:], mean_body_m=mean_body)
+    ranges = {n: [round(float(np.percentile(m[:, i], 0.5)), 2), round(float(np.percentile(m[:, i], 99.5)), 2)]
+              for i, n in enumerate(ms.names)}
+    import onnxruntime
+    import sklearn
+
+    manifest = {
+        "measurements": [{"name": d["name"], "unit": d["unit"], "description": d["definition"],
+                          "iso_8559_1": d["iso_8559_1"]} for d in ms.table()],
+        "units": {"length": "cm", "mass": "kg", "mesh": "m"},
+        "ranges": ranges,
+        "input_sets": INPUT_SETS,
+        "components": k,
+        "components_stored": int(len(space.sd)),
+        "explained_variance_ratio": [float(x) for x in space.explained_variance_ratio[:k]],
+        "template_vertex_count": space.vertex_count,
+        "plausible_radius": float(np.sqrt(chi2.ppf(0.999, k))),
+        "training": {**asdict(cfg), "sample_distribution": "normal truncated at 3 SD"},
+        "libraries": {"numpy": np.__version__, "onnxruntime": onnxruntime.__version__,
+                      "scikit-learn": sklearn.__version__, "python": platform.python_version()},
+        "assets": {"anny": "0.6.2", "sha256": ANNY_SHA256, "license": "CC0 (MakeHuman)"},
+    }
+    digest = hashlib.sha256()
+    for f in sorted(out.glob("*")):
+        if f.is_file() and f.suffix in (".npy", ".npz", ".onnx"):
+            digest.update(f.name.encode())
+            digest.update(f.read_bytes())
+    digest.update(json.dumps(manifest, sort_keys=True).encode())
+    manifest["model_version"] = digest.hexdigest()[:16]
+    tmp = out / "manifest.json.part"
+    tmp.write_text(json.dumps(manifest, indent=2))
+    tmp.replace(out / "manifest.json")
+    return manifest
+
+
+def clean_stages(out: str | Path) -> None:
+    shutil.rmtree(Path(out) / ".stages", ignore_errors=True)
