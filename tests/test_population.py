@@ -1,0 +1,96 @@
+"""Population sampler, PCA and scan loading."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from service.body.assets import BODY_VERTEX_COUNT, TOTAL_VERTEX_COUNT, load_assets
+from service.body.definitions import define_measurements
+from service.body.template import load_template
+from service.training.pca import fit_pca
+from service.training.population import macro_weights, sample_population
+from service.training.scans import ScanError, load_scans
+
+
+@pytest.fixture(scope="module")
+def pop():
+    template = load_template()
+    base = template.base_vertices.copy()
+    base[:, 1] -= base[:BODY_VERTEX_COUNT, 1].min()
+    return sample_population(load_assets(), define_measurements(template, base), count=24, seed=3)
+
+
+def test_population_shape_units_and_floor(pop):
+    assert pop.vertices.shape == (24, TOTAL_VERTEX_COUNT, 3)
+    assert np.allclose(pop.vertices[:, :BODY_VERTEX_COUNT, 1].min(axis=1), 0.0)
+    heights = np.ptp(pop.vertices[:, :BODY_VERTEX_COUNT, 1], axis=1)
+    assert np.all((heights > 1.4) & (heights < 2.1))
+    assert set(pop.sex) == {"male", "female"}
+    nose_forward = pop.vertices[:, :BODY_VERTEX_COUNT, 2].max(axis=1) > 0  # toes/face point to +Z
+    assert nose_forward.all()
+
+
+def test_population_is_deterministic_and_varied(pop):
+    template = load_template()
+    base = template.base_vertices.copy()
+    base[:, 1] -= base[:BODY_VERTEX_COUNT, 1].min()
+    again = sample_population(load_assets(), define_measurements(template, base), count=24, seed=3)
+    np.testing.assert_array_equal(again.vertices, pop.vertices)
+    assert np.std(pop.vertices, axis=0).max() > 0.01
+
+
+def test_macro_weights_interpolate():
+    macro = load_assets().macro()
+    w = macro_weights(macro, "age", np.array([0.5, 0.75, 1.0]))
+    np.testing.assert_allclose(w["young"], [1, 0.5, 0])
+    np.testing.assert_allclose(w["old"], [0, 0.5, 1])
+    h = macro_weights(macro, "height", np.array([0.0, 0.5, 1.0]))
+    np.testing.assert_allclose(h["minheight"], [1, 0, 0])
+    np.testing.assert_allclose(h["maxheight"], [0, 0, 1])
+
+
+def test_pca_reconstructs_exactly(pop):
+    space = fit_pca(pop.vertices)
+    weights = space.encode(pop.vertices.astype(np.float64))
+    recon = space.decode(weights)
+    assert np.abs(recon - pop.vertices).max() < 1e-5
+    assert np.all(np.diff(space.sd) <= 1e-6)
+    assert space.explained_variance_ratio.sum() == pytest.approx(1.0)
+
+
+def _write_scans(folder, bodies, scale=1.0):
+    template = load_template()
+    faces = template.triangles
+    for i, b in enumerate(bodies):
+        trimesh.Trimesh(b * scale, faces, process=False).export(folder / f"scan_{i:02d}.ply")
+
+
+def test_scans_load_with_unit_detection_and_alignment(pop, tmp_path):
+    _write_scans(tmp_path, pop.vertices[:4], scale=100.0)
+    bodies, names = load_scans(tmp_path, align=True)
+    assert names[0] == "scan_00.ply" and bodies.shape == (4, TOTAL_VERTEX_COUNT, 3)
+    np.testing.assert_allclose(bodies[0], pop.vertices[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("problem", ["count", "nan", "empty", "few", "unreadable"])
+def test_scan_errors_name_the_file(pop, tmp_path, problem):
+    if problem == "empty":
+        with pytest.raises(ScanError, match="no .obj or .ply"):
+            load_scans(tmp_path)
+        return
+    _write_scans(tmp_path, pop.vertices[: 2 if problem == "few" else 3])
+    if problem == "count":
+        trimesh.Trimesh(pop.vertices[0][:100], [[0, 1, 2]], process=False).export(tmp_path / "scan_09.ply")
+        match = r"scan_09.ply: 100 vertices, but scan_00.ply has 19158"
+    elif problem == "nan":
+        (tmp_path / "scan_09.obj").write_text("v nan 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\n")
+        match = "scan_09.obj"
+    elif problem == "few":
+        match = "at least 3"
+    else:
+        (tmp_path / "scan_09.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n")
+        match = "scan_09.ply"
+    with pytest.raises(ScanError, match=match):
+        load_scans(tmp_path)
