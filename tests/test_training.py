@@ -1,0 +1,103 @@
+"""The trained model: manifest, refinement to exact measurements, solvers, plausibility, stage cache."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from service.body.model import BodyModel, RequestError
+from service.body.refine import TOLERANCE
+
+
+def test_manifest_describes_the_model(small_model_dir):
+    manifest = json.loads((small_model_dir / "manifest.json").read_text())
+    names = [m["name"] for m in manifest["measurements"]]
+    for required in ("height", "chest_girth", "waist_girth", "hip_girth", "leg_length", "shoulder_girth", "weight",
+                     "arm_length", "shoulder_width", "neck_girth", "thigh_girth", "upper_arm_girth"):
+        assert required in names
+    assert set(manifest["input_sets"]) == {"reference6", "reference6_weight"}
+    assert manifest["template_vertex_count"] == 19158
+    for name, (lo, hi) in manifest["ranges"].items():
+        assert lo < hi, name
+    assert len(manifest["model_version"]) == 16
+    for f in ("forest_reference6.onnx", "linear_reference6.onnx", "pca_components.npy", "measurements.npz"):
+        assert (small_model_dir / f).exists()
+
+
+def _inside(model: BodyModel, rng, names):
+    """A feasible target: the measurements of a random plausible body."""
+    w = rng.standard_normal(model.k) * 0.7
+    values = model.measurements.evaluate(model.decode(w))
+    return {n: float(values[model.names.index(n)]) for n in names}
+
+
+@pytest.mark.parametrize("names", [
+    ["height"],
+    ["waist_girth", "hip_girth", "weight"],
+    ["height", "chest_girth", "waist_girth", "hip_girth", "leg_length", "shoulder_girth", "weight"],
+])
+def test_refine_meets_any_subset_exactly(small_model, names):
+    rng = np.random.default_rng(len(names))
+    for _ in range(3):
+        targets = _inside(small_model, rng, names)
+        sol = small_model.solve(targets, "refine", validate=False)
+        assert not sol.unmet
+        for n in names:
+            assert abs(sol.residuals[n]) < TOLERANCE[small_model.measurements[n].unit]
+            assert sol.achieved[n] == pytest.approx(targets[n], abs=0.02)
+
+
+def test_forest_and_linear_need_a_full_input_set(small_model):
+    targets = _inside(small_model, np.random.default_rng(5), small_model.input_sets["reference6"])
+    for solver in ("forest", "linear"):
+        sol = small_model.solve(targets, solver, validate=False)
+        assert abs(sol.residuals["height"]) < 5
+    with pytest.raises(RequestError, match="needs all of"):
+        small_model.solve({"height": 170.0}, "forest")
+
+
+def test_implausible_request_gets_closest_body_and_warning(small_model):
+    lo, hi = small_model.ranges["waist_girth"]
+    h_lo, _ = small_model.ranges["height"]
+    sol = small_model.solve({"height": h_lo, "waist_girth": hi, "hip_girth": small_model.ranges["hip_girth"][0]})
+    assert sol.mahalanobis <= small_model.manifest["plausible_radius"] + 1e-6
+    assert sol.unmet, "an impossible combination must be reported"
+
+
+def test_out_of_range_and_unknown_are_rejected(small_model):
+    lo, hi = small_model.ranges["height"]
+    with pytest.raises(RequestError) as exc:
+        small_model.solve({"height": hi + 50, "wingspan": 3.0})
+    fields = {e["field"]: e for e in exc.value.errors}
+    assert fields["measurements.height"]["max"] == hi and fields["measurements.height"]["unit"] == "cm"
+    assert "height" in fields["measurements.wingspan"]["allowed"]
+
+
+def test_mean_request_gives_mean_body(small_model):
+    sol = small_model.solve({})
+    assert sol.mahalanobis == 0.0
+
+
+def test_serving_path_imports_no_trainer(small_model_dir):
+    code = ("import sys; from service.body.model import BodyModel; "
+            f"m = BodyModel.load({str(small_model_dir)!r}); m.solve({{'height': 170.0}}); "
+            "m.regress('forest', {n: 0.0 for n in m.input_sets['reference6']}); "
+            "bad = [k for k in sys.modules if k.startswith(('sklearn', 'service.training'))]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_stages_are_cached(small_model_dir, tmp_path):
+    from service.training.train import TrainConfig, train
+
+    cfg = TrainConfig(population=12, samples=300, test_targets=0, trees=2, depth=4, min_leaf=30, report=False)
+    out = tmp_path / "again"
+    first = train(out, cfg)
+    second = train(out, cfg)
+    assert first["model_version"] == second["model_version"]
+    timings = json.loads((out / "timings.json").read_text())
+    assert timings["samples"] < 1.0 and timings["forest"] < 1.0
