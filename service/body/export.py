@@ -1,0 +1,108 @@
+"""A registered body as a skinned glTF: mesh split at UV seams, smooth normals, fitted rig.
+
+`body_mesh` builds the `SkinnedMesh` (vectorised numpy, a few milliseconds) and `body_glb`
+encodes it with `service.gltf.write_glb`. Only the 13,380 body vertices are emitted (helpers and
+joint cubes are dropped); the joint cubes still place the skeleton, via `Rig.heads`.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import scipy.sparse as sp
+
+from service.body.assets import BODY_VERTEX_COUNT, TOTAL_VERTEX_COUNT
+from service.body.template import load_template
+from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
+from service.rig.rig import Rig, load_rig
+
+__all__ = ["body_mesh", "body_glb", "vertex_normals", "incidence_matrix"]
+
+
+def incidence_matrix(triangles: np.ndarray, vertex_count: int) -> sp.csr_matrix:
+    """Sparse [V, T] vertex-triangle incidence, so summing face normals is one product."""
+    triangles = np.asarray(triangles)
+    faces = np.repeat(np.arange(len(triangles)), 3)
+    return sp.csr_matrix((np.ones(triangles.size), (triangles.ravel(), faces)), shape=(vertex_count, len(triangles)))
+
+
+@lru_cache(maxsize=1)
+def _body_incidence() -> sp.csr_matrix:
+    return incidence_matrix(load_template().triangles, BODY_VERTEX_COUNT)
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray, incidence: sp.csr_matrix | None = None) -> np.ndarray:
+    """Unit area-weighted vertex normals [V, 3]: the sum of the un-normalised (2 x area) normals
+    of the faces around each vertex. A vertex whose faces cancel out gets +Y rather than NaN.
+    `incidence` (from `incidence_matrix`) can be passed to skip rebuilding it."""
+    triangles = np.asarray(triangles)
+    columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)  # [3, V]: per-axis gathers
+    a, b, c = (columns[:, triangles[:, k]] for k in range(3))
+    u, v = b - a, c - a
+    face = np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]], axis=1)
+    if incidence is None:
+        incidence = incidence_matrix(triangles, columns.shape[1])
+    normals = incidence @ face
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.where(length > 1e-12, normals / np.maximum(length, 1e-300), [0.0, 1.0, 0.0])
+
+
+@lru_cache(maxsize=None)
+def _split_skin(rig: Rig) -> tuple[np.ndarray, np.ndarray]:
+    """The rig's influences gathered to the glTF (split) vertices, computed once per rig."""
+    template = load_template()
+    joints = np.ascontiguousarray(rig.skin_joints[template.split_vertex])
+    weights = np.ascontiguousarray(rig.skin_weights[template.split_vertex])
+    joints.setflags(write=False)
+    weights.setflags(write=False)
+    return joints, weights
+
+
+def _rig(rig: str | Rig) -> Rig:
+    return rig if isinstance(rig, Rig) else load_rig(rig)
+
+
+def body_mesh(vertices: np.ndarray, rig: str | Rig = "game_engine", name: str = "body") -> SkinnedMesh:
+    """The skinned body mesh of `vertices` [19158, 3] (metres, Y up, facing +Z, feet at y = 0).
+
+    14,517 glTF vertices (the body split at UV seams), normals smoothed across seams, the rig's
+    joints placed from this body's joint cubes, and its 4-influence skin weights.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if vertices.shape != (TOTAL_VERTEX_COUNT, 3):
+        raise ValueError(f"vertices must be [{TOTAL_VERTEX_COUNT}, 3], got {vertices.shape}")
+    if not np.all(np.isfinite(vertices)):
+        raise ValueError("vertices contain non-finite values")
+    template = load_template()
+    rig = _rig(rig)
+    body = vertices[:BODY_VERTEX_COUNT]
+    normals = vertex_normals(body, template.triangles, _body_incidence())
+    split = template.split_vertex
+    joints, weights = _split_skin(rig)
+    return SkinnedMesh(
+        positions=body[split].astype(np.float32),
+        normals=normals[split],
+        uvs=template.split_uv,
+        indices=template.split_triangles,
+        joint_names=list(rig.bones),
+        parents=np.asarray(rig.parents),
+        joint_positions=rig.heads(vertices),
+        skin_joints=joints,
+        skin_weights=weights,
+        base_color=SKIN_TONE,
+        name=name,
+    )
+
+
+def body_glb(
+    vertices: np.ndarray,
+    rig: str | Rig = "game_engine",
+    extras: dict | None = None,
+    animation: Animation | None = None,
+) -> bytes:
+    """GLB bytes of the skinned body (optionally with one animation clip and scene `extras`).
+
+    Deterministic: the same body, rig, extras and animation give byte-identical output.
+    """
+    return write_glb(body_mesh(vertices, rig), animation=animation, extras=extras)
