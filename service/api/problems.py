@@ -1,0 +1,182 @@
+"""RFC 9457 problem details: the one shape of every error the API answers.
+
+`ProblemError` is raised by routes; the handlers installed by `install_handlers` turn it, FastAPI's
+request-validation errors and Starlette's HTTP errors (unknown route, wrong method) into
+`application/problem+json` with the request id. Problem `type`s are relative URIs under
+`/problems/`, each documented at that address by the service itself (`GET /problems/{slug}`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+PROBLEM_JSON = "application/problem+json"
+
+# slug -> (title, explanation served at /problems/{slug})
+PROBLEM_TYPES: dict[str, tuple[str, str]] = {
+    "invalid-request": ("Invalid body request",
+                        "The request could not be served as sent: each entry of `errors` names a field "
+                        "(e.g. `measurements.height`) and the reason, with the valid range and unit for "
+                        "out-of-range values and the allowed values for unknown names."),
+    "unmet-measurements": ("Measurements not met",
+                           "With `strict: true`, the model could not make a plausible body meeting every "
+                           "requested measurement within tolerance (0.2 cm, 0.1 kg); `errors` names them "
+                           "with the residual (achieved - requested)."),
+    "body-not-found": ("Body not found",
+                       "The body id is malformed, fails its checksum, or was made by another model version."),
+    "bad-request": ("Bad request", "The request could not be parsed."),
+    "not-found": ("Not found", "No resource at this address."),
+    "method-not-allowed": ("Method not allowed", "The resource does not support this HTTP method."),
+    "not-acceptable": ("Not acceptable",
+                       "None of the media types in the Accept header can be produced by this route; "
+                       "`errors[0].allowed` lists those it can."),
+    "payload-too-large": ("Request body too large", "The request body exceeds the stated limit."),
+    "unsupported-media-type": ("Unsupported media type", "Request bodies must be `application/json`."),
+    "not-ready": ("Service not ready", "The body model is still loading (or failed to load); retry later."),
+    "internal-error": ("Internal server error",
+                       "An unexpected error; it was logged with the request id given here."),
+}
+
+
+def problem_type(slug: str) -> str:
+    return f"/problems/{slug}"
+
+
+class FieldError(BaseModel):
+    """One reason a request was refused."""
+
+    model_config = ConfigDict(extra="allow")
+    field: str = Field(description="Dotted path of the offending field, e.g. `measurements.height`, `rig`, `body`.")
+    reason: str = Field(description="Why the value was refused.")
+    min: float | None = Field(None, description="Lower bound of the valid range (in `unit`).")
+    max: float | None = Field(None, description="Upper bound of the valid range (in `unit`).")
+    unit: str | None = Field(None, description="Unit of the value and its range: `cm` or `kg`.")
+    allowed: list[str] | None = Field(None, description="The values accepted for this field.")
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details (`application/problem+json`)."""
+
+    model_config = ConfigDict(
+        extra="allow",
+        json_schema_extra={"examples": [{
+            "type": "/problems/invalid-request", "title": "Invalid body request", "status": 422,
+            "detail": "1 invalid field: measurements.height",
+            "instance": "/bodies",
+            "errors": [{"field": "measurements.height", "reason": "250.0 cm is outside the valid range",
+                        "min": 148.96, "max": 190.01, "unit": "cm"}],
+            "request_id": "5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a",
+        }]},
+    )
+    type: str = Field(description="URI reference identifying the problem type (documented at that address).")
+    title: str = Field(description="Short summary of the problem type.")
+    status: int = Field(description="The HTTP status code.")
+    detail: str = Field(description="Explanation specific to this occurrence.")
+    instance: str = Field(description="The request path this occurrence is about.")
+    errors: list[FieldError] = Field(default_factory=list, description="Per-field reasons (may be empty).")
+    request_id: str = Field(description="Also sent as the `X-Request-Id` header; quote it when reporting.")
+
+
+class ProblemError(Exception):
+    """Raise from a route to answer a problem."""
+
+    def __init__(self, status: int, slug: str, detail: str, errors: list[dict] | None = None,
+                 headers: dict[str, str] | None = None):
+        super().__init__(detail)
+        self.status, self.slug, self.detail = status, slug, detail
+        self.errors = errors or []
+        self.headers = headers or {}
+
+
+def _finite(value: Any) -> Any:
+    """JSON-safe copy: NaN/inf (which strict JSON cannot carry) become strings."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
+
+
+def request_id_of(scope_or_request) -> str:
+    scope = getattr(scope_or_request, "scope", scope_or_request)
+    return scope.get("request_id", "")
+
+
+def problem_body(status: int, slug: str, detail: str, instance: str, request_id: str,
+                 errors: list[dict] | None = None) -> bytes:
+    title = PROBLEM_TYPES.get(slug, (HTTPStatus(status).phrase, ""))[0]
+    body = {"type": problem_type(slug), "title": title, "status": status, "detail": detail,
+            "instance": instance, "errors": _finite(errors or []), "request_id": request_id}
+    return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+
+
+def problem_response(status: int, slug: str, detail: str, instance: str, request_id: str,
+                     errors: list[dict] | None = None, headers: dict[str, str] | None = None) -> Response:
+    return Response(problem_body(status, slug, detail, instance, request_id, errors), status_code=status,
+                    media_type=PROBLEM_JSON, headers=headers)
+
+
+def _field(loc: tuple) -> str:
+    parts = [str(p) for p in loc]
+    if parts and parts[0] in ("body", "query", "path", "header"):
+        parts = parts[1:]
+    return ".".join(parts) or "body"
+
+
+ALLOWED_BY_FIELD: dict[str, list[str]] = {}  # filled by app.py: rig, solver
+
+
+def validation_errors(exc: RequestValidationError) -> list[dict]:
+    out = []
+    for err in exc.errors():
+        field = _field(tuple(err.get("loc", ())))
+        kind = err.get("type", "")
+        reason = err.get("msg", "invalid")
+        if kind == "json_invalid":
+            field = "body"
+            reason = f"invalid JSON: {err.get('ctx', {}).get('error', 'decode error')}"
+        elif kind == "finite_number":
+            reason = "must be a finite number (NaN and infinity are not measurements)"
+        entry = {"field": field, "reason": reason}
+        if kind in ("literal_error", "enum") and field in ALLOWED_BY_FIELD:
+            entry["allowed"] = ALLOWED_BY_FIELD[field]
+        out.append(entry)
+    return out
+
+
+def install_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ProblemError)
+    async def _problem(request: Request, exc: ProblemError):
+        return problem_response(exc.status, exc.slug, exc.detail, request.url.path, request_id_of(request),
+                                exc.errors, exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError):
+        errors = validation_errors(exc)
+        detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors[:5]) + ("; ..." if len(errors) > 5 else "")
+        return problem_response(422, "invalid-request", detail, request.url.path, request_id_of(request), errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        slug = {404: "not-found", 405: "method-not-allowed", 413: "payload-too-large",
+                415: "unsupported-media-type"}.get(exc.status_code, "bad-request")
+        detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        if exc.status_code == 404 and detail == "Not Found":
+            detail = f"no resource at {request.url.path}"
+        if exc.status_code == 405:
+            detail = f"{request.method} is not allowed on {request.url.path}"
+        return problem_response(exc.status_code, slug, detail, request.url.path, request_id_of(request),
+                                headers=dict(exc.headers or {}))
