@@ -570,7 +570,7 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
         title, text = problems.PROBLEM_TYPES[slug]
         return PlainTextResponse(f"{title}\n\n{text}\n")
 
-    @app.get("/healthz", tags=["operations"], response_model=Status, summary="Liveness",
+    @app.get("/healthz", tags=["operations"], response_model=Status, response_model_exclude_none=True, summary="Liveness",
              responses={200: {"content": {JSON: {"example": {"status": "ok"}}}}})
     def healthz():
         """The process is up (says nothing about the model: see `/readyz`)."""

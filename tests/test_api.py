@@ -1,0 +1,460 @@
+"""The REST API against a real uvicorn server on loopback (a subprocess serving `small_model_dir`)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from service.api.app import MAX_BODY_BYTES, canonical_request, decode_id, encode_id
+from service.rig.rig import RIG_NAMES
+from gltf_validator import assert_valid
+
+REPO = Path(__file__).resolve().parents[1]
+GLB = "model/gltf-binary"
+PROBLEM = "application/problem+json"
+IMMUTABLE = "public, max-age=31536000, immutable"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`bodies serve` (or plain uvicorn) in a subprocess; stderr (the JSON logs) kept in a file."""
+
+    def __init__(self, model_dir: Path, log_path: Path, cli: bool = False, workers: int = 1):
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log_path = log_path
+        env = {**os.environ, "BODIES_MODEL": str(model_dir), "PYTHONUNBUFFERED": "1"}
+        if cli:
+            cmd = [sys.executable, "-m", "service", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+                   "--workers", str(workers), "--model", str(model_dir)]
+        else:
+            cmd = [sys.executable, "-m", "uvicorn", "service.api.server:app_factory", "--factory",
+                   "--host", "127.0.0.1", "--port", str(self.port), "--no-access-log"]
+        self._log = open(log_path, "wb")
+        self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
+        self.client = httpx.Client(base_url=self.url, timeout=30)
+
+    def wait_ready(self, timeout: float = 60.0, workers: int = 1) -> None:
+        deadline, ready = time.monotonic() + timeout, 0
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                pytest.fail(f"server exited {self.proc.returncode}:\n{self.log_path.read_text()[-3000:]}")
+            try:
+                r = httpx.get(self.url + "/readyz", timeout=5)  # a new connection each time: any worker
+                ready = ready + 1 if r.status_code == 200 else 0
+                if ready >= 3 * workers:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        pytest.fail(f"server not ready after {timeout} s:\n{self.log_path.read_text()[-3000:]}")
+
+    def stop(self) -> None:
+        self.client.close()
+        self.proc.terminate()
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._log.close()
+
+
+@pytest.fixture(scope="module")
+def server(small_model_dir, tmp_path_factory):
+    srv = Server(small_model_dir, tmp_path_factory.mktemp("api") / "server.log")
+    try:
+        srv.wait_ready()
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def client(server) -> httpx.Client:
+    return server.client
+
+
+def post(client: httpx.Client, body: dict, **headers) -> httpx.Response:
+    return client.post("/bodies", json=body, headers=headers)
+
+
+@pytest.fixture(scope="module")
+def body(client) -> dict:
+    r = post(client, {"measurements": {"height": 180.0, "weight": 80.0, "waist_girth": 90.0}})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def assert_problem(r: httpx.Response, status: int) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith(PROBLEM)
+    p = r.json()
+    assert {"type", "title", "status", "detail", "instance", "errors", "request_id"} <= set(p)
+    assert p["status"] == status and p["type"].startswith("/problems/")
+    assert p["request_id"] == r.headers["x-request-id"]
+    return p
+
+
+# ----------------------------------------------------------------------------- routes
+
+def test_health_ready_root_docs(client, small_model):
+    r = client.get("/healthz")
+    assert r.status_code == 200 and r.json() == {"status": "ok"}
+    r = client.get("/readyz")
+    assert r.status_code == 200 and r.json() == {"status": "ready", "model_version": small_model.version}
+    r = client.get("/", follow_redirects=False)
+    assert r.status_code == 307 and r.headers["location"] == "/docs"
+    assert client.get("/docs").status_code == 200
+    assert client.get("/openapi.json").json()["info"]["title"] == "Semantic Bodies"
+    assert len(r.headers["x-request-id"]) == 32
+    r = client.get("/healthz", headers={"X-Request-Id": "trace-abc.123"})
+    assert r.headers["x-request-id"] == "trace-abc.123"
+    r = client.get("/healthz", headers={"X-Request-Id": "bad id with spaces"})
+    assert r.headers["x-request-id"] != "bad id with spaces"
+    assert client.get(f"/problems/{assert_problem(client.get('/nope'), 404)['type'].split('/')[-1]}").status_code == 200
+
+
+def test_model(client, small_model):
+    r = client.get("/model")
+    assert r.status_code == 200
+    m = r.json()
+    assert m["model_version"] == small_model.version
+    assert [x["name"] for x in m["measurements"]] == small_model.names
+    means = small_model.mean_values()
+    for x in m["measurements"]:
+        lo, hi = small_model.ranges[x["name"]]
+        assert (x["min"], x["max"]) == (lo, hi)
+        assert x["unit"] == small_model.measurements[x["name"]].unit
+        assert x["unit"] == ("kg" if x["name"] == "weight" else "cm")
+        assert x["description"] and lo <= x["mean"] <= hi
+        assert x["mean"] == pytest.approx(means[x["name"]], abs=1e-4)
+    assert m["input_sets"] == small_model.input_sets
+    assert m["rigs"] == list(RIG_NAMES) and m["solvers"] == ["refine", "forest", "linear"]
+    assert m["output_formats"] == ["application/json", GLB]
+    assert m["max_request_bytes"] == MAX_BODY_BYTES
+
+
+def test_post_json(client, body, small_model):
+    assert body["model_version"] == small_model.version
+    assert body["requested"] == {"height": 180.0, "waist_girth": 90.0, "weight": 80.0}
+    assert set(body["achieved"]) == set(small_model.names)
+    assert set(body["residuals"]) == set(body["requested"])
+    for name, value in body["requested"].items():
+        assert abs(body["achieved"][name] - value) < 0.2
+        assert abs(body["residuals"][name]) < 0.2
+    assert body["plausibility"]["mahalanobis"] >= 0 and body["warnings"] == []
+    assert (body["rig"], body["solver"], body["strict"]) == ("game_engine", "refine", False)
+    assert body["links"] == {"self": f"/bodies/{body['id']}", "glb": f"/bodies/{body['id']}.glb"}
+    # the same request (keys reordered, within the 1e-4 rounding) gives the same id and Location
+    r = post(client, {"strict": False, "measurements": {"weight": 80.00001, "waist_girth": 90, "height": 180}})
+    assert r.status_code == 201 and r.json()["id"] == body["id"]
+    assert r.headers["location"] == f"/bodies/{body['id']}"
+    assert post(client, {"measurements": {"height": 180.0, "weight": 80.0, "waist_girth": 90.0},
+                         "rig": "mixamo"}).json()["id"] != body["id"]
+
+
+def test_mean_body_and_forest_solver(client, small_model):
+    r = post(client, {})
+    assert r.status_code == 201 and r.json()["requested"] == {} and r.json()["residuals"] == {}
+    ref = {n: round(float(np.mean(small_model.ranges[n])), 1) for n in small_model.input_sets["reference6"]}
+    r = post(client, {"measurements": ref, "solver": "forest"})
+    assert r.status_code == 201 and r.json()["solver"] == "forest"
+
+
+def test_get_json_etag_304(client, body):
+    r = client.get(body["links"]["self"])
+    assert r.status_code == 200 and r.json() == body
+    assert r.headers["cache-control"] == IMMUTABLE and r.headers["vary"] == "Accept"
+    etag = r.headers["etag"]
+    assert etag.startswith('"') and not etag.startswith("W/")
+    r2 = client.get(body["links"]["self"], headers={"If-None-Match": etag})
+    assert r2.status_code == 304 and r2.content == b"" and r2.headers["etag"] == etag
+    assert client.get(body["links"]["self"], headers={"If-None-Match": '"other"'}).status_code == 200
+
+
+def test_glb_post_get_identical_and_304(client, body):
+    r = client.post("/bodies", json={"measurements": body["requested"]}, headers={"Accept": GLB})
+    assert r.status_code == 200 and r.headers["content-type"] == GLB
+    assert r.content[:4] == b"glTF"
+    assert r.headers["x-body-id"] == body["id"]
+    assert json.loads(r.headers["x-body-achieved"]) == body["achieved"]
+    g = client.get(body["links"]["glb"])
+    assert g.status_code == 200 and g.content == r.content  # byte-identical
+    assert g.headers["etag"] == r.headers["etag"] and g.headers["cache-control"] == IMMUTABLE
+    assert client.get(body["links"]["glb"], headers={"If-None-Match": g.headers["etag"]}).status_code == 304
+    # content negotiation on the body itself
+    n = client.get(body["links"]["self"], headers={"Accept": f"application/json;q=0.5, {GLB}"})
+    assert n.headers["content-type"] == GLB and n.content == g.content
+    assert client.get(body["links"]["glb"], params={"rig": "game_engine"}).content == g.content
+
+
+@pytest.mark.parametrize("rig", RIG_NAMES)
+def test_glb_valid_per_rig(client, body, rig):
+    r = client.get(body["links"]["glb"], params={"rig": rig})
+    assert r.status_code == 200, r.text
+    assert_valid(r.content)
+
+
+def _remeasure(glb: bytes, tmp_path: Path, small_model) -> dict[str, float]:
+    """The measurements of the GLB's (un-split) vertices: those that read only body vertices. The GLB
+    carries no helper geometry, so a measurement through joint-cube centres (arm_length: elbow and
+    wrist centres) cannot be re-measured from it and is left out."""
+    from service.body.assets import BODY_VERTEX_COUNT
+    from service.cli import load_mesh_vertices
+
+    path = tmp_path / "body.glb"
+    path.write_bytes(glb)
+    v = load_mesh_vertices(str(path))
+    assert v.shape == (BODY_VERTEX_COUNT, 3)
+    ms = small_model.measurements
+    names = [n for n in ms.names if int(np.max(ms[n].idx)) < BODY_VERTEX_COUNT]
+    assert len(names) >= len(ms.names) - 1, names  # all but arm_length
+    full = np.concatenate([v, np.zeros((ms.vertex_count - len(v), 3))]) if ms.vertex_count > len(v) else v
+    return dict(zip(names, (float(x) for x in ms.evaluate(full, names))))
+
+
+def test_glb_loads_and_remeasures(client, body, small_model, tmp_path):
+    import pygltflib
+    import trimesh
+
+    glb = client.get(body["links"]["glb"]).content
+    scene = trimesh.load(io.BytesIO(glb), file_type="glb")
+    assert len(scene.geometry) >= 1
+    gltf = pygltflib.GLTF2.load_from_bytes(glb)
+    assert len(gltf.skins) == 1 and len(gltf.meshes) == 1
+    extras = gltf.scenes[gltf.scene or 0].extras["semantic_bodies"]
+    assert extras["id"] == body["id"] and extras["achieved"] == body["achieved"]
+    measured = _remeasure(glb, tmp_path, small_model)
+    for name, value in measured.items():
+        assert value == pytest.approx(body["achieved"][name], abs=0.05), name
+
+
+def test_extreme_body(client, small_model, tmp_path):
+    hi = small_model.ranges["height"][1]
+    r = client.post("/bodies", json={"measurements": {"height": hi}, "rig": "mixamo"}, headers={"Accept": GLB})
+    assert r.status_code == 200, r.text
+    assert_valid(r.content)
+    achieved = json.loads(r.headers["x-body-achieved"])
+    assert achieved["height"] == pytest.approx(hi, abs=0.2)
+    measured = _remeasure(r.content, tmp_path, small_model)
+    for name, value in measured.items():
+        assert value == pytest.approx(achieved[name], abs=0.05), name
+
+
+def test_id_stable_across_restart(server, body, small_model_dir, tmp_path):
+    glb = server.client.get(body["links"]["glb"]).content
+    second = Server(small_model_dir, tmp_path / "second.log", cli=True, workers=2)  # `bodies serve`, 2 workers
+    try:
+        second.wait_ready(workers=2)
+        r = second.client.get(body["links"]["self"])
+        assert r.status_code == 200 and r.json() == body
+        g = second.client.get(body["links"]["glb"])
+        assert g.status_code == 200 and g.content == glb
+    finally:
+        second.stop()
+
+
+def test_metrics(client, body):
+    client.get(body["links"]["self"])
+    r = client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain; version=0.0.4")
+    text = r.text
+    assert "# TYPE bodies_http_requests_total counter" in text
+    assert 'bodies_http_requests_total{method="POST",route="/bodies",status="201"}' in text
+    assert 'bodies_http_requests_total{method="GET",route="/bodies/{body_id}",status="200"}' in text
+    assert "# TYPE bodies_http_request_duration_seconds histogram" in text
+    assert 'bodies_http_request_duration_seconds_bucket{method="POST",route="/bodies",le="+Inf"}' in text
+    assert 'bodies_generated_total{solver="refine",format="json"}' in text
+    assert "bodies_model_loaded 1" in text
+    for line in text.splitlines():
+        assert line.startswith("#") or len(line.rsplit(" ", 1)) == 2 and float(line.rsplit(" ", 1)[1]) >= 0
+
+
+def test_structured_logs(server, client):
+    rid = "log-check-42"
+    client.get("/healthz", headers={"X-Request-Id": rid})
+    time.sleep(0.2)
+    entries = []
+    for line in server.log_path.read_text().splitlines():
+        if line.startswith("{"):
+            entries.append(json.loads(line))
+    mine = [e for e in entries if e.get("request_id") == rid]
+    assert mine and mine[0]["method"] == "GET" and mine[0]["path"] == "/healthz" and mine[0]["status"] == 200
+    assert isinstance(mine[0]["latency_ms"], float)
+    assert any(e.get("event") == "model_loaded" for e in entries)
+
+
+# ----------------------------------------------------------------------------- errors
+
+@pytest.mark.parametrize("payload, field, keys", [
+    ({"measurements": {"height": 250}}, "measurements.height", {"min", "max", "unit"}),
+    ({"measurements": {"weight": 10}}, "measurements.weight", {"min", "max", "unit"}),
+    ({"measurements": {"hieght": 180}}, "measurements.hieght", {"allowed"}),
+    ({"measurements": {"height": "tall"}}, "measurements.height", set()),
+    ({"measurements": {"height": True}}, "measurements.height", set()),
+    ({"measurements": [180]}, "measurements", set()),
+    ({"rig": "blender"}, "rig", {"allowed"}),
+    ({"solver": "magic"}, "solver", {"allowed"}),
+    ({"strict": "yes please"}, "strict", set()),
+    ({"colour": "red"}, "colour", set()),
+    ({"measurements": {"height": 180}, "solver": "forest"}, "measurements", set()),
+])
+def test_422(client, payload, field, keys):
+    p = assert_problem(post(client, payload), 422)
+    errors = {e["field"]: e for e in p["errors"]}
+    assert field in errors and keys <= set(errors[field]), p
+    if "unit" in keys:
+        assert errors[field]["unit"] == ("kg" if "weight" in field else "cm")
+        assert errors[field]["min"] < errors[field]["max"]
+    if field == "measurements.hieght":
+        assert "height" in errors[field]["allowed"]
+    if field == "rig":
+        assert errors[field]["allowed"] == list(RIG_NAMES)
+
+
+@pytest.mark.parametrize("literal", [b"NaN", b"Infinity", b"-Infinity", b"1e999"])
+def test_422_non_finite(client, literal):
+    r = client.post("/bodies", content=b'{"measurements": {"height": ' + literal + b"}}",
+                    headers={"Content-Type": "application/json"})
+    p = assert_problem(r, 422)
+    assert p["errors"][0]["field"] == "measurements.height" and "finite" in p["errors"][0]["reason"]
+
+
+def test_422_invalid_json(client):
+    r = client.post("/bodies", content=b'{"measurements": ', headers={"Content-Type": "application/json"})
+    assert assert_problem(r, 422)["errors"][0]["field"] == "body"
+
+
+def test_422_strict_unmet(client, small_model):
+    lo, hi = small_model.ranges["height"][0], small_model.ranges["weight"][1]
+    targets = {"height": lo, "weight": hi, "waist_girth": small_model.ranges["waist_girth"][0]}
+    loose = post(client, {"measurements": targets})
+    assert loose.status_code == 201 and loose.json()["warnings"]
+    p = assert_problem(post(client, {"measurements": targets, "strict": True}), 422)
+    assert p["type"] == "/problems/unmet-measurements"
+    unmet = {w.split()[0] for w in loose.json()["warnings"]}
+    assert {e["field"] for e in p["errors"]} == {f"measurements.{n}" for n in unmet}
+    assert all("residual" in e and e["unit"] in ("cm", "kg") for e in p["errors"])
+
+
+def test_404(client, body, small_model):
+    assert_problem(client.get("/bodies/not-an-id"), 404)
+    assert_problem(client.get("/bodies/not-an-id.glb"), 404)
+    tampered = body["id"][:-2] + ("A" if body["id"][-2] != "A" else "B") + body["id"][-1]
+    assert_problem(client.get(f"/bodies/{tampered}"), 404)
+    other = encode_id(canonical_request({"height": 180.0}, "game_engine", "refine", False, "0000000000000000"))
+    p = assert_problem(client.get(f"/bodies/{other}"), 404)
+    assert "0000000000000000" in p["detail"]
+    assert_problem(client.get("/no/such/route"), 404)
+    r = client.delete("/bodies")
+    assert_problem(r, 405)
+    assert "POST" in r.headers["allow"]
+
+
+def test_406(client, body):
+    p = assert_problem(post(client, {"measurements": {"height": 170}}, Accept="text/html"), 406)
+    assert p["errors"][0]["allowed"] == ["application/json", GLB]
+    assert_problem(client.get(body["links"]["glb"], headers={"Accept": "application/json"}), 406)
+    assert_problem(client.get(body["links"]["self"], headers={"Accept": "image/png, */*;q=0"}), 406)
+    assert post(client, {}, Accept="*/*").status_code == 201
+    assert post(client, {}, Accept="model/*").headers["content-type"] == GLB
+
+
+def test_413(client):
+    big = b'{"measurements": {}, "pad": "' + b"x" * (MAX_BODY_BYTES + 10) + b'"}'
+    r = client.post("/bodies", content=big, headers={"Content-Type": "application/json"})
+    assert assert_problem(r, 413)["errors"][0]["max"] == MAX_BODY_BYTES
+
+    def chunks():  # no Content-Length: the limit holds while reading
+        for _ in range(20):
+            yield b" " * 8192
+
+    with httpx.Client(base_url=str(client.base_url), timeout=30) as fresh:
+        r = fresh.post("/bodies", content=chunks(), headers={"Content-Type": "application/json"})
+    assert_problem(r, 413)
+
+
+def test_415(client):
+    r = client.post("/bodies", content=b'{"measurements": {}}', headers={"Content-Type": "text/plain"})
+    assert assert_problem(r, 415)["errors"][0]["allowed"] == ["application/json"]
+    r = client.post("/bodies", data={"height": "180"})  # a form
+    assert_problem(r, 415)
+
+
+def test_rig_query_422(client, body):
+    p = assert_problem(client.get(body["links"]["glb"], params={"rig": "nope"}), 422)
+    assert p["errors"][0]["field"] == "rig" and p["errors"][0]["allowed"] == list(RIG_NAMES)
+
+
+# ----------------------------------------------------------------------------- in-process units
+
+def test_body_id_round_trip_and_canonical():
+    a = canonical_request({"weight": 80, "height": 180.00001}, "mixamo", "refine", True, "v1")
+    assert list(a["m"]) == ["height", "weight"] and a["m"]["height"] == 180.0
+    body_id = encode_id(a)
+    assert decode_id(body_id) == a
+    assert "." not in body_id and "/" not in body_id and "=" not in body_id
+    assert encode_id(canonical_request({"height": 180, "weight": 80.0}, "mixamo", "refine", True, "v1")) == body_id
+    for bad in ("", "x" * 13, body_id[:-1], body_id[:12] + "!" + body_id[13:], "0" * 12 + body_id[12:]):
+        with pytest.raises(ValueError):
+            decode_id(bad)
+
+
+def test_unexpected_error_is_problem_500():
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    app = create_app(None)
+
+    @app.get("/boom")
+    def boom():
+        raise RuntimeError("kaput")
+
+    with TestClient(app, raise_server_exceptions=False) as c:
+        p = assert_problem(c.get("/boom"), 500)
+        assert p["request_id"] in p["detail"] and "kaput" not in p["detail"]
+        assert_problem(c.get("/readyz"), 503)  # no model configured
+        assert_problem(c.get("/model"), 503)
+
+
+def test_broken_model_not_ready(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    (tmp_path / "manifest.json").write_text("{}")
+    with TestClient(create_app(tmp_path)) as c:
+        deadline = time.monotonic() + 10
+        while c.app.state.service.load_error is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        p = assert_problem(c.get("/readyz"), 503)
+        assert "failed to load" in p["detail"]
+        assert c.get("/healthz").status_code == 200
+
+
+def test_serve_refuses_missing_manifest(tmp_path, capsys):
+    from service.api.server import serve
+
+    assert serve("127.0.0.1", _free_port(), 1, tmp_path) == 2
+    assert "no manifest.json" in capsys.readouterr().err
+    assert serve("127.0.0.1", _free_port(), 1, tmp_path / "absent") == 2
+    r = subprocess.run([sys.executable, "-m", "service", "serve", "--model", str(tmp_path)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "manifest" in r.stderr

@@ -1,0 +1,71 @@
+"""`openapi.yaml` is what the app serves at /openapi.json (regenerate: `python tools/export_openapi.py`)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))
+
+import export_openapi  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def served() -> dict:
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    with TestClient(create_app(None)) as client:  # no model: the document does not depend on one
+        r = client.get("/openapi.json")
+    assert r.status_code == 200
+    return r.json()
+
+
+def test_file_matches_served_document(served):
+    on_disk = yaml.safe_load((REPO / "openapi.yaml").read_text())
+    assert on_disk == served, "openapi.yaml is stale: run `python tools/export_openapi.py`"
+    assert (REPO / "openapi.yaml").read_text() == export_openapi.render(), "openapi.yaml is not the exporter's output"
+
+
+def test_document_independent_of_model(served, small_model_dir):
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    with TestClient(create_app(small_model_dir)) as client:
+        assert client.get("/openapi.json").json() == served
+
+
+def test_every_route_documented_with_examples(served):
+    paths = served["paths"]
+    assert set(paths) == {"/healthz", "/readyz", "/metrics", "/model", "/bodies", "/bodies/{body_id}",
+                          "/bodies/{body_id}.glb"}
+    schemas = served["components"]["schemas"]
+
+    def has_example(content: dict) -> bool:
+        for media in content.values():
+            if "example" in media or "examples" in media:
+                return True
+            ref = media.get("schema", {}).get("$ref", "")
+            if ref and "examples" in schemas[ref.rsplit("/", 1)[-1]]:
+                return True
+        return False
+
+    for path, item in paths.items():
+        for method, op in item.items():
+            ok = {c: r for c, r in op["responses"].items() if c.startswith("2")}
+            assert any(has_example(r.get("content", {})) or "format" in str(r) for r in ok.values()), (method, path)
+            for code, response in op["responses"].items():
+                if int(code) >= 400:
+                    assert list(response["content"]) == ["application/problem+json"], (method, path, code)
+                    assert has_example(response["content"])
+    body = paths["/bodies"]["post"]["requestBody"]["content"]["application/json"]
+    assert body["examples"] and "examples" in schemas["BodyRequest"]
+    description = schemas["BodyRequest"]["properties"]["measurements"]["description"]
+    assert "cm" in description and "kg" in description
+    assert set(paths["/bodies"]["post"]["responses"]) >= {"200", "201", "406", "413", "415", "422"}
