@@ -51,11 +51,13 @@ class Measurement:
 # Values and gradients per kind. Each gradient function returns d value / d points, [..., P, 3].
 
 
+_ANGLES = np.linspace(0.0, 2.0 * np.pi, HULL_DIRECTIONS, endpoint=False)
+_DIRECTIONS_T = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)])  # [2, A]
+
+
 def _hull_support(p2: np.ndarray) -> np.ndarray:
     """Indices [..., A] of the support point for each of A directions: the hull in angular order."""
-    ang = np.linspace(0.0, 2.0 * np.pi, HULL_DIRECTIONS, endpoint=False)
-    dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # [A, 2]
-    return np.argmax(np.einsum("...pc,ac->...ap", p2, dirs), axis=-1)
+    return np.argmax(p2 @ _DIRECTIONS_T, axis=-2)
 
 
 def _hull_edges(p2: np.ndarray):

@@ -14,6 +14,7 @@ import numpy as np
 
 from service.body.forest_runtime import OnnxRegressor
 from service.body.measure import MeasurementSet
+from service.body.reduced import ReducedMeasurements
 from service.body.refine import Solution, refine
 
 SOLVERS = ("refine", "forest", "linear")
@@ -35,6 +36,7 @@ class BodyModel:
     mean: np.ndarray  # [V*3]
     basis: np.ndarray  # [K, V, 3] components scaled by SD
     stats: dict[str, np.ndarray]
+    reduced: ReducedMeasurements
 
     @classmethod
     def load(cls, path: str | Path) -> "BodyModel":
@@ -47,7 +49,10 @@ class BodyModel:
         basis = (comps * sd[:, None]).reshape(k, -1, 3)
         with np.load(path / "stats.npz") as z:
             stats = {n: z[n] for n in z.files}
-        return cls(path, manifest, MeasurementSet.load(path / "measurements.npz"), mean, basis, stats)
+        ms = MeasurementSet.load(path / "measurements.npz")
+        with np.load(path / "mass_poly.npz") as z:
+            poly = [z[f"c{i}"] for i in range(4)]
+        return cls(path, manifest, ms, mean, basis, stats, ReducedMeasurements(ms, mean, basis, poly))
 
     @property
     def version(self) -> str:
@@ -122,14 +127,12 @@ class BodyModel:
             start = self.regress("forest", targets) if targets else None
             if start is None:
                 start = self.conditional_start(targets) if targets else np.zeros(self.k)
-            if not targets:
-                return refine(self.measurements, self.decode, self.basis, {}, start, radius, max_iter=0)
-            return refine(self.measurements, self.decode, self.basis, targets, start, radius)
+            return refine(self.reduced, targets, start, radius, max_iter=12 if targets else 0)
         weights = self.regress(solver, targets)
         if weights is None:
             needed = " or ".join(str(v) for v in self.input_sets.values())
             raise RequestError([{"field": "measurements", "reason": f"solver '{solver}' needs all of {needed}"}])
-        return refine(self.measurements, self.decode, self.basis, targets, weights, radius, max_iter=0)
+        return refine(self.reduced, targets, weights, radius, max_iter=0)
 
     def mean_values(self) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, self.stats["mean_body_m"])}

@@ -21,6 +21,7 @@ from tqdm import tqdm
 from service.body.assets import ANNY_SHA256, load_assets
 from service.body.definitions import define_measurements
 from service.body.measure import MeasurementSet
+from service.body.reduced import ReducedMeasurements, volume_polynomial
 from service.body.template import load_template
 from service.training.forest import ForestParams, fit_forest, fit_linear
 from service.training.onnx_export import forest_to_onnx, linear_to_onnx
@@ -30,6 +31,7 @@ REFERENCE_SIX = ["height", "chest_girth", "waist_girth", "hip_girth", "leg_lengt
 INPUT_SETS = {"reference6": REFERENCE_SIX, "reference6_weight": REFERENCE_SIX + ["weight"]}
 SAMPLE_CHUNK = 500
 PIPELINE_VERSION = 1
+DEBIAS_STEPS = 2
 
 
 @dataclass(frozen=True)
@@ -152,20 +154,29 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
     w_train, m_train = w_all[: cfg.samples], m_all[: cfg.samples]
     params = ForestParams(cfg.trees, cfg.depth, cfg.split_trials, cfg.min_leaf, seed=cfg.seed, n_jobs=cfg.jobs)
 
+    basis = (space.components[:k].astype(np.float64) * space.sd[:k, None]).reshape(k, -1, 3)
+    mean = space.mean.reshape(-1, 3).astype(np.float64)
+    poly = stages.run("mass_poly", {"pca": stages.keys["pca"], "k": k},
+                      lambda: {f"c{i}": c for i, c in enumerate(volume_polynomial(mean, basis, ms["weight"].triangles))})
+    reduced = ReducedMeasurements(ms, mean, basis, [poly[f"c{i}"] for i in range(4)])
+
     def forests():
         arrays = {}
         for name, inputs in tqdm(INPUT_SETS.items(), desc="forests", unit="forest"):
             cols = [ms.names.index(i) for i in inputs]
-            forest = fit_forest(m_train[:, cols], w_train, params)
-            linear = fit_linear(m_train[:, cols], w_train)
+            x = m_train[:, cols]
+            first = fit_forest(x, w_train, params)
+            targets = debiased_targets(reduced, inputs, x, first.predict(x))
+            forest = fit_forest(x, targets, params)
+            linear = fit_linear(x, w_train)
             arrays[f"forest_{name}"] = np.frombuffer(forest_to_onnx(forest), dtype=np.uint8)
             arrays[f"linear_{name}"] = np.frombuffer(linear_to_onnx(linear), dtype=np.uint8)
         return arrays
 
     maps = stages.run("forest", {"samples": stages.keys["samples"], "params": asdict(params),
-                                 "sets": INPUT_SETS}, forests)
+                                 "sets": INPUT_SETS, "debias": DEBIAS_STEPS}, forests)
     start_export = time.perf_counter()
-    manifest = _write_model(out, cfg, space, k, ms, w_train, m_train, maps)
+    manifest = _write_model(out, cfg, space, k, ms, w_train, m_train, maps, poly)
     stages.timings["export"] = time.perf_counter() - start_export
     if cfg.report:
         from service.training.report import write_report
@@ -178,13 +189,33 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
     return manifest
 
 
+def debiased_targets(reduced: ReducedMeasurements, inputs: list[str], x: np.ndarray, w0: np.ndarray) -> np.ndarray:
+    """Forest training targets whose bodies measure exactly their inputs.
+
+    A forest fitted to the sampled weights predicts their conditional mean E[w | x]; girths (hull
+    perimeters) and stature (a max) are convex in the vertices, so the body at the mean weights
+    measures systematically smaller than x (Jensen). Each target is therefore moved from the first
+    forest's prediction by minimum-norm Gauss-Newton steps onto the set of bodies that measure x,
+    and the forest is refitted on those targets: it then learns "a plausible body with these
+    measurements" instead of "the average of such bodies"."""
+    out = w0.copy()
+    for i in range(len(x)):
+        w = out[i]
+        for _ in range(DEBIAS_STEPS):
+            m, jac = reduced.evaluate(w, inputs)
+            w = w + jac.T @ np.linalg.solve(jac @ jac.T + 1e-9 * np.eye(len(inputs)), x[i] - m)
+        out[i] = w
+    return out
+
+
 def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: MeasurementSet,
-                 w: np.ndarray, m: np.ndarray, maps: dict[str, np.ndarray]) -> dict:
+                 w: np.ndarray, m: np.ndarray, maps: dict[str, np.ndarray], poly: dict[str, np.ndarray]) -> dict:
     np.save(out / "pca_mean.npy", space.mean)
     np.save(out / "pca_components.npy", space.components)
     np.save(out / "pca_sd.npy", space.sd)
     np.save(out / "pca_explained_variance_ratio.npy", space.explained_variance_ratio)
     ms.save(out / "measurements.npz")
+    np.savez(out / "mass_poly.npz", **poly)
     for name, blob in maps.items():
         (out / f"{name}.onnx").write_bytes(blob.tobytes())
     mean_body = ms.evaluate(space.mean.reshape(-1, 3).astype(np.float64))
