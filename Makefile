@@ -8,7 +8,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 WORKERS ?= 1
 
-.PHONY: install assets model run test bench clean
+.PHONY: venv install assets model run test bench openapi clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,9 +20,11 @@ node_modules/.installed: package.json
 	npm install --no-audit --no-fund --silent
 	touch $@
 
-install: $(VENV)/.installed node_modules/.installed
+venv: $(VENV)/.installed
 
-assets: $(VENV)/.installed
+install: venv node_modules/.installed
+
+assets: venv
 	$(BODIES) assets
 
 $(MODEL)/manifest.json: | $(VENV)/.installed
@@ -31,7 +33,7 @@ $(MODEL)/manifest.json: | $(VENV)/.installed
 
 model: $(MODEL)/manifest.json
 
-run: install model
+run: venv model
 	$(BODIES) serve --host $(HOST) --port $(PORT) --workers $(WORKERS) --model $(MODEL)
 
 test: install
@@ -40,6 +42,9 @@ test: install
 
 bench: install model
 	$(PY) -m bench.run --model $(MODEL)
+
+openapi: venv
+	$(PY) tools/export_openapi.py
 
 clean:
 	rm -rf $(VENV) node_modules .pytest_cache
