@@ -336,9 +336,34 @@ def test_422_non_finite(client, literal):
     assert p["errors"][0]["field"] == "measurements.height" and "finite" in p["errors"][0]["reason"]
 
 
-def test_422_invalid_json(client):
-    r = client.post("/bodies", content=b'{"measurements": ', headers={"Content-Type": "application/json"})
-    assert assert_problem(r, 422)["errors"][0]["field"] == "body"
+@pytest.mark.parametrize("content", [b'{"measurements": ', b"[" * 30000 + b"]" * 30000, b'{"rig": "\xff"}', b"null",
+                                     b'{"measurements": {"height": 1' + b"0" * 400 + b"}}", b""])
+def test_422_invalid_json(client, content):
+    r = client.post("/bodies", content=content, headers={"Content-Type": "application/json"})
+    assert assert_problem(r, 422)["errors"][0]["field"] in ("body", "measurements.height")
+
+
+def test_never_500_on_junk(client):
+    junk = [{"measurements": None}, {"measurements": {"": 1}}, {"measurements": {"height": []}},
+            {"measurements": {"height": {"value": 180}}}, {"measurements": {str(i): i for i in range(100)}},
+            {"rig": None}, {"strict": None}, {"measurements": {"height": -0.0}}, {"measurements": {"height": 1e308}},
+            "just a string", 12, [], {"measurements": {"weight": 80}, "solver": "linear"}]
+    for payload in junk:
+        r = post(client, payload)
+        assert r.status_code in (201, 422), (payload, r.status_code, r.text)
+        if r.status_code == 422:
+            assert_problem(r, 422)
+
+
+def test_concurrent_same_request(server):
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(_):
+        with httpx.Client(base_url=server.url, timeout=60) as c:
+            return c.post("/bodies", json={"measurements": {"height": 165.5, "hip_girth": 100.0}}).json()["id"]
+
+    with ThreadPoolExecutor(4) as pool:
+        assert len(set(pool.map(one, range(4)))) == 1
 
 
 def test_422_strict_unmet(client, small_model):
@@ -416,9 +441,19 @@ def test_body_id_round_trip_and_canonical():
             decode_id(bad)
 
 
-def test_unexpected_error_is_problem_500():
-    from fastapi.testclient import TestClient
+def _asgi_get(app, path: str) -> httpx.Response:
+    """One request to the app in-process (no server, no lifespan)."""
+    import asyncio
 
+    async def go():
+        transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
+            return await c.get(path)
+
+    return asyncio.run(go())
+
+
+def test_unexpected_error_is_problem_500():
     from service.api.app import create_app
 
     app = create_app(None)
@@ -427,26 +462,23 @@ def test_unexpected_error_is_problem_500():
     def boom():
         raise RuntimeError("kaput")
 
-    with TestClient(app, raise_server_exceptions=False) as c:
-        p = assert_problem(c.get("/boom"), 500)
-        assert p["request_id"] in p["detail"] and "kaput" not in p["detail"]
-        assert_problem(c.get("/readyz"), 503)  # no model configured
-        assert_problem(c.get("/model"), 503)
+    p = assert_problem(_asgi_get(app, "/boom"), 500)
+    assert p["request_id"] in p["detail"] and "kaput" not in p["detail"]
+    assert_problem(_asgi_get(app, "/readyz"), 503)  # no model configured
+    assert_problem(_asgi_get(app, "/model"), 503)
+    assert_problem(_asgi_get(app, "/bodies/x"), 404)
 
 
 def test_broken_model_not_ready(tmp_path):
-    from fastapi.testclient import TestClient
-
     from service.api.app import create_app
 
     (tmp_path / "manifest.json").write_text("{}")
-    with TestClient(create_app(tmp_path)) as c:
-        deadline = time.monotonic() + 10
-        while c.app.state.service.load_error is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        p = assert_problem(c.get("/readyz"), 503)
-        assert "failed to load" in p["detail"]
-        assert c.get("/healthz").status_code == 200
+    app = create_app(tmp_path)
+    app.state.service.load()  # what the startup thread runs
+    p = assert_problem(_asgi_get(app, "/readyz"), 503)
+    assert "failed to load" in p["detail"]
+    assert _asgi_get(app, "/healthz").status_code == 200
+    assert "bodies_model_loaded 0" in _asgi_get(app, "/metrics").text
 
 
 def test_serve_refuses_missing_manifest(tmp_path, capsys):

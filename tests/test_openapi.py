@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import sys
 from pathlib import Path
 
+import httpx
 import pytest
 import yaml
 
@@ -14,16 +16,23 @@ sys.path.insert(0, str(REPO / "tools"))
 import export_openapi  # noqa: E402
 
 
+def _served(app) -> dict:
+    """GET /openapi.json from the app, in-process."""
+
+    async def go():
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as c:
+            return await c.get("/openapi.json")
+
+    r = asyncio.run(go())
+    assert r.status_code == 200 and r.headers["content-type"] == "application/json"
+    return r.json()
+
+
 @pytest.fixture(scope="module")
 def served() -> dict:
-    from fastapi.testclient import TestClient
-
     from service.api.app import create_app
 
-    with TestClient(create_app(None)) as client:  # no model: the document does not depend on one
-        r = client.get("/openapi.json")
-    assert r.status_code == 200
-    return r.json()
+    return _served(create_app(None))  # no model: the document does not depend on one
 
 
 def test_file_matches_served_document(served):
@@ -33,12 +42,12 @@ def test_file_matches_served_document(served):
 
 
 def test_document_independent_of_model(served, small_model_dir):
-    from fastapi.testclient import TestClient
-
     from service.api.app import create_app
 
-    with TestClient(create_app(small_model_dir)) as client:
-        assert client.get("/openapi.json").json() == served
+    app = create_app(small_model_dir)
+    app.state.service.load()
+    assert app.state.service.model is not None
+    assert _served(app) == served
 
 
 def test_every_route_documented_with_examples(served):

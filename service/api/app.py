@@ -239,9 +239,10 @@ def negotiate(accept: str | None, offered: tuple[str, ...] | list[str]) -> str |
                 try:
                     q = float(value)
                 except ValueError:
-                    q = 0.0
-                if not 0.0 <= q <= 1.0 or math.isnan(q):
-                    q = 0.0
+                    q = 1.0  # a malformed weight is ignored
+                if math.isnan(q):
+                    q = 1.0
+                q = min(max(q, 0.0), 1.0)
         ranges.append((media, q))
     best, best_q = None, 0.0
     for media in offered:
@@ -499,6 +500,16 @@ class RequestContext:
                                         f"request body must be {JSON}, got {ctype or 'no Content-Type'}", path,
                                         request_id, [{"field": "Content-Type", "reason": "unsupported media type",
                                                       "allowed": [JSON]}], headers={"Accept-Post": JSON})
+            try:  # what the JSON parser would choke on beyond syntax: bad UTF-8, absurd nesting
+                json.loads(body.decode("utf-8"))
+            except UnicodeDecodeError as exc:
+                return problem_response(422, "invalid-request", f"body: not UTF-8 ({exc.reason})", path, request_id,
+                                        [{"field": "body", "reason": "invalid JSON: not UTF-8"}])
+            except RecursionError:
+                return problem_response(422, "invalid-request", "body: JSON nested too deeply", path, request_id,
+                                        [{"field": "body", "reason": "invalid JSON: nested too deeply"}])
+            except ValueError:
+                pass  # syntax errors are reported by the route, with the position
         sent = False
 
         async def replay():

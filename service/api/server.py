@@ -31,6 +31,19 @@ def check_model(model_path: str | Path) -> str | None:
     return None
 
 
+LOG_CONFIG = {  # uvicorn's own messages as JSON lines on stderr too (requests are logged by the app)
+    "version": 1,
+    "disable_existing_loggers": False,
+    "formatters": {"json": {"()": "service.api.app.JsonFormatter"}},
+    "handlers": {"stderr": {"class": "logging.StreamHandler", "formatter": "json", "stream": "ext://sys.stderr"}},
+    "loggers": {
+        "uvicorn": {"handlers": ["stderr"], "level": "INFO", "propagate": False},
+        "uvicorn.error": {"level": "INFO"},
+        "uvicorn.access": {"handlers": [], "level": "WARNING", "propagate": False},
+    },
+}
+
+
 def serve(host: str, port: int, workers: int, model_path: str | Path) -> int:
     """Serve until interrupted; non-zero with a message on stderr if the model cannot be served."""
     problem = check_model(model_path)
@@ -44,5 +57,5 @@ def serve(host: str, port: int, workers: int, model_path: str | Path) -> int:
 
     os.environ[MODEL_ENV] = str(Path(model_path).resolve())  # inherited by the worker processes
     uvicorn.run("service.api.server:app_factory", factory=True, host=host, port=port, workers=workers,
-                access_log=False, proxy_headers=True, timeout_graceful_shutdown=10)
+                access_log=False, log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10)
     return 0
