@@ -317,7 +317,7 @@ class Service:
         self.model = None
         self.load_error: str | None = None if model_path else "no model configured"
         self.metrics = Metrics()
-        self.solutions = _LRU(SOLUTION_CACHE)  # body id -> (body json dict, vertices)
+        self.solutions = _LRU(SOLUTION_CACHE)  # body id -> (body json dict, PCA weights [K])
         self.glbs = _LRU(GLB_CACHE)  # (body id, rig) -> (bytes, etag)
         self.compute_lock = threading.Lock()
 
@@ -351,7 +351,7 @@ class Service:
         return canonical_request(measurements, rig, solver, strict, self.require_model().version)
 
     def body(self, canon: dict):
-        """(body JSON dict, vertices) of a canonical request; ProblemError 422 when refused."""
+        """(body JSON dict, PCA weights) of a canonical request; ProblemError 422 when refused."""
         body_id = encode_id(canon)
         cached = self.solutions.get(body_id)
         self.metrics.cache_lookup(cached is not None)
@@ -364,7 +364,6 @@ class Service:
                 sol = model.solve(targets, canon["s"])
             except RequestError as exc:
                 raise ProblemError(422, "invalid-request", str(exc), exc.errors) from None
-            vertices = model.decode(sol.weights)
         if canon["t"] and sol.unmet:
             units = {n: model.measurements[n].unit for n in sol.unmet}
             errors = [{"field": f"measurements.{n}", "reason": f"not met: {sol.achieved[n]:.2f} {units[n]} achieved "
@@ -381,12 +380,13 @@ class Service:
         body = {"id": body_id, "model_version": model.version, **data,
                 "rig": canon["r"], "solver": canon["s"], "strict": canon["t"],
                 "links": {"self": f"/bodies/{body_id}", "glb": f"/bodies/{body_id}.glb"}}
-        self.solutions.put(body_id, (body, vertices))
+        weights = sol.weights.copy()
+        self.solutions.put(body_id, (body, weights))
         self.metrics.body_generated(canon["s"], "json")
-        return body, vertices
+        return body, weights
 
     def glb(self, canon: dict, rig: str) -> tuple[bytes, str, dict]:
-        body, vertices = self.body(canon)
+        body, weights = self.body(canon)
         key = (body["id"], rig)
         cached = self.glbs.get(key)
         if cached is None:
@@ -395,7 +395,7 @@ class Service:
             extras = {"semantic_bodies": {"id": body["id"], "model_version": body["model_version"],
                                           "requested": body["requested"], "achieved": body["achieved"],
                                           "rig": rig, "units": {"measurements": "cm, kg", "mesh": "m"}}}
-            data = body_glb(vertices, rig, extras=extras)
+            data = body_glb(self.require_model().decode(weights), rig, extras=extras)
             cached = (data, f'"{hashlib.sha256(data).hexdigest()[:32]}"')
             self.glbs.put(key, cached)
             self.metrics.body_generated(canon["s"], "glb")
