@@ -1,7 +1,8 @@
 """A registered body as a skinned glTF: mesh split at UV seams, smooth normals, fitted rig.
 
 `body_mesh` builds the `SkinnedMesh` (vectorised numpy, a few milliseconds) and `body_glb`
-encodes it with `service.gltf.write_glb`. Only the 13,380 body vertices are emitted (helpers and
+encodes it: static bodies by patching the rig's prepared GLB template (`service.gltf.patch`),
+animated ones with `service.gltf.write_glb`. Only the 13,380 body vertices are emitted (helpers and
 joint cubes are dropped); the joint cubes still place the skeleton, via `Rig.heads`.
 """
 
@@ -14,6 +15,7 @@ import scipy.sparse as sp
 
 from service.body.assets import BODY_VERTEX_COUNT, TOTAL_VERTEX_COUNT
 from service.body.template import load_template
+from service.gltf.patch import SkinnedGlbTemplate
 from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
 from service.rig.rig import Rig, load_rig
 
@@ -37,8 +39,9 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray, incidence: sp.cs
     of the faces around each vertex. A vertex whose faces cancel out gets +Y rather than NaN.
     `incidence` (from `incidence_matrix`) can be passed to skip rebuilding it."""
     triangles = np.asarray(triangles)
-    columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)  # [3, V]: per-axis gathers
-    a, b, c = (columns[:, triangles[:, k]] for k in range(3))
+    # float32 gathers: normals are written as float32 anyway, and this halves the memory traffic.
+    columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).T)  # [3, V]: per-axis gathers
+    a, b, c = (columns.take(triangles[:, k], axis=1) for k in range(3))
     u, v = b - a, c - a
     face = np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]], axis=1)
     if incidence is None:
@@ -105,4 +108,14 @@ def body_glb(
 
     Deterministic: the same body, rig, extras and animation give byte-identical output.
     """
-    return write_glb(body_mesh(vertices, rig), animation=animation, extras=extras)
+    mesh = body_mesh(vertices, rig)
+    if animation is not None:
+        return write_glb(mesh, animation=animation, extras=extras)
+    return _template(_rig(rig)).render(mesh.positions, mesh.normals, mesh.joint_positions, extras)
+
+
+@lru_cache(maxsize=None)
+def _template(rig: Rig) -> SkinnedGlbTemplate:
+    """The rig's static GLB structure, built once from the base mesh with `write_glb`."""
+    base = load_template().base_vertices.copy()
+    return SkinnedGlbTemplate(write_glb(body_mesh(base, rig)), np.asarray(rig.parents))

@@ -114,5 +114,13 @@ class ReducedMeasurements:
         out = [self.value_and_grad(n, w) for n in names]
         return np.array([v for v, _ in out]), np.stack([g for _, g in out]) if out else np.zeros((0, self.k))
 
+    def value(self, name: str, w: np.ndarray) -> float:
+        """The value alone: girths skip their gradient, the costly part."""
+        m = self.ms[name]
+        if m.kind == "girth":
+            p2 = self._points(m, w) @ m.axes.T
+            return float(M._hull_edges(p2)[3].sum() * M.M_TO_CM)
+        return self.value_and_grad(name, w)[0]
+
     def values(self, w: np.ndarray) -> dict[str, float]:
-        return {n: self.value_and_grad(n, w)[0] for n in self.ms.names}
+        return {n: self.value(n, w) for n in self.ms.names}

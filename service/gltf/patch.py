@@ -1,0 +1,101 @@
+"""Re-emit a skinned GLB with a new body shape without rebuilding its structure.
+
+Every body of a rig shares indices, UVs, joints, weights, material and node names; only vertex
+positions, normals, joint offsets (node translations), inverse bind matrices, the POSITION bounds
+and the scene extras change. `write_glb` builds the whole document with pygltflib (about 5 ms per
+body); patching a prepared template copies one buffer and rewrites those few fields (well under
+1 ms), which is what makes the service's per-body budget reachable. The template itself comes from
+`write_glb`, so both paths describe exactly the same structure.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.gltf.writer import _inverse_bind_matrices, _json_extras, _rest_offsets
+
+_MAGIC, _VERSION = 0x46546C67, 2
+_JSON, _BIN = 0x4E4F534A, 0x004E4942
+
+
+def split_glb(data: bytes) -> tuple[dict, bytes]:
+    """(JSON document, BIN chunk) of a GLB."""
+    magic, version, _ = struct.unpack_from("<III", data, 0)
+    if magic != _MAGIC or version != _VERSION:
+        raise ValueError("not a glTF 2.0 binary")
+    json_len, json_type = struct.unpack_from("<II", data, 12)
+    doc = json.loads(data[20 : 20 + json_len])
+    bin_start = 20 + json_len
+    bin_len, bin_type = struct.unpack_from("<II", data, bin_start)
+    if json_type != _JSON or bin_type != _BIN:
+        raise ValueError("unexpected GLB chunk layout")
+    return doc, data[bin_start + 8 : bin_start + 8 + bin_len]
+
+
+def join_glb(doc: dict, blob: bytes) -> bytes:
+    """GLB bytes of a document and its BIN chunk (JSON padded with spaces, BIN with zeros)."""
+    text = json.dumps(doc, separators=(",", ":"), sort_keys=True).encode()
+    text += b" " * (-len(text) % 4)
+    blob = blob + b"\0" * (-len(blob) % 4)
+    total = 12 + 8 + len(text) + 8 + len(blob)
+    return b"".join([struct.pack("<III", _MAGIC, _VERSION, total), struct.pack("<II", len(text), _JSON), text,
+                     struct.pack("<II", len(blob), _BIN), blob])
+
+
+@dataclass(frozen=True)
+class _Slot:
+    start: int
+    length: int
+
+
+class SkinnedGlbTemplate:
+    """A static (un-animated) skinned GLB made by `write_glb`, ready to take new shapes."""
+
+    def __init__(self, reference: bytes, parents: np.ndarray):
+        self.doc, self.blob = split_glb(reference)
+        self.parents = np.asarray(parents)
+        attributes = self.doc["meshes"][0]["primitives"][0]["attributes"]
+        self.position_accessor = attributes["POSITION"]
+        self.slots = {name: self._slot(attributes[name]) for name in ("POSITION", "NORMAL")}
+        self.slots["IBM"] = self._slot(self.doc["skins"][0]["inverseBindMatrices"])
+        self.joint_nodes = self.doc["skins"][0]["joints"]
+
+    def _slot(self, accessor: int) -> _Slot:
+        acc = self.doc["accessors"][accessor]
+        view = self.doc["bufferViews"][acc["bufferView"]]
+        return _Slot(view.get("byteOffset", 0) + acc.get("byteOffset", 0), view["byteLength"])
+
+    def render(self, positions: np.ndarray, normals: np.ndarray, joint_positions: np.ndarray,
+               extras: dict | None = None) -> bytes:
+        """GLB of this template with another body: positions and unit normals [V, 3], joint heads [J, 3]."""
+        positions = np.ascontiguousarray(positions, dtype="<f4")
+        offsets = _rest_offsets(joint_positions, self.parents)
+        arrays = {"POSITION": positions, "NORMAL": np.ascontiguousarray(normals, dtype="<f4"),
+                  "IBM": _inverse_bind_matrices(offsets, self.parents).astype("<f4")}
+        blob = bytearray(self.blob)
+        for name, array in arrays.items():
+            slot = self.slots[name]
+            raw = array.tobytes()
+            if len(raw) != slot.length:
+                raise ValueError(f"{name}: {len(raw)} bytes do not fit the template's {slot.length}")
+            blob[slot.start : slot.start + slot.length] = raw
+        doc = dict(self.doc)
+        doc["accessors"] = list(doc["accessors"])
+        acc = dict(doc["accessors"][self.position_accessor])
+        acc["min"], acc["max"] = positions.min(axis=0).tolist(), positions.max(axis=0).tolist()
+        doc["accessors"][self.position_accessor] = acc
+        doc["nodes"] = list(doc["nodes"])
+        for joint, node in enumerate(self.joint_nodes):
+            doc["nodes"][node] = {**doc["nodes"][node], "translation": offsets[joint].tolist()}
+        scene = dict(doc["scenes"][0])
+        extras = _json_extras(extras)
+        if extras:
+            scene["extras"] = extras
+        else:
+            scene.pop("extras", None)
+        doc["scenes"] = [scene] + doc["scenes"][1:]
+        return join_glb(doc, bytes(blob))
