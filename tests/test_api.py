@@ -212,9 +212,7 @@ def test_glb_valid_per_rig(client, body, rig):
 
 
 def _remeasure(glb: bytes, tmp_path: Path, small_model) -> dict[str, float]:
-    """The measurements of the GLB's (un-split) vertices: those that read only body vertices. The GLB
-    carries no helper geometry, so a measurement through joint-cube centres (arm_length: elbow and
-    wrist centres) cannot be re-measured from it and is left out."""
+    """Every measurement of the GLB's (un-split) vertices: all of them read body vertices only."""
     from service.body.assets import BODY_VERTEX_COUNT
     from service.cli import load_mesh_vertices
 
@@ -223,8 +221,8 @@ def _remeasure(glb: bytes, tmp_path: Path, small_model) -> dict[str, float]:
     v = load_mesh_vertices(str(path))
     assert v.shape == (BODY_VERTEX_COUNT, 3)
     ms = small_model.measurements
-    names = [n for n in ms.names if int(np.max(ms[n].idx)) < BODY_VERTEX_COUNT]
-    assert len(names) >= len(ms.names) - 1, names  # all but arm_length
+    names = ms.names
+    assert all(int(np.max(ms[n].idx)) < BODY_VERTEX_COUNT for n in names)
     full = np.concatenate([v, np.zeros((ms.vertex_count - len(v), 3))]) if ms.vertex_count > len(v) else v
     return dict(zip(names, (float(x) for x in ms.evaluate(full, names))))
 

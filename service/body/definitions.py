@@ -30,6 +30,7 @@ from service.body.measure import Measurement, MeasurementSet, girth_value
 from service.body.template import Template
 
 UP = np.array([0.0, 1.0, 0.0])
+SURFACE_RING = 16  # body vertices whose centroid stands for a joint centre
 ARM_BONES = tuple(f"{b}_{s}" for s in "lr" for b in (
     "upperarm", "lowerarm", "hand", "thumb_01", "thumb_02", "thumb_03", "index_01", "index_02", "index_03",
     "middle_01", "middle_02", "middle_03", "ring_01", "ring_02", "ring_03", "pinky_01", "pinky_02", "pinky_03"))
@@ -152,7 +153,12 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
         return int(np.flatnonzero(near)[np.argmax(y[near])])
 
     acr_l, acr_r = acromion("l"), acromion("r")
-    sh_l, el_l, wr_l = (template.joint_groups[n] for n in ("joint-l-shoulder", "joint-l-elbow", "joint-l-hand"))
+    def surface_centre(joint: str) -> np.ndarray:
+        """The body-surface vertices nearest a joint centre: their centroid stands for the joint, and
+        unlike the joint cube it can be re-measured on an exported mesh (which has no helpers)."""
+        return np.argsort(np.linalg.norm(body - centre(joint), axis=1))[:SURFACE_RING]
+
+    el_l, wr_l = surface_centre("joint-l-elbow"), surface_centre("joint-l-hand")
     neck_base, head = centre("joint-neck"), centre("joint-head")
     shoulder, elbow = centre("joint-l-shoulder"), centre("joint-l-elbow")
     body_tris = template.triangles
@@ -173,7 +179,8 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
                "shoulder girth", body, edges, axis(shoulder[1]), UP, select="all", exclude=hands),
         Measurement("weight", "mass", "kg", "enclosed volume of the body surface x 1010 kg/m^3", "body mass",
                     np.zeros((1, 1), dtype=np.int32), np.ones((1, 1)), triangles=body_tris),
-        Measurement("arm_length", "path", "cm", "left acromion to elbow centre to wrist centre", "arm length",
+        Measurement("arm_length", "path", "cm", "left acromion to elbow centre to wrist centre (centres from "
+                    "the surface around each joint)", "arm length",
                     *_stack_points([[acr_l], el_l, wr_l])),
         Measurement("shoulder_width", "path", "cm", "distance between left and right acromion landmarks",
                     "shoulder width (biacromial)", *_stack_points([[acr_l], [acr_r]])),
