@@ -106,6 +106,15 @@ def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
                                      "v": PIPELINE_VERSION}, sample)
 
 
+def _digest(ms: MeasurementSet) -> str:
+    """Content hash of the measurement definitions, so changed definitions invalidate the samples."""
+    h = hashlib.sha256()
+    for key, value in sorted(ms.to_arrays().items()):
+        h.update(key.encode())
+        h.update(np.ascontiguousarray(value).tobytes())
+    return h.hexdigest()[:16]
+
+
 def sample_weights(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
     """Weights [n, k] ~ N(0, 1) truncated at 3 SD per component.
 
@@ -149,7 +158,7 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
         return {"weights": w, "values": measure_weights(space, ms, w, "measure samples")}
 
     smp = stages.run("samples", {"pca": stages.keys["pca"], "k": k, "n": cfg.samples, "test": cfg.test_targets,
-                                 "seed": cfg.seed, "v": PIPELINE_VERSION}, samples)
+                                 "seed": cfg.seed, "v": PIPELINE_VERSION, "measurements": _digest(ms)}, samples)
     w_all, m_all = smp["weights"], smp["values"]
     w_train, m_train = w_all[: cfg.samples], m_all[: cfg.samples]
     params = ForestParams(cfg.trees, cfg.depth, cfg.split_trials, cfg.min_leaf, seed=cfg.seed, n_jobs=cfg.jobs)
