@@ -17,6 +17,7 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
 
 from service.body.assets import BODY_VERTEX_COUNT, TOTAL_VERTEX_COUNT, Assets
 from service.body.measure import MeasurementSet
@@ -212,7 +213,7 @@ def sample_population(assets: Assets, measurements: MeasurementSet, count: int =
     stature, mass = _survey_targets(rng, male)
     height, build = np.full(count, 0.5), np.zeros(count)
     out = np.zeros((count, TOTAL_VERTEX_COUNT, 3))
-    for lo in range(0, count, chunk):
+    for lo in tqdm(range(0, count, chunk), desc="population", unit="chunk"):
         sl = slice(lo, min(lo + chunk, count))
         part = {k: v[sl] for k, v in sliders.items()}
         part_race = {k: v[sl] for k, v in race.items()}
