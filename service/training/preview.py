@@ -25,7 +25,7 @@ def _draw(ax, vertices: np.ndarray, triangles: np.ndarray, axis: int) -> None:
     faces = tri[facing][order][:, :, [axis, 1]]
     shade = 0.35 + 0.6 * np.clip((normal[facing][order] @ (view + np.array([0.3, 0.5, 0]))) / 1.2, 0, 1)
     colours = np.stack([shade * 0.93, shade * 0.75, shade * 0.62, np.ones_like(shade)], axis=1)
-    ax.add_collection(PolyCollection(faces, facecolors=colours, edgecolors="none"))
+    ax.add_collection(PolyCollection(faces, facecolors=colours, edgecolors=colours, linewidths=0.3))
     ax.set_xlim(vertices[:, axis].min() - 0.05, vertices[:, axis].max() + 0.05)
     ax.set_ylim(-0.02, 2.1)
     ax.set_aspect("equal")
