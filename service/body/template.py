@@ -30,11 +30,6 @@ class Template:
     def body_vertex_count(self) -> int:
         return BODY_VERTEX_COUNT
 
-    def joint_centroid_matrix(self, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        """(vertex indices [G, 8], equal weights) so joint centres are a gather + mean."""
-        idx = np.stack([self.joint_groups[n] for n in names])
-        return idx, np.full(idx.shape, 1.0 / idx.shape[1])
-
     def segment_mask(self, *bones: str) -> np.ndarray:
         """Body vertices whose dominant skinning bone is one of `bones`."""
         ids = [self.segment_names.index(b) for b in bones]

@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import json
 import platform
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -264,7 +263,3 @@ def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: Mea
     tmp.write_text(json.dumps(manifest, indent=2))
     tmp.replace(out / "manifest.json")
     return manifest
-
-
-def clean_stages(out: str | Path) -> None:
-    shutil.rmtree(Path(out) / ".stages", ignore_errors=True)
