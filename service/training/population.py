@@ -8,7 +8,8 @@ with random amounts, for local variation that the macro sliders alone do not giv
 Stature and mass are calibrated per sex to the ANSUR II survey (Gordon et al. 2014, US Army
 Anthropometric Survey 2012, working-age adults): the sampler draws a (stature, mass) target per body
 from the survey's bivariate normal and solves the height and weight sliders for it with a few
-batched secant-Newton steps, the other sliders and local targets held fixed.
+batched Newton steps (and a final uniform scale for what the sliders cannot reach), the other
+sliders and local targets held fixed.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ RACES = ("african", "asian", "caucasian")
 LOCAL_FAMILIES = ("torso", "hip", "stomach", "buttocks", "breast", "legs", "arms", "neck", "pelvis")
 LOCAL_SD = 0.3  # slider amount SD of local targets (clipped at +-0.8): visible but plausible variation
 CALIBRATION_STEPS = 5
+MASS_STEPS = 6
 # MakeHuman's weight slider alone spans only ~12 kg at a fixed stature, far less than the survey's
 # spread, so body mass is calibrated along a "build" direction: the weight slider plus these local
 # fat/volume targets, each moved by FAT_GAIN per unit of build.
@@ -43,7 +45,7 @@ FAT_TARGETS = (
     "arms/l-upperarm-fat-incr", "arms/measure-upperarm-circ-incr", "legs/l-lowerleg-fat-incr",
 )
 FAT_GAIN = 0.35
-BUILD_RANGE = (-1.5, 2.5)
+BUILD_RANGE = (-3.0, 3.0)
 
 
 @dataclass(frozen=True)
@@ -211,7 +213,7 @@ def sample_population(assets: Assets, measurements: MeasurementSet, count: int =
     male, sliders, race = _sample_sliders(rng, count)
     local = np.clip(rng.normal(0, LOCAL_SD, (count, len(pairs))), -0.8, 0.8)
     stature, mass = _survey_targets(rng, male)
-    height, build = np.full(count, 0.5), np.zeros(count)
+    height, build, scale = np.full(count, 0.5), np.zeros(count), np.ones(count)
     out = np.zeros((count, TOTAL_VERTEX_COUNT, 3))
     for lo in tqdm(range(0, count, chunk), desc="population", unit="chunk"):
         sl = slice(lo, min(lo + chunk, count))
@@ -222,31 +224,48 @@ def sample_population(assets: Assets, measurements: MeasurementSet, count: int =
             s, loc = _apply_build(part, local[sl], h, b, direction)
             return blender.bodies(blender.weights(macro, s, part_race, loc, pairs))
 
-        height[sl], build[sl] = _calibrate(bodies, measurements, stature[sl], mass[sl])
-        out[sl] = bodies(height[sl], build[sl])
+        height[sl], build[sl], scale[sl] = _calibrate(bodies, measurements, stature[sl], mass[sl])
+        out[sl] = bodies(height[sl], build[sl]) * scale[sl, None, None]
     final, _ = _apply_build(sliders, local, height, build, direction)
     final["build"] = build
+    final["scale"] = scale
     return Population(out, np.where(male, "male", "female"), final, seed)
 
 
 def _calibrate(bodies, ms: MeasurementSet, stature: np.ndarray, mass: np.ndarray):
-    """(height slider, build) per body meeting its survey stature and mass: batched Newton steps
-    with a finite-difference 2x2 Jacobian, clamped to the parameters' ranges."""
+    """(height slider, build, scale) per body meeting its survey stature and mass.
+
+    Batched Newton steps with a finite-difference 2x2 Jacobian (probes step towards the interior,
+    so a clamped slider still has a slope) solve the height slider and build. What the sliders
+    cannot reach (the local length targets add up to +-15 cm, and the height slider is clamped) is
+    removed by a uniform scale about the floor point, under which the build is re-solved for mass."""
     names = ["height", "weight"]
     goal = np.stack([stature, mass], axis=1)
     x = np.stack([np.full(len(stature), 0.5), np.zeros(len(stature))], axis=1)
     lo, hi = np.array([0.0, BUILD_RANGE[0]]), np.array([1.0, BUILD_RANGE[1]])
-    step = np.array([0.01, 0.05])
+    base_step = np.array([0.01, 0.05])
     for _ in range(CALIBRATION_STEPS):
         f0 = ms.evaluate(bodies(x[:, 0], x[:, 1]), names)
         jac = np.zeros((len(stature), 2, 2))
         for j in range(2):
+            step = np.where(x[:, j] > (lo[j] + hi[j]) / 2, -base_step[j], base_step[j])
             probe = x.copy()
-            probe[:, j] += step[j]
-            jac[:, :, j] = (ms.evaluate(bodies(probe[:, 0], probe[:, 1]), names) - f0) / step[j]
+            probe[:, j] += step
+            jac[:, :, j] = (ms.evaluate(bodies(probe[:, 0], probe[:, 1]), names) - f0) / step[:, None]
         delta = np.linalg.solve(jac + 1e-9 * np.eye(2), (goal - f0)[..., None])[..., 0]
         x = np.clip(x + np.clip(delta, -0.5, 0.5), lo, hi)
-    return x[:, 0], x[:, 1]
+    scale = np.ones(len(stature))
+    for _ in range(MASS_STEPS):
+        f0 = ms.evaluate(bodies(x[:, 0], x[:, 1]), names)
+        scale = stature / f0[:, 0]
+        step = np.where(x[:, 1] > 0, -base_step[1], base_step[1])
+        mass0 = f0[:, 1] * scale**3
+        mass1 = ms.evaluate(bodies(x[:, 0], x[:, 1] + step), names)[:, 1] * scale**3
+        slope = (mass1 - mass0) / step
+        x[:, 1] = np.clip(x[:, 1] + np.clip((mass - mass0) / np.where(np.abs(slope) > 1e-6, slope, 1e-6), -0.5, 0.5),
+                          lo[1], hi[1])
+    f0 = ms.evaluate(bodies(x[:, 0], x[:, 1]), names)
+    return x[:, 0], x[:, 1], stature / f0[:, 0]
 
 
 def summary(pop: Population, measurements: MeasurementSet) -> dict:
