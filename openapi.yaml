@@ -179,7 +179,7 @@ paths:
               schema:
                 type: string
             ETag:
-              description: Strong validator of the GLB bytes.
+              description: Strong validator of the GLB (hash of body id and rig).
               schema:
                 type: string
           content:
@@ -322,7 +322,7 @@ paths:
                 format: binary
           headers:
             ETag:
-              description: Strong validator (hash of the bytes).
+              description: Strong validator (hash of body id and rig).
               schema:
                 type: string
             X-Body-Achieved:

@@ -396,10 +396,16 @@ class Service:
                                           "requested": body["requested"], "achieved": body["achieved"],
                                           "rig": rig, "units": {"measurements": "cm, kg", "mesh": "m"}}}
             data = body_glb(self.require_model().decode(weights), rig, extras=extras)
-            cached = (data, f'"{hashlib.sha256(data).hexdigest()[:32]}"')
+            cached = (data, glb_etag(body["id"], rig))
             self.glbs.put(key, cached)
             self.metrics.body_generated(canon["s"], "glb")
         return cached[0], cached[1], body
+
+
+def glb_etag(body_id: str, rig: str) -> str:
+    """Strong ETag of a body GLB without hashing its 750 KB: the bytes are a deterministic function
+    of the id (which names the model version) and the rig, so hashing those identifies them."""
+    return f'"{hashlib.sha256(f"{body_id}:{rig}".encode()).hexdigest()[:32]}"'
 
 
 def _json_bytes(data: Any) -> bytes:
@@ -649,7 +655,7 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
                   "headers": {"X-Body-Id": {"description": "The body id.", "schema": {"type": "string"}},
                               "X-Body-Achieved": {"description": "Compact JSON of the achieved measurements "
                                                   "(cm, kg).", "schema": {"type": "string"}},
-                              "ETag": {"description": "Strong validator of the GLB bytes.",
+                              "ETag": {"description": "Strong validator of the GLB (hash of body id and rig).",
                                        "schema": {"type": "string"}}}},
             **_problem_responses(406, 413, 415, 422, 503)})
     def create_body(
@@ -701,12 +707,15 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
         return None
 
     def _send_glb(request: Request, canon: dict, rig: str, vary: bool) -> Response:
+        not_modified = _cached(request, glb_etag(encode_id(canon), rig), vary)
+        if not_modified is not None:
+            return not_modified  # answered without solving or encoding the body
         data, etag, body = service.glb(canon, rig)
         extra = {"Cache-Control": IMMUTABLE, **({"Vary": "Accept"} if vary else {})}
-        return _cached(request, etag, vary) or _glb_response(data, etag, body, 200, extra)
+        return _glb_response(data, etag, body, 200, extra)
 
     glb_responses = {200: {"description": "The rigged GLB.", "content": glb_content,
-                           "headers": {"ETag": {"description": "Strong validator (hash of the bytes).",
+                           "headers": {"ETag": {"description": "Strong validator (hash of body id and rig).",
                                                 "schema": {"type": "string"}},
                                        "X-Body-Achieved": {"description": "Compact JSON of the achieved "
                                                            "measurements (cm, kg).", "schema": {"type": "string"}}}},
