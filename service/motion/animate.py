@@ -1,0 +1,189 @@
+"""Animate a body with a BVH clip: parse, match, retarget, then a GLB or an NPZ of poses.
+
+`animate_body` is the one entry point for the API and the CLI. Errors: the BVH reader's
+`BvhError` (malformed or over-limit file) is raised untouched; `MatchError` (not a biped) and
+`ValueError` (bad options: time range, fps, format, too many frames for NPZ) are raised as such.
+Both `BvhError` and `MatchError` subclass `ValueError`.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.motion.bvh import parse_bvh
+from service.motion.match import match_skeleton
+from service.motion.retarget import Retargeted, RetargetOptions, retarget, target_from_body
+
+__all__ = [
+    "AnimationOptions",
+    "AnimationResult",
+    "animate_body",
+    "skin_vertices",
+    "GLB_MEDIA_TYPE",
+    "NPZ_MEDIA_TYPE",
+    "FORMATS",
+    "MAX_NPZ_FRAMES",
+]
+
+GLB_MEDIA_TYPE = "model/gltf-binary"
+NPZ_MEDIA_TYPE = "application/x-npz"
+FORMATS = ("glb", "npz")
+#: NPZ output holds every vertex of every frame (13,380 x 3 float32 = 160 kB a frame).
+MAX_NPZ_FRAMES = 1800
+_SKIN_CHUNK = 32  # frames skinned at once (bounds the temporary blend matrices to ~40 MB)
+
+
+@dataclass
+class AnimationOptions:
+    fps: float = 30.0
+    start: float | None = None  # seconds from the first motion frame (after a skipped T-pose)
+    end: float | None = None
+    in_place: bool = False
+    format: str = "glb"
+
+
+@dataclass
+class AnimationResult:
+    data: bytes
+    media_type: str
+    frames: int
+    fps: float
+    duration_s: float
+    mapping: dict[str, str | None] = field(default_factory=dict)  # target joint -> source joint
+
+
+def animate_body(
+    vertices: np.ndarray,
+    rig: str,
+    bvh: bytes,
+    options: AnimationOptions = AnimationOptions(),
+    progress: Callable[[float], None] | None = None,
+) -> AnimationResult:
+    """The body `vertices` [19158, 3] (metres, Y up, facing +Z, on y = 0) with rig `rig` playing
+    the BVH clip `bvh`. GLB: the skinned body and one LINEAR animation (rotation channels for
+    the driven joints, translation for the root joint, times from 0 at `fps`). NPZ: arrays
+    `vertices` [F, 13380, 3] float32 (linear blend skinning), `joints` [F, J, 3] float32 (joint
+    heads), `times` [F] float64 seconds, `joint_names` [J] str, `parents` [J] int.
+    `progress(fraction)` is called with increasing fractions ending at 1.0.
+    """
+    report = progress or (lambda fraction: None)
+    fmt = options.format.lower()
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, got {options.format!r}")
+    if not (options.fps > 0 and np.isfinite(options.fps)):
+        raise ValueError(f"fps must be a positive number, got {options.fps}")
+    vertices = np.asarray(vertices, dtype=np.float64)
+    report(0.0)
+    motion = parse_bvh(bvh)
+    report(0.25)
+    target = target_from_body(vertices, rig)
+    mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
+    report(0.35)
+    clip = retarget(
+        motion, mapping, target, RetargetOptions(fps=options.fps, start=options.start, end=options.end,
+                                                 in_place=options.in_place)
+    )
+    frames = len(clip.times)
+    if fmt == "npz" and frames > MAX_NPZ_FRAMES:
+        raise ValueError(f"{frames} frames exceed the NPZ limit of {MAX_NPZ_FRAMES}: shorten the range or lower fps")
+    report(0.6)
+    if fmt == "glb":
+        data, media = _glb(vertices, rig, clip, mapping.joints), GLB_MEDIA_TYPE
+    else:
+        data, media = _npz(vertices, rig, clip, target.names, target.parents, report), NPZ_MEDIA_TYPE
+    report(1.0)
+    return AnimationResult(
+        data=data,
+        media_type=media,
+        frames=frames,
+        fps=float(options.fps),
+        duration_s=float(clip.times[-1]),
+        mapping=dict(mapping.joints),
+    )
+
+
+def _glb(vertices: np.ndarray, rig: str, clip: Retargeted, mapping: dict[str, str | None]) -> bytes:
+    from service.body.export import body_glb
+    from service.gltf.writer import Animation
+
+    animation = Animation(
+        times=clip.times,
+        rotations=clip.rotations,
+        root_translation=clip.root_translation,
+        animated=clip.animated,
+        name="clip",
+    )
+    extras = {
+        "animation": {
+            "frames": len(clip.times),
+            "duration_s": float(clip.times[-1]),
+            "source_start_s": clip.source_start_s,
+            "skipped_calibration_frame": clip.skipped_tpose,
+            "root_scale": clip.scale,
+            "mapping": {t: s for t, s in mapping.items() if s is not None},
+        }
+    }
+    return body_glb(vertices, rig, extras=extras, animation=animation)
+
+
+def skin_vertices(rest_vertices: np.ndarray, skin_joints: np.ndarray, skin_weights: np.ndarray,
+                  rest_heads: np.ndarray, world_rotations: np.ndarray, positions: np.ndarray,
+                  progress: Callable[[float], None] | None = None) -> np.ndarray:
+    """Linear blend skinning, float32 [F, V, 3]: v' = sum_k w_k (p_k + R_k (v - h_k)).
+
+    Per frame each joint's 3x4 transform is blended per vertex through a sparse [V, J] weight
+    matrix (four non-zeros a row), in chunks of frames.
+    """
+    import scipy.sparse as sp
+
+    from service.motion import quat
+
+    count_v = len(rest_vertices)
+    frames, count_j = world_rotations.shape[:2]
+    rows = np.repeat(np.arange(count_v), skin_joints.shape[1])
+    weights = sp.csr_matrix((skin_weights.ravel(), (rows, skin_joints.ravel())), shape=(count_v, count_j))
+    homogeneous = np.concatenate([rest_vertices, np.ones((count_v, 1))], axis=1)
+    out = np.empty((frames, count_v, 3), dtype=np.float32)
+    for lo in range(0, frames, _SKIN_CHUNK):
+        hi = min(lo + _SKIN_CHUNK, frames)
+        r = quat.to_matrix(world_rotations[lo:hi])  # [f, J, 3, 3]
+        t = positions[lo:hi] - np.einsum("fjab,jb->fja", r, rest_heads)
+        m = np.concatenate([r, t[..., None]], axis=-1)  # [f, J, 3, 4]
+        blended = weights @ m.transpose(1, 0, 2, 3).reshape(count_j, -1)  # [V, f*12]
+        blended = blended.reshape(count_v, hi - lo, 3, 4)
+        out[lo:hi] = np.einsum("vfab,vb->fva", blended, homogeneous)
+        if progress is not None:
+            progress(hi / frames)
+    return out
+
+
+def _npz(vertices, rig: str, clip: Retargeted, names: list[str], parents: np.ndarray, report) -> bytes:
+    from service.body.assets import BODY_VERTEX_COUNT
+    from service.rig.rig import load_rig
+
+    skeleton = load_rig(rig)
+    rest_heads = skeleton.heads(vertices)
+    body = vertices[:BODY_VERTEX_COUNT]
+    skinned = skin_vertices(
+        body,
+        np.asarray(skeleton.skin_joints[:BODY_VERTEX_COUNT]),
+        np.asarray(skeleton.skin_weights[:BODY_VERTEX_COUNT]),
+        rest_heads,
+        clip.world_rotations,
+        clip.positions,
+        progress=lambda f: report(0.6 + 0.3 * f),
+    )
+    buffer = io.BytesIO()
+    np.savez(
+        buffer,
+        vertices=skinned,
+        joints=clip.positions.astype(np.float32),
+        times=np.asarray(clip.times, dtype=np.float64),
+        joint_names=np.asarray(names),
+        parents=np.asarray(parents, dtype=np.int32),
+    )
+    return buffer.getvalue()

@@ -1,0 +1,539 @@
+"""Retarget a BVH `Motion` onto a body rig: pure numpy, vectorised over frames, loops over joints.
+
+Rotations. Both skeletons have identity world rotations at rest (BVH rest = zero rotations; the
+glTF bind pose has no joint rotations), so a source joint's world rotation `S(t)` *is* its delta
+from rest. Every driven target joint j gets the world rotation
+
+    T_j(t) = fix_j(t) * S_ref(t) * C_j
+
+* `C_j` is a constant rest correction taking the target's rest pose (MakeHuman A-pose, own bone
+  rolls) onto the source's (CMU T-pose or whatever the file has). For the two hubs (hips, chest)
+  it aligns a frame built from the left-right axis (hip joints, shoulder joints) and the up axis
+  (to the chest, to the head). For chain joints it is propagated down the target tree with the
+  shortest arc: `C_j = between(C_parent v_j, u_j) * C_parent` (v_j, u_j: target and source rest
+  bone directions), so no twist is introduced at any joint beyond what the two rests imply.
+* `S_ref` is the source world rotation of the matched source joint, which carries the twist.
+* `fix_j` is the shortest arc from `S_ref u_j` to the source bone's actual direction `d_j(t)`,
+  the chord of the posed source chain between the same fractions of rest arc length as the target
+  bone. It is the identity when bones match one to one; with different joint counts (3 spine
+  joints onto 4, a twist-split arm) it makes every target bone follow the source curve.
+
+Target joints outside the chains (fingers, face, twist bones, the floor root) keep their rest
+orientation relative to their parent: `T_j = T_parent`.
+
+Root. The target hips follow the source hips scaled by the ratio of hip heights (rest pose, legs
+straightened: girdle drop + thigh + shin + ankle height), starting over the origin (horizontal
+offset of the first frame removed; `in_place` removes all horizontal motion). The whole clip is
+then lifted so that its lowest foot point, linear-blend-skinned exactly like a viewer does on a
+set of sole candidate vertices, touches y = 0.
+
+Time. The source is cut to `[start, end]` seconds and resampled (local rotations by slerp, root by
+linear interpolation) to `fps` *before* retargeting, so only the output frames are computed. A
+CMU-style calibration first frame (arms horizontal and far from frame 1) is skipped first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.motion import quat
+from service.motion.bvh import Motion, forward_kinematics, rest_positions
+from service.motion.match import CHAIN_ROLES, Anatomy, Mapping, segment_at
+
+__all__ = [
+    "TargetSkeleton",
+    "RetargetOptions",
+    "Retargeted",
+    "target_from_body",
+    "retarget",
+    "resample",
+    "detect_tpose",
+    "hip_height",
+]
+
+# T-pose calibration frame: every upper arm / forearm within this of horizontal (sin of 20 deg) ...
+_HORIZONTAL = np.sin(np.radians(20.0))
+# ... and some arm bone turned by more than this between frame 0 and frame 1.
+_TPOSE_JUMP_DEG = 25.0
+_FOLLOW, _HUB, _CHAIN = 0, 1, 2
+# Elbow / knee hinge alignment: the target's rest bend must exceed this (sine), the source's
+# joint must bend past this in the clip with its rotation axes this concentrated (eigenvalue ratio).
+_MIN_REST_BEND = np.sin(np.radians(4.0))
+_MIN_SOURCE_BEND_DEG = 30.0
+_MAX_HINGE_SPREAD = 0.1
+_HINGE_SAMPLES = 1000
+
+
+@dataclass(frozen=True)
+class TargetSkeleton:
+    """The rig on one body: joint heads (bind pose), bone tails, and sole candidate vertices.
+
+    `sole_points [N, 3]` are rest positions of foot vertices (hull of the feet), skinned by
+    `sole_weights [N, J]` (dense rows summing to 1), used to put the lowest foot point on the floor.
+    """
+
+    names: list[str]
+    parents: np.ndarray
+    rest: np.ndarray
+    tails: np.ndarray | None = None
+    sole_points: np.ndarray | None = None
+    sole_weights: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class RetargetOptions:
+    fps: float | None = 30.0  # None: keep the source frame rate
+    start: float | None = None  # seconds from the first motion frame
+    end: float | None = None
+    in_place: bool = False
+    skip_tpose: bool = True
+
+
+@dataclass
+class Retargeted:
+    """Per output frame: times from 0 [F], local rotations [F, J, 4] (xyzw, relative to the bind
+    pose), root joint translation [F, 3], world rotations [F, J, 4] and joint positions [F, J, 3]
+    (heads, on the floor-lifted clip), the joints that carry a rotation channel [J], and facts."""
+
+    times: np.ndarray
+    rotations: np.ndarray
+    root_translation: np.ndarray
+    world_rotations: np.ndarray
+    positions: np.ndarray
+    animated: np.ndarray
+    scale: float
+    lift: float
+    skipped_tpose: bool
+    source_start_s: float  # where the output starts, seconds into the source file
+
+
+# --------------------------------------------------------------------------- target from a body
+
+
+def target_from_body(vertices: np.ndarray, rig) -> TargetSkeleton:
+    """The rig (a `Rig` or its name) placed on `vertices` [19158, 3], with sole candidates."""
+    from service.body.assets import BODY_VERTEX_COUNT
+    from service.rig.rig import load_rig
+
+    rig = load_rig(rig) if isinstance(rig, str) else rig
+    vertices = np.asarray(vertices, dtype=np.float64)
+    heads, tails = rig.heads(vertices), rig.tails(vertices)
+    parents = np.asarray(rig.parents, dtype=np.int64)
+    sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
+    return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights)
+
+
+def _sole_candidates(body, rig, parents, heads, tails) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Convex-hull vertices of each foot's skinned vertices (the lowest point of a nearly rigid
+    foot in any orientation is a hull vertex), with their skin weights as dense rows."""
+    from scipy.spatial import ConvexHull
+
+    from service.motion.match import analyse_skeleton
+
+    try:
+        anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
+    except ValueError:
+        return None, None
+    joints = np.asarray(rig.skin_joints[: len(body)])
+    weights = np.asarray(rig.skin_weights[: len(body)])
+    children = [[] for _ in parents]
+    for j, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(j)
+    picked = []
+    for side in ("l", "r"):
+        ankle = anatomy.chains[f"foot_{side}"].joints[0]
+        foot, stack = [], [ankle]
+        while stack:
+            j = stack.pop()
+            foot.append(j)
+            stack.extend(children[j])
+        members = np.flatnonzero(np.isin(joints, foot).any(axis=1))
+        if len(members) < 4:
+            continue
+        hull = ConvexHull(body[members])
+        picked.append(members[hull.vertices])
+    if not picked:
+        return None, None
+    idx = np.unique(np.concatenate(picked))
+    dense = np.zeros((len(idx), len(parents)))
+    np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
+    dense /= dense.sum(axis=1, keepdims=True)
+    return body[idx], dense
+
+
+# --------------------------------------------------------------------------- time
+
+
+def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
+    """True when frame 0 is a calibration pose: arms horizontal and far from frame 1's pose."""
+    if motion.num_frames < 3:
+        return False
+    two = dataclasses.replace(
+        motion,
+        rotations=motion.rotations[:2],
+        root_positions=motion.root_positions[:2],
+        translations={j: t[:2] for j, t in motion.translations.items()},
+    )
+    pos, _ = forward_kinematics(two)
+    horizontal, jump = True, 0.0
+    for role in ("upperarm_l", "upperarm_r", "forearm_l", "forearm_r"):
+        joints = anatomy.chains[role].joints
+        if len(joints) < 2:
+            return False
+        d = pos[:, joints[-1]] - pos[:, joints[0]]
+        d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+        horizontal &= bool(abs(d[0, 1]) < _HORIZONTAL)
+        jump = max(jump, float(np.degrees(np.arccos(np.clip(d[0] @ d[1], -1.0, 1.0)))))
+    return horizontal and jump > _TPOSE_JUMP_DEG
+
+
+def resample(
+    motion: Motion, fps: float | None, start: float | None = None, end: float | None = None, first: int = 0
+) -> tuple[Motion, np.ndarray]:
+    """The motion from frame `first` on, cut to [start, end] s and sampled at `fps` (None: the
+    source frames themselves). Returns the new motion and its times relative to `start`."""
+    frames = motion.num_frames - first
+    if frames < 1:
+        raise ValueError("the clip has no frames left")
+    ft = motion.frame_time
+    duration = (frames - 1) * ft
+    t0 = 0.0 if start is None else float(start)
+    t1 = duration if end is None else float(end)
+    if not (np.isfinite(t0) and np.isfinite(t1)):
+        raise ValueError("start and end must be finite")
+    t0, t1 = max(t0, 0.0), min(t1, duration)
+    if t1 < t0 or (start is not None and start > duration):
+        raise ValueError(f"empty time range: start {start}, end {end}, clip is {duration:.3f} s long")
+    if fps is None:
+        idx = np.arange(int(np.ceil(t0 / ft - 1e-9)), int(np.floor(t1 / ft + 1e-9)) + 1)
+        idx = idx[idx < frames] if len(idx) else np.array([0])
+        return _take(motion, idx + first), idx * ft - t0
+    if not (fps > 0 and np.isfinite(fps)):
+        raise ValueError(f"fps must be positive, got {fps}")
+    count = int(np.floor((t1 - t0) * fps + 1e-6)) + 1
+    times = np.arange(count) / fps
+    x = (t0 + times) / ft
+    i0 = np.clip(np.floor(x + 1e-9).astype(np.int64), 0, frames - 1)
+    i1 = np.minimum(i0 + 1, frames - 1)
+    f = np.clip(x - i0, 0.0, 1.0)
+    if np.allclose(f, 0.0, atol=1e-6):
+        return _take(motion, i0 + first), times
+    rot = motion.rotations
+    rotations = quat.slerp(rot[i0 + first], rot[i1 + first], f[:, None])
+    lerp = lambda a: a[i0 + first] + (a[i1 + first] - a[i0 + first]) * f[:, None]  # noqa: E731
+    out = dataclasses.replace(
+        motion,
+        frame_time=1.0 / fps,
+        rotations=rotations,
+        root_positions=lerp(motion.root_positions),
+        translations={j: lerp(t) for j, t in motion.translations.items()},
+    )
+    return out, times
+
+
+def _take(motion: Motion, idx: np.ndarray) -> Motion:
+    return dataclasses.replace(
+        motion,
+        rotations=motion.rotations[idx],
+        root_positions=motion.root_positions[idx],
+        translations={j: t[idx] for j, t in motion.translations.items()},
+    )
+
+
+# --------------------------------------------------------------------------- plan
+
+
+@dataclass
+class _Joint:
+    kind: int
+    source: int = -1  # S_ref joint
+    correction: np.ndarray | None = None  # C_j
+    rest_dir: np.ndarray | None = None  # u_j (source rest direction)
+    role: str = ""
+    a: tuple[int, float] = (0, 0.0)  # source chain point segment and fraction at the bone start
+    b: tuple[int, float] = (0, 0.0)  # ... at the bone end
+
+
+def _frame(left: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Orthonormal columns (left, up, forward) from a left and a rough up vector."""
+    x = left / np.linalg.norm(left)
+    y = up - (up @ x) * x
+    y /= np.linalg.norm(y)
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def _hub_frames(anatomy: Anatomy) -> dict[str, np.ndarray]:
+    rest, ch = anatomy.rest, anatomy.chains
+    first = lambda role: rest[ch[role].joints[0]]  # noqa: E731
+    return {
+        "hips": _frame(first("thigh_l") - first("thigh_r"), rest[anatomy.chest] - rest[anatomy.hips]),
+        "chest": _frame(first("upperarm_l") - first("upperarm_r"), rest[anatomy.head] - rest[anatomy.chest]),
+    }
+
+
+def _chain_points(anatomy: Anatomy, role: str) -> np.ndarray:
+    return anatomy.chains[role].points(anatomy.rest)
+
+
+def _lerp_point(points: np.ndarray, at: tuple[int, float]) -> np.ndarray:
+    k, f = at
+    return points[..., k, :] * (1.0 - f) + points[..., k + 1, :] * f
+
+
+def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion | None = None) -> list[_Joint]:
+    src, tgt = mapping.source, mapping.target
+    count = len(target_parents)
+    plan = [_Joint(_FOLLOW) for _ in range(count)]
+    hub_src = {tgt.hips: src.hips, tgt.chest: src.chest}
+    frames_s, frames_t = _hub_frames(src), _hub_frames(tgt)
+    hub_frame = {tgt.hips: "hips", tgt.chest: "chest"}
+    for role in CHAIN_ROLES:
+        t_chain, s_chain = tgt.chains[role], src.chains[role]
+        if len(t_chain.owners) == 0 or len(s_chain.owners) == 0 or src.length(role) < 1e-6:
+            continue
+        t_arc, s_arc = tgt.arc(role), src.arc(role)
+        s_pts = _chain_points(src, role)
+        for i, j in enumerate(t_chain.owners):
+            if j in hub_src or t_arc[i + 1] - t_arc[i] < 1e-9:
+                continue
+            a, b = segment_at(s_arc, t_arc[i]), segment_at(s_arc, t_arc[i + 1])
+            k, _ = segment_at(s_arc, 0.5 * (t_arc[i] + t_arc[i + 1]))
+            u = _lerp_point(s_pts, b) - _lerp_point(s_pts, a)
+            plan[j] = _Joint(_CHAIN, source=s_chain.owners[k], rest_dir=u / np.linalg.norm(u), role=role, a=a, b=b)
+    for j, s in hub_src.items():
+        name = hub_frame[j]
+        plan[j] = _Joint(_HUB, source=s, correction=quat.from_matrix(frames_s[name] @ frames_t[name].T), role=name)
+    # Rest corrections, parents first (the rig is topologically ordered).
+    rest = tgt.rest
+    child_on_chain = _bone_ends(tgt)
+    hinges = {} if motion is None else _hinges(motion, src, tgt)
+    for j in range(count):
+        p = int(target_parents[j])
+        parent_c = quat.identity() if p < 0 else plan[p].correction
+        if plan[j].kind == _CHAIN:
+            v = child_on_chain[j] - rest[j]
+            hinge = hinges.get(plan[j].role)
+            if hinge is not None and abs(_unit(v) @ hinge[0]) < 0.9:
+                # Upper arm / thigh: bone onto bone and elbow (knee) hinge onto hinge.
+                target_frame, source_frame = _frame(hinge[0], v), _frame(hinge[1], plan[j].rest_dir)
+                plan[j].correction = quat.from_matrix(source_frame @ target_frame.T)
+            else:
+                plan[j].correction = quat.multiply(quat.between(quat.rotate(parent_c, v), plan[j].rest_dir), parent_c)
+        elif plan[j].kind == _FOLLOW:
+            plan[j].correction = parent_c
+    return plan
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{upper role: (target hinge, source hinge)} for elbows and knees whose axis is known in both.
+
+    Target: the rest bend (MakeHuman's A-pose bends elbows ~40 deg, knees ~8 deg), oriented so
+    flexion is a positive turn. Source: the principal axis of the elbow's (knee's) rotation over
+    the clip, expressed in the upper bone's rest frame (= world rest frame), flexion positive.
+    Without a clear axis on either side the shortest-arc propagation is kept.
+    """
+    out = {}
+    for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in (("upperarm", "forearm"), ("thigh", "shin"))):
+        t_up, t_low = tgt.chains[upper].points(tgt.rest), tgt.chains[lower].points(tgt.rest)
+        bend = np.cross(_unit(t_up[-1] - t_up[0]), _unit(t_low[-1] - t_low[0]))
+        if np.linalg.norm(bend) < _MIN_REST_BEND:
+            continue
+        h_s = _source_hinge(motion, src, upper, lower)
+        if h_s is not None:
+            out[upper] = (_unit(bend), h_s)
+    return out
+
+
+def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.ndarray | None:
+    if not src.chains[upper].owners or not src.chains[lower].owners:
+        return None
+    top, joint = src.chains[upper].owners[-1], src.chains[lower].owners[0]
+    path = [joint]
+    while path[-1] != top and motion.parents[path[-1]] >= 0:
+        path.append(int(motion.parents[path[-1]]))
+    if path[-1] != top:
+        return None
+    step = max(1, motion.num_frames // _HINGE_SAMPLES)
+    q = motion.rotations[::step, path[-2]]
+    for j in reversed(path[:-2]):
+        q = quat.multiply(q, motion.rotations[::step, j])
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    sin = np.linalg.norm(q[:, :3], axis=1)
+    angle = 2.0 * np.arctan2(sin, q[:, 3])
+    if angle.max() < np.radians(_MIN_SOURCE_BEND_DEG):
+        return None
+    axis_angle = q[:, :3] / np.maximum(sin, 1e-12)[:, None] * angle[:, None]
+    values, vectors = np.linalg.eigh(axis_angle.T @ axis_angle)
+    if values[-1] <= 0 or values[-2] / values[-1] > _MAX_HINGE_SPREAD:
+        return None
+    axis = vectors[:, -1]
+    # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
+    rest_up = src.chains[upper].points(src.rest)
+    up_dir = _unit(rest_up[-1] - rest_up[0])
+    low = src.chains[lower].points(src.rest)
+    low_dir = _unit(low[-1] - low[0])
+    posed = quat.rotate(q, low_dir)
+    flex = np.cross(up_dir, posed) @ axis
+    return axis if np.sum(flex * angle) >= 0 else -axis
+
+
+def _bone_ends(anatomy: Anatomy) -> dict[int, np.ndarray]:
+    """Rest end point of every chain joint's bone: the next point of its chain."""
+    ends = {}
+    for role in CHAIN_ROLES:
+        chain = anatomy.chains[role]
+        pts = chain.points(anatomy.rest)
+        for i, j in enumerate(chain.owners):
+            ends[j] = pts[i + 1]
+    return ends
+
+
+# --------------------------------------------------------------------------- heights
+
+
+def hip_height(anatomy: Anatomy, sole_y: float | None = None) -> float:
+    """Standing hip height with straightened legs: girdle drop + thigh + shin + ankle height
+    (ankle above the lowest foot point; `sole_y` overrides that point's height)."""
+    rest, ch = anatomy.rest, anatomy.chains
+    heights = []
+    for side in ("l", "r"):
+        hip = rest[ch[f"thigh_{side}"].joints[0]]
+        ankle = rest[ch[f"shin_{side}"].joints[-1]]
+        feet = [p for role in (f"foot_{side}", f"toe_{side}") for p in ch[role].points(rest)] or [ankle]
+        low = min(p[1] for p in feet) if sole_y is None else sole_y
+        heights.append(
+            (rest[anatomy.hips][1] - hip[1]) + anatomy.length(f"thigh_{side}") + anatomy.length(f"shin_{side}")
+            + max(ankle[1] - low, 0.0)
+        )
+    return float(np.mean(heights))
+
+
+# --------------------------------------------------------------------------- retarget
+
+
+def retarget(
+    motion: Motion, mapping: Mapping, target: TargetSkeleton, options: RetargetOptions = RetargetOptions()
+) -> Retargeted:
+    """Local rotations and root translation of `target` reproducing `motion` (see module doc)."""
+    if options.end is not None and options.start is not None and options.end < options.start:
+        raise ValueError("end must not come before start")
+    skipped = bool(options.skip_tpose and detect_tpose(motion, mapping.source))
+    first = 1 if skipped else 0
+    clip, times = resample(motion, options.fps, options.start, options.end, first=first)
+    plan = _plan(mapping, target.parents, motion)
+    parents = np.asarray(target.parents)
+    world = _world_rotations(clip, mapping, plan, parents)
+    count = len(parents)
+
+    local = np.empty_like(world)
+    local[:] = quat.identity()
+    animated = np.array([p.kind != _FOLLOW for p in plan])
+    for j in np.flatnonzero(animated):
+        p = parents[j]
+        local[:, j] = world[:, j] if p < 0 else quat.multiply(quat.conjugate(world[:, p]), world[:, j])
+    local = quat.normalize(local)
+
+    # Root: hips follow the scaled source hips.
+    sole_y = None if target.sole_points is None else float(target.sole_points[:, 1].min())
+    scale = hip_height(mapping.target, sole_y) / hip_height(mapping.source)
+    hips = scale * _source_hips(clip, mapping.source.hips)
+    hips[:, [0, 2]] -= hips[0, [0, 2]]  # start over the rest spot
+    if options.in_place:
+        hips[:, [0, 2]] = 0.0
+    rest = np.asarray(target.rest)
+    hips[:, [0, 2]] += rest[mapping.target.hips, [0, 2]]
+    # Joints between the root and the hips stay at rest, so hips = root + (rest hips - rest root).
+    root_translation = hips - (rest[mapping.target.hips] - rest[0])
+
+    positions = np.empty((len(times), count, 3))
+    positions[:, 0] = root_translation
+    for j in range(1, count):
+        p = parents[j]
+        positions[:, j] = positions[:, p] + quat.rotate(world[:, p], rest[j] - rest[p])
+
+    lift = -_lowest_point(positions, world, target, mapping.target)
+    root_translation[:, 1] += lift
+    positions[..., 1] += lift
+    return Retargeted(
+        times=times,
+        rotations=local,
+        root_translation=root_translation,
+        world_rotations=world,
+        positions=positions,
+        animated=animated,
+        scale=float(scale),
+        lift=float(lift),
+        skipped_tpose=skipped,
+        source_start_s=float((first * motion.frame_time) + (options.start or 0.0)),
+    )
+
+
+def _source_hips(clip: Motion, hips: int) -> np.ndarray:
+    """World positions [F, 3] of the source hips (FK along the root path only)."""
+    path = [hips]
+    while clip.parents[path[-1]] >= 0:
+        path.append(int(clip.parents[path[-1]]))
+    path = path[::-1]
+    pos, rot = clip.root_positions.copy(), clip.rotations[:, 0]
+    for j in path[1:]:
+        pos = pos + quat.rotate(rot, clip.translations.get(j, clip.offsets[j]))
+        rot = quat.multiply(rot, clip.rotations[:, j])
+    return pos
+
+
+def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents: np.ndarray) -> np.ndarray:
+    """World rotations [F, J, 4] of every target joint."""
+    src_pos, src_rot = forward_kinematics(clip)
+    frames = clip.num_frames
+    src = mapping.source
+    posed: dict[str, np.ndarray] = {}
+    for role in {p.role for p in plan if p.kind == _CHAIN}:
+        chain = src.chains[role]
+        pts = src_pos[:, list(chain.joints)]
+        if chain.tip is not None:
+            last = chain.joints[-1]
+            tip = src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last])
+            pts = np.concatenate([pts, tip[:, None]], axis=1)
+        posed[role] = pts
+    world = np.empty((frames, len(plan), 4))
+    identity = quat.identity((frames,))
+    for j, p in enumerate(plan):
+        if p.kind == _FOLLOW:
+            world[:, j] = identity if parents[j] < 0 else world[:, parents[j]]
+            continue
+        ref = src_rot[:, p.source]
+        base = quat.multiply(ref, p.correction)
+        if p.kind == _HUB:
+            world[:, j] = base
+            continue
+        pts = posed[p.role]
+        d = _lerp_point(pts, p.b) - _lerp_point(pts, p.a)
+        current = quat.rotate(ref, p.rest_dir)
+        degenerate = np.linalg.norm(d, axis=-1, keepdims=True) < 1e-9
+        d = np.where(degenerate, current, d)
+        world[:, j] = quat.multiply(quat.between(current, d), base)
+    return world
+
+
+def _lowest_point(positions: np.ndarray, world: np.ndarray, target: TargetSkeleton, anatomy: Anatomy) -> float:
+    """Lowest y over the clip of the skinned sole candidates (joint heads of the feet if none)."""
+    if target.sole_points is None:
+        feet = [j for s in ("l", "r") for r in (f"foot_{s}", f"toe_{s}") for j in anatomy.chains[r].joints]
+        return float(positions[:, feet, 1].min())
+    used = np.flatnonzero(target.sole_weights.any(axis=0))
+    rest = np.asarray(target.rest)[used]
+    # y of joint b's transform applied to p: pos_b.y + r1_b . (p - head_b) = A_b . [p, 1], with A_b
+    # = [r1_b, pos_b.y - r1_b . head_b]; blending by the skin weights is then one matrix product.
+    r1 = quat.to_matrix(world[:, used])[:, :, 1, :]  # [F, B, 3]
+    a = np.concatenate([r1, (positions[:, used, 1] - np.einsum("fbc,bc->fb", r1, rest))[..., None]], axis=-1)
+    homogeneous = np.concatenate([target.sole_points, np.ones((len(target.sole_points), 1))], axis=1)
+    m = np.einsum("nb,nc->bcn", target.sole_weights[:, used], homogeneous).reshape(4 * len(used), -1)
+    return float((a.reshape(len(a), -1) @ m).min())
