@@ -572,6 +572,12 @@ class JobManager:
             if self._closing:
                 raise RuntimeError("the job manager is closed")
             _LIVE.add(self.owner)
+            try:  # before concurrent.futures' own exit hook, which would wait for running jobs
+                threading._register_atexit(self.close)  # type: ignore[attr-defined]
+            except (AttributeError, RuntimeError):
+                import atexit
+
+                atexit.register(self.close)
             if self.store.exists():
                 self.store.init()
                 self._recover()
@@ -589,7 +595,7 @@ class JobManager:
         with self._cv:
             self._closing = True
             self._cv.notify_all()
-        if self._thread is not None:
+        if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(10)
         for slot in self._slots:
             self._stop_slot(slot)
