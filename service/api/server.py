@@ -15,8 +15,15 @@ DEFAULT_MODEL = "model_store/default"
 
 
 def app_factory():
-    """The app for one worker, with the model named by `BODIES_MODEL` (uvicorn `--factory`)."""
+    """The app for one worker, with the model named by `BODIES_MODEL` (uvicorn `--factory`).
+
+    BLAS is limited to one thread per worker: the server scales by processes, and two BLAS threads
+    per worker on 2 cores made a body 3.6x slower (15.9 vs 4.4 ms, measured under load)."""
+    from threadpoolctl import threadpool_limits
+
     from service.api.app import create_app
+
+    threadpool_limits(1)
 
     return create_app(os.environ.get(MODEL_ENV, DEFAULT_MODEL))
 
