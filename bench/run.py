@@ -54,6 +54,14 @@ print(json.dumps({{"bodies": {count}, "population_s": t1 - t0, "pca_s": t2 - t1,
 
 
 def bench_in_process(model_path: str, runs: int = 300) -> dict:
+    """One body (refine + decode + GLB bytes) on one core, as a server worker makes it."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return _in_process(model_path, runs)
+
+
+def _in_process(model_path: str, runs: int) -> dict:
     from service.body.export import body_glb
     from service.body.model import BodyModel
 

@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 from service.body.model import BodyModel  # noqa: E402
 from service.body.refine import TOLERANCE  # noqa: E402
@@ -43,6 +44,12 @@ def _stats(model: BodyModel, err: np.ndarray) -> dict:
 
 
 def _latency(model: BodyModel, targets: np.ndarray, runs: int = 200) -> dict[str, float]:
+    """Medians on one core (one BLAS thread), as each server worker runs."""
+    with threadpool_limits(1):
+        return _timed(model, targets, runs)
+
+
+def _timed(model: BodyModel, targets: np.ndarray, runs: int) -> dict[str, float]:
     names = model.names
     cols = [names.index(n) for n in INPUT_SETS[FOREST_SET]]
     reg = model._regressors[f"forest:{FOREST_SET}"]
