@@ -155,10 +155,23 @@ def bench_http(model_path: str, total: int = 600) -> dict:
             etag = asyncio.run(_etag(port, doc["links"]["glb"]))
             raw = (f"GET {doc['links']['glb']} HTTP/1.1\r\nHost: bench\r\nIf-None-Match: {etag}\r\n\r\n").encode()
             out[f"get_glb_304_w{workers}_c8"] = asyncio.run(_load(port, lambda i: raw, 8, total))
+            out[f"worker_rss_mib_w{workers}"] = _worker_rss_mib(proc.pid)
         finally:
             proc.terminate()
             proc.wait(10)
     return out
+
+
+def _worker_rss_mib(pid: int) -> list[float]:
+    """Resident memory of each serving process (the uvicorn workers, or the single process)."""
+    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    pids = [int(c) for c in children] or [pid]
+    rss = []
+    for p in pids:
+        for line in Path(f"/proc/{p}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                rss.append(round(int(line.split()[1]) / 1024, 1))
+    return rss
 
 
 def _post_json() -> bytes:
