@@ -245,7 +245,7 @@ def test_bad_bvh_is_refused_with_its_line(client, body_id, walk_bvh):
     assert p["errors"][0]["line"] > 100 and f"line {p['errors'][0]['line']}" in p["detail"]
 
 
-def test_request_validation(client, body_id, walk_bvh):
+def test_request_validation(client, body_id, walk_bvh, mocap_dir):
     url = f"/bodies/{body_id}/animations"
     p = assert_problem(animate(client, body_id, clip="moonwalk"), 422)
     assert p["errors"][0]["field"] == "clip" and "walk" in p["errors"][0]["allowed"]
@@ -256,6 +256,10 @@ def test_request_validation(client, body_id, walk_bvh):
                        ({"start": 10.0}, "start"), ({"end": 99.0}, "end"), ({"start": 2.0, "end": 1.0}, "end")):
         p = assert_problem(animate(client, body_id, clip="walk", **bad), 422)
         assert p["errors"][0]["field"] == field, (bad, p)
+    if HAVE_ANIMATE:  # the NPZ frame limit is checked before queuing
+        long_clip = (mocap_dir / "cmu_01_01.bvh").read_bytes()  # 22.9 s
+        p = assert_problem(upload(client, body_id, long_clip, format="npz", fps=120), 422)
+        assert p["errors"][0]["field"] == "fps" and "NPZ" in p["detail"]
     p = assert_problem(animate(client, body_id, clip="walk", format="fbx"), 422)
     assert p["errors"][0]["allowed"] == ["glb", "npz"]
     assert_problem(upload(client, body_id, walk_bvh, clip="walk"), 422)

@@ -36,6 +36,8 @@ def scripted_work(vertices, rig, bvh, options, progress=None):
                 raise BvhError("bad joint", int(commands["bvh"]))
             if "raise" in commands:
                 raise RuntimeError(commands["raise"])
+            if "refuse" in commands:
+                raise ValueError(commands["refuse"])
     data = b"ANIM" + bvh + np.asarray(vertices).tobytes()
     return {"data": data, "media_type": "model/gltf-binary", "frames": 10, "fps": options.fps,
             "duration_s": 10 / options.fps, "mapping": {"Hips": "pelvis", "rig": rig}}
@@ -187,6 +189,9 @@ def test_worker_errors_become_problems(managers):
     boom, _ = submit(m, "raise=kaputt")
     err = m.wait(boom.id).error
     assert err["type"] == "/problems/animation-error" and "RuntimeError: kaputt" in err["detail"]
+    refused, _ = submit(m, "refuse=not a biped")
+    err = m.wait(refused.id).error
+    assert err["type"] == "/problems/animation-refused" and err["status"] == 422 and err["detail"] == "not a biped"
 
 
 def test_timeout(managers):

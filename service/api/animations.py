@@ -257,6 +257,14 @@ def _id_param():  # a fresh one per route: FastAPI binds a parameter object to i
                                  "also the animation id.", examples=["3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a"])
 
 
+def _npz_frame_limit() -> int | None:
+    try:
+        from service.motion.animate import MAX_NPZ_FRAMES
+    except ImportError:
+        return None
+    return int(MAX_NPZ_FRAMES)
+
+
 def _form_value(value: str) -> Any:
     value = value.strip()
     return None if value == "" or value.lower() == "null" else value
@@ -383,6 +391,12 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
                           min=0.0, max=round(duration, 4), unit="s")
         if start is not None and end is not None and end <= start:
             raise invalid("end", f"must be after start ({start:g} s)")
+        max_frames = _npz_frame_limit()
+        if options.format == "npz" and max_frames is not None:
+            frames = ((end if end is not None else duration) - (start or 0.0)) * options.fps + 1
+            if frames > max_frames + 1:
+                raise invalid("fps", f"about {frames:.0f} frames exceed the NPZ limit of {max_frames}: "
+                                     "shorten the range or lower fps")
 
     def prepare(body_id: str, options: AnimationRequest, upload: bytes | None, filename: str | None):
         """Everything synchronous (in a worker thread): body, clip, validation, submission."""

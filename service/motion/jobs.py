@@ -80,6 +80,9 @@ JOB_PROBLEMS: dict[str, tuple[str, str]] = {
                        "running out of memory). Other jobs were not affected; request the animation again to "
                        "retry."),
     "job-timed-out": ("Animation timed out", "The animation took longer than the server's time limit per job."),
+    "animation-refused": ("Animation refused",
+                          "The clip cannot drive this body with these options: e.g. its skeleton is not a biped, "
+                          "the time range is empty, or the result would have too many frames; `detail` says why."),
     "animation-error": ("Animation failed",
                         "Computing the animation raised an unexpected error; `detail` says which."),
     "input-lost": ("Job input lost",
@@ -462,6 +465,8 @@ def execute_job(work: Callable | str, task: dict) -> dict:
 
         if isinstance(exc, BvhError):
             return {"error": {"kind": "bvh", "message": str(exc), "line": exc.line}}
+        if isinstance(exc, ValueError):  # the work's verdict on its input (animate: MatchError, bad options)
+            return {"error": {"kind": "refused", "type": type(exc).__name__, "message": str(exc)}}
         return {"error": {"kind": "exception", "type": type(exc).__name__, "message": str(exc),
                           "traceback": traceback.format_exc(limit=20)}}
     finally:
@@ -857,6 +862,9 @@ class JobManager:
                 if error.get("line") is not None:
                     entry["line"] = error["line"]
                 self._fail(jid, problem("invalid-bvh", 422, error["message"], jid, [entry]))
+            elif error["kind"] == "refused":
+                self._fail(jid, problem("animation-refused", 422, error["message"], jid,
+                                        [{"field": "clip", "reason": f"{error['type']}: {error['message']}"}]))
             else:
                 self._fail(jid, problem("animation-error", 500, f"{error['type']}: {error['message']}", jid))
                 log.error("animation failed", extra={"fields": {"event": "animation_failed", "job": jid,
