@@ -348,8 +348,15 @@ def _resolve(work: Callable | str) -> Callable:
 
 
 def _init_worker(work: Callable | str) -> None:
-    """Runs once in each worker process: Ctrl-C is the server's to handle; import the work early."""
+    """Runs once in each worker process: Ctrl-C is the server's to handle; one BLAS thread; import
+    the work early."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:  # the pool scales by processes: one BLAS thread each (as the API's own workers)
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:
+        pass
     try:
         _resolve(work)
     except Exception:  # noqa: BLE001 - reported when the job runs
