@@ -918,7 +918,8 @@ class JobManager:
         executor, slot.executor = slot.executor, None
         if executor is None:
             return
-        processes = list(getattr(executor, "_processes", {}).values()) or slot.processes
+        processes = list((getattr(executor, "_processes", None) or {}).values()) or slot.processes
+        manager_thread = getattr(executor, "_executor_manager_thread", None)
         executor.shutdown(wait=False, cancel_futures=True)
         for p in processes:
             try:
@@ -927,6 +928,10 @@ class JobManager:
                 p.join(5)
             except (OSError, AttributeError, ValueError, AssertionError):
                 pass
+        if manager_thread is not None and manager_thread is not threading.current_thread():
+            # let it finish closing its pipes: at interpreter exit, concurrent.futures would otherwise
+            # write to a wakeup pipe that this thread is closing at the same moment
+            manager_thread.join(5)
 
 
 __all__ = ["Job", "JobManager", "JobStore", "QueueFull", "JobNotFound", "JobFinished", "JobCancelled",
