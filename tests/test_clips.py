@@ -159,3 +159,16 @@ def test_clips_command(tmp_path, capsys, library):
     assert clips_command("import", str(src), lib_dir) == 0
     assert "good" in ClipLibrary(lib_dir).ids()
     assert clips_command("frobnicate", None, lib_dir) == 2
+
+
+def test_read_only_library_serves_what_is_there(tmp_path, library, monkeypatch):
+    lib_dir = tmp_path / "ro"
+    lib_dir.mkdir()
+    (lib_dir / "walk.bvh").write_bytes(library.get("walk"))
+    lib = ClipLibrary(lib_dir)
+
+    def refuse(self):
+        raise PermissionError("read-only file system")
+
+    monkeypatch.setattr(ClipLibrary, "build", refuse)
+    assert lib.ids() == ["walk"] and lib.get("walk") == library.get("walk")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import re
@@ -36,6 +37,8 @@ import numpy as np
 
 from service.motion import quat
 from service.motion.bvh import BvhError, BvhLimits, Motion, parse_bvh, write_bvh
+
+log = logging.getLogger("service.clips")
 
 FPS = 30.0
 INDEX = "library.json"
@@ -449,7 +452,11 @@ class ClipLibrary:
             with self._lock:
                 if not self._checked:
                     if any(not (self.dir / f"{c}.bvh").is_file() for c in BUILTIN_IDS):
-                        self.build()
+                        try:
+                            self.build()
+                        except OSError as exc:  # a read-only library: serve what is there
+                            log.warning("cannot write the built-in clips", extra={"fields": {
+                                "event": "clip_build_failed", "dir": str(self.dir), "error": str(exc)}})
                     self._checked = True
 
     def list(self) -> list[dict]:
