@@ -35,7 +35,7 @@ def api_work(vertices, rig, bvh, options, progress=None):
 
     fps = float(options.fps)
     if fps in (SLOW_FPS, RESTART_FPS):
-        seconds = 60.0 if fps == SLOW_FPS else 1.5
+        seconds = 60.0 if fps == SLOW_FPS else 3.0
         for i in range(100):
             if progress:
                 progress(i, 100)

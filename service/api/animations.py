@@ -47,7 +47,7 @@ from service.api.problems import ProblemError
 from service.motion.bvh import MIB, BvhError, BvhLimits, parse_bvh
 from service.motion.clips import CLIP_ID, ClipLibrary, default_library_dir
 from service.motion.jobs import (CANCELLED, DONE, FAILED, FORMATS, JOB_PROBLEMS, QUEUED, RUNNING, STATES, Job,
-                                 JobFinished, JobManager, JobNotFound, QueueFull, is_job_id)
+                                 JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull)
 from service.rig.rig import RIG_NAMES
 
 MAX_UPLOAD_BYTES = 16 * MIB  # uploaded BVH files (the whole multipart request)
@@ -279,6 +279,13 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
     router = APIRouter(tags=["animations"])
     durations: dict[str, float] = {}
 
+    def ensure_started() -> None:
+        """The app's lifespan normally starts the manager; this is the fallback (first request)."""
+        try:
+            manager.start()
+        except ManagerClosed:
+            raise ProblemError(503, "not-ready", "the server is shutting down", headers={"Retry-After": "2"}) from None
+
     def canon_of(body_id: str) -> dict:
         try:
             canon = decode_id(body_id)
@@ -422,8 +429,11 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
         rig = options.rig or canon["r"]
         opts = {"fps": options.fps, "start": options.start, "end": options.end, "in_place": options.in_place,
                 "format": options.format}
+        ensure_started()
         try:
             return manager.submit(body_id, rig, clip, opts, lambda: vertices_of(canon), info)
+        except ManagerClosed:
+            raise ProblemError(503, "not-ready", "the server is shutting down", headers={"Retry-After": "2"}) from None
         except QueueFull as exc:
             raise ProblemError(429, "queue-full", str(exc), headers={"Retry-After": str(exc.retry_after)}) from None
 
@@ -462,7 +472,7 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
                         headers={"Location": f"/jobs/{job.id}", "Cache-Control": "no-store"})
 
     def job_or_404(job_id: str) -> Job:
-        manager.start()  # normally started by the app's lifespan; this is the fallback
+        ensure_started()
         job = manager.get(job_id)
         if job is None:
             raise ProblemError(404, "job-not-found", f"no job {job_id[:64]}")
@@ -487,7 +497,7 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
     def cancel_job(job_id: str = _id_param()):
         """Cancel a queued job, or stop a running one (its result is discarded). Already cancelled:
         204 again; done or failed: 409."""
-        manager.start()
+        ensure_started()
         try:
             manager.cancel(job_id)
         except JobNotFound:
@@ -497,7 +507,7 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
         return Response(status_code=204)
 
     def send_result(request: Request, anim_id: str, fmt: str):
-        manager.start()
+        ensure_started()
         job = manager.get(anim_id)
         if job is None:
             raise ProblemError(404, "animation-not-found", f"no animation {anim_id[:64]}")

@@ -134,6 +134,10 @@ class JobFinished(Exception):
         self.job = job
 
 
+class ManagerClosed(RuntimeError):
+    """The manager has been closed (the server is shutting down)."""
+
+
 class JobCancelled(Exception):
     """Raised inside a worker by the progress callback when its job is no longer its to run."""
 
@@ -582,7 +586,7 @@ class JobManager:
             if self._started:
                 return self
             if self._closing:
-                raise RuntimeError("the job manager is closed")
+                raise ManagerClosed("the animation job manager is shut down")
             _LIVE.add(self.owner)
             try:  # before concurrent.futures' own exit hook, which would wait for running jobs
                 threading._register_atexit(self.close)  # type: ignore[attr-defined]
@@ -934,6 +938,6 @@ class JobManager:
             manager_thread.join(5)
 
 
-__all__ = ["Job", "JobManager", "JobStore", "QueueFull", "JobNotFound", "JobFinished", "JobCancelled",
+__all__ = ["Job", "JobManager", "JobStore", "QueueFull", "JobNotFound", "JobFinished", "JobCancelled", "ManagerClosed",
            "canonical_options", "job_id", "is_job_id", "default_data_dir", "execute_job", "FORMATS", "STATES",
            "JOB_PROBLEMS", "problem"]
