@@ -32,14 +32,15 @@ __all__ = [
 GLB_MEDIA_TYPE = "model/gltf-binary"
 NPZ_MEDIA_TYPE = "application/x-npz"
 FORMATS = ("glb", "npz")
-#: NPZ output holds every vertex of every frame (13,380 x 3 float32 = 160 kB a frame).
-MAX_NPZ_FRAMES = 1800
+#: NPZ output holds every vertex of every frame (13,380 x 3 float32 = 160 kB a frame): 900 frames
+#: (30 s at 30 fps) are a 145 MB file, about twice that in memory while it is written.
+MAX_NPZ_FRAMES = 900
 _SKIN_CHUNK = 32  # frames skinned at once (bounds the temporary blend matrices to ~40 MB)
 
 
 @dataclass
 class AnimationOptions:
-    fps: float = 30.0
+    fps: float = 30.0  # output frame rate (None: the source's own frames)
     start: float | None = None  # seconds from the first motion frame (after a skipped T-pose)
     end: float | None = None
     in_place: bool = False
@@ -74,8 +75,12 @@ def animate_body(
     fmt = options.format.lower()
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {options.format!r}")
-    if not (options.fps > 0 and np.isfinite(options.fps)):
-        raise ValueError(f"fps must be a positive number, got {options.fps}")
+    try:
+        fps = None if options.fps is None else float(options.fps)
+    except (TypeError, ValueError):
+        raise ValueError(f"fps must be a positive number, got {options.fps!r}") from None
+    if fps is not None and not (fps > 0 and np.isfinite(fps)):
+        raise ValueError(f"fps must be a positive number, got {options.fps!r}")
     vertices = np.asarray(vertices, dtype=np.float64)
     report(0.0)
     motion = parse_bvh(bvh)
@@ -84,8 +89,7 @@ def animate_body(
     mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
     report(0.35)
     clip = retarget(
-        motion, mapping, target, RetargetOptions(fps=options.fps, start=options.start, end=options.end,
-                                                 in_place=options.in_place)
+        motion, mapping, target, RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place)
     )
     frames = len(clip.times)
     if fmt == "npz" and frames > MAX_NPZ_FRAMES:
@@ -100,7 +104,7 @@ def animate_body(
         data=data,
         media_type=media,
         frames=frames,
-        fps=float(options.fps),
+        fps=float(fps) if fps is not None else 1.0 / motion.frame_time,
         duration_s=float(clip.times[-1]),
         mapping=dict(mapping.joints),
     )

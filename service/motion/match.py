@@ -111,15 +111,23 @@ class Anatomy:
     def arc(self, role: str) -> np.ndarray:
         """Cumulative rest arc length of a chain's points, normalised to [0, 1] (zeros if the
         chain has no length)."""
-        pts = self.chains[role].points(self.rest)
-        lengths = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        total = lengths.sum()
-        cum = np.concatenate([[0.0], np.cumsum(lengths)])
-        return cum / total if total > _EPS else np.zeros_like(cum)
+        return self._arcs()[role][0]
 
     def length(self, role: str) -> float:
-        pts = self.chains[role].points(self.rest)
-        return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        return self._arcs()[role][1]
+
+    def _arcs(self) -> dict[str, tuple[np.ndarray, float]]:
+        cached = self.__dict__.get("_arc_cache")
+        if cached is None:
+            cached = {}
+            for role, chain in self.chains.items():
+                pts = chain.points(self.rest)
+                lengths = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+                total = float(lengths.sum())
+                cum = np.concatenate([[0.0], np.cumsum(lengths)])
+                cached[role] = (cum / total if total > _EPS else np.zeros_like(cum), total)
+            self.__dict__["_arc_cache"] = cached
+        return cached
 
 
 # --------------------------------------------------------------------------- tree helpers
@@ -458,20 +466,26 @@ def segment_at(arc: np.ndarray, s: float) -> tuple[int, float]:
 
 
 def chain_correspondence(source: Anatomy, target: Anatomy, role: str) -> list[tuple[int, int | None, float, float]]:
-    """For each target joint owning a segment of `role`: (target joint, source joint covering
-    the middle of its segment or None, start and end fraction of arc length)."""
+    """For each target joint owning a segment of `role`: (target joint, source joint or None,
+    start and end fraction of rest arc length). The source joint is the one whose bone covers the
+    middle of the target bone; a terminal source chain without extent (a head or hand leaf with
+    no end site) still lends its joint's rotation: then the fractions are NaN (no direction)."""
     t_chain, s_chain = target.chains[role], source.chains[role]
     t_arc, s_arc = target.arc(role), source.arc(role)
-    out = []
     s_owners = s_chain.owners
-    s_ok = len(s_owners) > 0 and source.length(role) > 1e-6
+    directed = len(s_owners) > 0 and source.length(role) > 1e-6
+    terminal = role in ("head", "hand_l", "hand_r", "toe_l", "toe_r") or (
+        role.startswith("foot_") and not source.chains["toe_" + role[-1]].joints
+    )
+    rotation_only = s_chain.joints[-1] if (not directed and terminal and s_chain.joints) else None
+    out = []
     for i, j in enumerate(t_chain.owners):
         a, b = t_arc[i], t_arc[i + 1]
-        if not s_ok or b - a < _EPS:
-            out.append((j, None, a, b))
-            continue
-        k, _ = segment_at(s_arc, 0.5 * (a + b))
-        out.append((j, s_owners[k], a, b))
+        if directed and b - a > _EPS:
+            k, _ = segment_at(s_arc, 0.5 * (a + b))
+            out.append((j, s_owners[k], a, b))
+        else:
+            out.append((j, rotation_only, np.nan, np.nan))
     return out
 
 

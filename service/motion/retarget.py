@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.motion import quat
-from service.motion.bvh import Motion, forward_kinematics, rest_positions
-from service.motion.match import CHAIN_ROLES, Anatomy, Mapping, segment_at
+from service.motion.bvh import Motion
+from service.motion.match import CHAIN_ROLES, Anatomy, Mapping, chain_correspondence, segment_at
 
 __all__ = [
     "TargetSkeleton",
@@ -58,7 +58,7 @@ __all__ = [
 _HORIZONTAL = np.sin(np.radians(20.0))
 # ... and some arm bone turned by more than this between frame 0 and frame 1.
 _TPOSE_JUMP_DEG = 25.0
-_FOLLOW, _HUB, _CHAIN = 0, 1, 2
+_FOLLOW, _HUB, _CHAIN, _ROTATE = 0, 1, 2, 3
 # Elbow / knee hinge alignment: the target's rest bend must exceed this (sine), the source's
 # joint must bend past this in the clip with its rotation axes this concentrated (eigenvalue ratio).
 _MIN_REST_BEND = np.sin(np.radians(4.0))
@@ -108,6 +108,75 @@ class Retargeted:
     lift: float
     skipped_tpose: bool
     source_start_s: float  # where the output starts, seconds into the source file
+
+
+# --------------------------------------------------------------------------- fast quaternion kernels
+# The same maths as service.motion.quat, written out per component: on [F, 4] arrays these avoid
+# np.cross/np.moveaxis call overhead, which dominates at a few hundred frames.
+
+
+def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of [..., 4] xyzw quaternions."""
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
+    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
+    return out
+
+
+def _conj_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """conjugate(a) * b."""
+    ax, ay, az, aw = -a[..., 0], -a[..., 1], -a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
+    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
+    return out
+
+
+def _rot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v [..., 3] by unit quaternions q [..., 4]: v + 2w(u x v) + 2u x (u x v)."""
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    out = np.empty(np.broadcast_shapes(q.shape[:-1] + (3,), v.shape))
+    out[..., 0] = vx + w * tx + (y * tz - z * ty)
+    out[..., 1] = vy + w * ty + (z * tx - x * tz)
+    out[..., 2] = vz + w * tz + (x * ty - y * tx)
+    return out
+
+
+def _between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Shortest arc from unit vectors u to (any length) v [..., 3]; quat.between when opposite."""
+    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+    u, v = np.broadcast_arrays(u, v)
+    out = np.empty(u.shape[:-1] + (4,))
+    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
+    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
+    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    out[..., 3] = 1.0 + np.einsum("...i,...i->...", u, v)
+    if np.any(out[..., 3] < 1e-9):
+        return quat.between(u, v)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def _forward_kinematics(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
+    """World positions [F, J, 3] and rotations [F, J, 4] (as bvh.forward_kinematics)."""
+    frames, count = motion.num_frames, motion.num_joints
+    positions = np.empty((frames, count, 3))
+    rotations = np.empty((frames, count, 4))
+    positions[:, 0] = motion.root_positions
+    rotations[:, 0] = motion.rotations[:, 0]
+    for j in range(1, count):
+        p = motion.parents[j]
+        positions[:, j] = positions[:, p] + _rot(rotations[:, p], motion.translations.get(j, motion.offsets[j]))
+        rotations[:, j] = _mul(rotations[:, p], motion.rotations[:, j])
+    return positions, rotations
 
 
 # --------------------------------------------------------------------------- target from a body
@@ -178,7 +247,7 @@ def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
         root_positions=motion.root_positions[:2],
         translations={j: t[:2] for j, t in motion.translations.items()},
     )
-    pos, _ = forward_kinematics(two)
+    pos, _ = _forward_kinematics(two)
     horizontal, jump = True, 0.0
     for role in ("upperarm_l", "upperarm_r", "forearm_l", "forearm_r"):
         joints = anatomy.chains[role].joints
@@ -193,9 +262,10 @@ def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
 
 def resample(
     motion: Motion, fps: float | None, start: float | None = None, end: float | None = None, first: int = 0
-) -> tuple[Motion, np.ndarray]:
+) -> tuple[Motion, np.ndarray, float]:
     """The motion from frame `first` on, cut to [start, end] s and sampled at `fps` (None: the
-    source frames themselves). Returns the new motion and its times relative to `start`."""
+    source frames themselves). Returns the new motion, its times from 0 and where it starts
+    (seconds after frame `first`)."""
     frames = motion.num_frames - first
     if frames < 1:
         raise ValueError("the clip has no frames left")
@@ -211,7 +281,7 @@ def resample(
     if fps is None:
         idx = np.arange(int(np.ceil(t0 / ft - 1e-9)), int(np.floor(t1 / ft + 1e-9)) + 1)
         idx = idx[idx < frames] if len(idx) else np.array([0])
-        return _take(motion, idx + first), idx * ft - t0
+        return _take(motion, idx + first), idx * ft - idx[0] * ft, float(idx[0] * ft)
     if not (fps > 0 and np.isfinite(fps)):
         raise ValueError(f"fps must be positive, got {fps}")
     count = int(np.floor((t1 - t0) * fps + 1e-6)) + 1
@@ -221,7 +291,7 @@ def resample(
     i1 = np.minimum(i0 + 1, frames - 1)
     f = np.clip(x - i0, 0.0, 1.0)
     if np.allclose(f, 0.0, atol=1e-6):
-        return _take(motion, i0 + first), times
+        return _take(motion, i0 + first), times, t0
     rot = motion.rotations
     rotations = quat.slerp(rot[i0 + first], rot[i1 + first], f[:, None])
     lerp = lambda a: a[i0 + first] + (a[i1 + first] - a[i0 + first]) * f[:, None]  # noqa: E731
@@ -232,7 +302,7 @@ def resample(
         root_positions=lerp(motion.root_positions),
         translations={j: lerp(t) for j, t in motion.translations.items()},
     )
-    return out, times
+    return out, times, t0
 
 
 def _take(motion: Motion, idx: np.ndarray) -> Motion:
@@ -292,18 +362,16 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion | None = 
     frames_s, frames_t = _hub_frames(src), _hub_frames(tgt)
     hub_frame = {tgt.hips: "hips", tgt.chest: "chest"}
     for role in CHAIN_ROLES:
-        t_chain, s_chain = tgt.chains[role], src.chains[role]
-        if len(t_chain.owners) == 0 or len(s_chain.owners) == 0 or src.length(role) < 1e-6:
-            continue
-        t_arc, s_arc = tgt.arc(role), src.arc(role)
-        s_pts = _chain_points(src, role)
-        for i, j in enumerate(t_chain.owners):
-            if j in hub_src or t_arc[i + 1] - t_arc[i] < 1e-9:
+        s_pts, s_arc = _chain_points(src, role), src.arc(role)
+        for j, s, lo, hi in chain_correspondence(src, tgt, role):
+            if j in hub_src or s is None:
                 continue
-            a, b = segment_at(s_arc, t_arc[i]), segment_at(s_arc, t_arc[i + 1])
-            k, _ = segment_at(s_arc, 0.5 * (t_arc[i] + t_arc[i + 1]))
+            if np.isnan(lo):  # rotation only: no source bone direction to follow
+                plan[j] = _Joint(_ROTATE, source=s, role=role)
+                continue
+            a, b = segment_at(s_arc, lo), segment_at(s_arc, hi)
             u = _lerp_point(s_pts, b) - _lerp_point(s_pts, a)
-            plan[j] = _Joint(_CHAIN, source=s_chain.owners[k], rest_dir=u / np.linalg.norm(u), role=role, a=a, b=b)
+            plan[j] = _Joint(_CHAIN, source=s, rest_dir=u / np.linalg.norm(u), role=role, a=a, b=b)
     for j, s in hub_src.items():
         name = hub_frame[j]
         plan[j] = _Joint(_HUB, source=s, correction=quat.from_matrix(frames_s[name] @ frames_t[name].T), role=name)
@@ -322,8 +390,8 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion | None = 
                 target_frame, source_frame = _frame(hinge[0], v), _frame(hinge[1], plan[j].rest_dir)
                 plan[j].correction = quat.from_matrix(source_frame @ target_frame.T)
             else:
-                plan[j].correction = quat.multiply(quat.between(quat.rotate(parent_c, v), plan[j].rest_dir), parent_c)
-        elif plan[j].kind == _FOLLOW:
+                plan[j].correction = _mul(_between(_unit(_rot(parent_c, v)), plan[j].rest_dir), parent_c)
+        elif plan[j].kind in (_FOLLOW, _ROTATE):
             plan[j].correction = parent_c
     return plan
 
@@ -364,7 +432,7 @@ def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.nd
     step = max(1, motion.num_frames // _HINGE_SAMPLES)
     q = motion.rotations[::step, path[-2]]
     for j in reversed(path[:-2]):
-        q = quat.multiply(q, motion.rotations[::step, j])
+        q = _mul(q, motion.rotations[::step, j])
     q = np.where(q[:, 3:4] < 0, -q, q)
     sin = np.linalg.norm(q[:, :3], axis=1)
     angle = 2.0 * np.arctan2(sin, q[:, 3])
@@ -380,8 +448,8 @@ def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.nd
     up_dir = _unit(rest_up[-1] - rest_up[0])
     low = src.chains[lower].points(src.rest)
     low_dir = _unit(low[-1] - low[0])
-    posed = quat.rotate(q, low_dir)
-    flex = np.cross(up_dir, posed) @ axis
+    posed = _rot(q, low_dir)
+    flex = (up_dir[[1, 2, 0]] * posed[:, [2, 0, 1]] - up_dir[[2, 0, 1]] * posed[:, [1, 2, 0]]) @ axis
     return axis if np.sum(flex * angle) >= 0 else -axis
 
 
@@ -427,7 +495,7 @@ def retarget(
         raise ValueError("end must not come before start")
     skipped = bool(options.skip_tpose and detect_tpose(motion, mapping.source))
     first = 1 if skipped else 0
-    clip, times = resample(motion, options.fps, options.start, options.end, first=first)
+    clip, times, offset = resample(motion, options.fps, options.start, options.end, first=first)
     plan = _plan(mapping, target.parents, motion)
     parents = np.asarray(target.parents)
     world = _world_rotations(clip, mapping, plan, parents)
@@ -438,7 +506,7 @@ def retarget(
     animated = np.array([p.kind != _FOLLOW for p in plan])
     for j in np.flatnonzero(animated):
         p = parents[j]
-        local[:, j] = world[:, j] if p < 0 else quat.multiply(quat.conjugate(world[:, p]), world[:, j])
+        local[:, j] = world[:, j] if p < 0 else _conj_mul(world[:, p], world[:, j])
     local = quat.normalize(local)
 
     # Root: hips follow the scaled source hips.
@@ -457,7 +525,7 @@ def retarget(
     positions[:, 0] = root_translation
     for j in range(1, count):
         p = parents[j]
-        positions[:, j] = positions[:, p] + quat.rotate(world[:, p], rest[j] - rest[p])
+        positions[:, j] = positions[:, p] + _rot(world[:, p], rest[j] - rest[p])
 
     lift = -_lowest_point(positions, world, target, mapping.target)
     root_translation[:, 1] += lift
@@ -472,7 +540,7 @@ def retarget(
         scale=float(scale),
         lift=float(lift),
         skipped_tpose=skipped,
-        source_start_s=float((first * motion.frame_time) + (options.start or 0.0)),
+        source_start_s=float(first * motion.frame_time + offset),
     )
 
 
@@ -484,14 +552,14 @@ def _source_hips(clip: Motion, hips: int) -> np.ndarray:
     path = path[::-1]
     pos, rot = clip.root_positions.copy(), clip.rotations[:, 0]
     for j in path[1:]:
-        pos = pos + quat.rotate(rot, clip.translations.get(j, clip.offsets[j]))
-        rot = quat.multiply(rot, clip.rotations[:, j])
+        pos = pos + _rot(rot, clip.translations.get(j, clip.offsets[j]))
+        rot = _mul(rot, clip.rotations[:, j])
     return pos
 
 
 def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents: np.ndarray) -> np.ndarray:
     """World rotations [F, J, 4] of every target joint."""
-    src_pos, src_rot = forward_kinematics(clip)
+    src_pos, src_rot = _forward_kinematics(clip)
     frames = clip.num_frames
     src = mapping.source
     posed: dict[str, np.ndarray] = {}
@@ -500,7 +568,7 @@ def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents
         pts = src_pos[:, list(chain.joints)]
         if chain.tip is not None:
             last = chain.joints[-1]
-            tip = src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last])
+            tip = src_pos[:, last] + _rot(src_rot[:, last], chain.tip - src.rest[last])
             pts = np.concatenate([pts, tip[:, None]], axis=1)
         posed[role] = pts
     world = np.empty((frames, len(plan), 4))
@@ -510,16 +578,17 @@ def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents
             world[:, j] = identity if parents[j] < 0 else world[:, parents[j]]
             continue
         ref = src_rot[:, p.source]
-        base = quat.multiply(ref, p.correction)
-        if p.kind == _HUB:
+        base = _mul(ref, p.correction)
+        if p.kind in (_HUB, _ROTATE):
             world[:, j] = base
             continue
         pts = posed[p.role]
         d = _lerp_point(pts, p.b) - _lerp_point(pts, p.a)
-        current = quat.rotate(ref, p.rest_dir)
-        degenerate = np.linalg.norm(d, axis=-1, keepdims=True) < 1e-9
-        d = np.where(degenerate, current, d)
-        world[:, j] = quat.multiply(quat.between(current, d), base)
+        current = _rot(ref, p.rest_dir)
+        degenerate = np.einsum("fi,fi->f", d, d)[:, None] < 1e-18
+        if np.any(degenerate):
+            d = np.where(degenerate, current, d)
+        world[:, j] = _mul(_between(current, d), base)
     return world
 
 
