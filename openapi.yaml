@@ -9,6 +9,621 @@ info:
     any replica.'
   version: 1.0.0
 paths:
+  /bodies/{body_id}/animations:
+    post:
+      tags:
+      - animations
+      summary: Animate a body
+      description: 'Animate the body with a library clip (JSON) or an uploaded BVH file (multipart `file`,
+        the
+
+        options as form fields). Answers `202` with the job and a `Location` to poll; the BVH is
+
+        validated first (422 with the line). Identical requests share one job and result.'
+      operationId: create_animation_bodies__body_id__animations_post
+      parameters:
+      - name: body_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: A body id, as returned by `POST /bodies`.
+          title: Body Id
+        description: A body id, as returned by `POST /bodies`.
+      responses:
+        '202':
+          description: Queued (or joined the identical job in flight).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobResponse'
+          headers:
+            Location:
+              description: '`/jobs/{job_id}`'
+              schema:
+                type: string
+        '200':
+          description: 'An identical animation is already done: its job, with the result link.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobResponse'
+        '404':
+          description: Unknown or malformed body id.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/body-not-found
+                title: Body not found
+                status: 404
+                detail: malformed body id (checksum mismatch)
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '413':
+          description: Upload over 16777216 bytes.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/payload-too-large
+                title: Request body too large
+                status: 413
+                detail: file exceeds the limit of 16777216 bytes
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: file
+                  reason: too large
+                  max: 16777216
+                  unit: bytes
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '415':
+          description: Neither JSON nor multipart/form-data.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/unsupported-media-type
+                title: Unsupported media type
+                status: 415
+                detail: request body must be application/json (with a library `clip`) or multipart/form-data
+                  (with a BVH `file`), got text/plain
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: Content-Type
+                  reason: unsupported media type
+                  allowed:
+                  - application/json
+                  - multipart/form-data
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: 'Invalid options or unknown clip (`invalid-request`, naming the field), or a BVH
+            file that cannot be read (`invalid-bvh`: `errors[0].line` is the 1-based line).'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-bvh
+                title: Invalid BVH file
+                status: 422
+                detail: 'BVH line 12: expected a number for OFFSET of ''LeftLeg'', found ''zero'''
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: file
+                  reason: 'BVH line 12: expected a number for OFFSET of ''LeftLeg'', found ''zero'''
+                  line: 12
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          description: 'The queue is full: retry after `Retry-After` seconds.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/queue-full
+                title: Animation queue full
+                status: 429
+                detail: the animation queue is full (64 jobs waiting); retry in 12 s
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '503':
+          description: The model is not loaded yet.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/not-ready
+                title: Service not ready
+                status: 503
+                detail: the body model is loading
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              additionalProperties: false
+              description: 'How to animate a body. Send it as JSON with a library `clip`, or as the fields
+                of a
+
+                `multipart/form-data` request whose `file` part is a BVH file.'
+              examples:
+              - clip: walk
+                format: glb
+                fps: 30
+                in_place: false
+                rig: game_engine
+              properties:
+                clip:
+                  anyOf:
+                  - type: string
+                  - type: 'null'
+                  description: Id of a library clip (`GET /clips`); not with a `file` upload.
+                  examples:
+                  - walk
+                  title: Clip
+                fps:
+                  default: 30.0
+                  description: Frame rate the clip is resampled to (frames per second).
+                  exclusiveMinimum: 0
+                  maximum: 240.0
+                  title: Fps
+                  type: number
+                start:
+                  anyOf:
+                  - minimum: 0
+                    type: number
+                  - type: 'null'
+                  description: 'First second of the clip to use (default: its start).'
+                  title: Start
+                end:
+                  anyOf:
+                  - exclusiveMinimum: 0
+                    type: number
+                  - type: 'null'
+                  description: 'Last second of the clip to use (default: its end).'
+                  title: End
+                in_place:
+                  default: false
+                  description: Remove the horizontal root motion (walk on the spot).
+                  title: In Place
+                  type: boolean
+                format:
+                  default: glb
+                  description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:
+                    numpy arrays of the joint tracks.'
+                  enum:
+                  - glb
+                  - npz
+                  title: Format
+                  type: string
+                rig:
+                  anyOf:
+                  - enum:
+                    - game_engine
+                    - mixamo
+                    - cmu_mb
+                    - default
+                    type: string
+                  - type: 'null'
+                  description: 'Skeleton to animate (default: the body''s own rig).'
+                  title: Rig
+              title: AnimationRequest
+              type: object
+            examples:
+              walk:
+                summary: A library clip
+                value:
+                  clip: walk
+              options:
+                summary: All options
+                value:
+                  clip: run
+                  fps: 24
+                  start: 0.5
+                  end: 2.5
+                  in_place: true
+                  format: npz
+                  rig: mixamo
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - file
+              properties:
+                file:
+                  type: string
+                  format: binary
+                  description: A BVH file (at most 16777216 bytes).
+                fps:
+                  type: number
+                  default: 30
+                start:
+                  type: number
+                end:
+                  type: number
+                in_place:
+                  type: boolean
+                  default: false
+                format:
+                  type: string
+                  enum:
+                  - glb
+                  - npz
+                  default: glb
+                rig:
+                  type: string
+                  enum:
+                  - game_engine
+                  - mixamo
+                  - cmu_mb
+                  - default
+  /jobs/{job_id}:
+    get:
+      tags:
+      - animations
+      summary: An animation job
+      description: 'Status (`queued`, `running`, `done`, `failed`, `cancelled`), progress, the error of
+        a failed
+
+        job as a problem document, and the result link. While unfinished, `Retry-After` suggests when
+
+        to poll again.'
+      operationId: get_job_jobs__job_id__get
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+            also the animation id.
+          examples:
+          - 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+          title: Job Id
+        description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+          also the animation id.
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobResponse'
+        '404':
+          description: No job has this id.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/job-not-found
+                title: Job not found
+                status: 404
+                detail: no job 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: Invalid path parameter.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-request
+                title: Invalid body request
+                status: 422
+                detail: 'job_id: invalid'
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+    delete:
+      tags:
+      - animations
+      summary: Cancel a job
+      description: 'Cancel a queued job, or stop a running one (its result is discarded). Already cancelled:
+
+        204 again; done or failed: 409.'
+      operationId: cancel_job_jobs__job_id__delete
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+            also the animation id.
+          examples:
+          - 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+          title: Job Id
+        description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+          also the animation id.
+      responses:
+        '204':
+          description: Cancelled (or already cancelled).
+        '404':
+          description: No job has this id.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/job-not-found
+                title: Job not found
+                status: 404
+                detail: no job 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '409':
+          description: 'The job is done or failed: it cannot be cancelled.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/job-finished
+                title: Job already finished
+                status: 409
+                detail: job 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a has already finished (done)
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: Invalid path parameter.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-request
+                title: Invalid body request
+                status: 422
+                detail: 'job_id: invalid'
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+  /animations/{anim_id}.glb:
+    get:
+      tags:
+      - animations
+      summary: An animation as GLB
+      description: The finished animation (immutable; `If-None-Match` -> 304). 409 while its job is unfinished.
+      operationId: get_animation_glb_animations__anim_id__glb_get
+      parameters:
+      - name: anim_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+            also the animation id.
+          examples:
+          - 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+          title: Anim Id
+        description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+          also the animation id.
+      responses:
+        '200':
+          description: The rigged, animated body.
+          content:
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+          headers:
+            ETag:
+              description: Strong validator (hash of the bytes).
+              schema:
+                type: string
+        '304':
+          description: Not modified (`If-None-Match` matched the ETag).
+        '404':
+          description: No animation has this id in this format.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-not-found
+                title: Animation not found
+                status: 404
+                detail: no animation 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '409':
+          description: Not finished yet (`animation-not-ready`, with Retry-After), or failed or cancelled
+            (`animation-unavailable`).
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-not-ready
+                title: Animation not ready
+                status: 409
+                detail: the animation is still running (42 %); poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors:
+                - field: status
+                  reason: running
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: Invalid path parameter.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-request
+                title: Invalid body request
+                status: 422
+                detail: 'job_id: invalid'
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+  /animations/{anim_id}.npz:
+    get:
+      tags:
+      - animations
+      summary: An animation as NPZ
+      description: The finished animation as NPZ (immutable; `If-None-Match` -> 304). 409 while unfinished.
+      operationId: get_animation_npz_animations__anim_id__npz_get
+      parameters:
+      - name: anim_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+            also the animation id.
+          examples:
+          - 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+          title: Anim Id
+        description: A job id (32 hex characters), as returned by `POST /bodies/{body_id}/animations`;
+          also the animation id.
+      responses:
+        '200':
+          description: The joint tracks as numpy arrays.
+          content:
+            application/x-npz:
+              schema:
+                type: string
+                format: binary
+          headers:
+            ETag:
+              description: Strong validator (hash of the bytes).
+              schema:
+                type: string
+        '304':
+          description: Not modified (`If-None-Match` matched the ETag).
+        '404':
+          description: No animation has this id in this format.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-not-found
+                title: Animation not found
+                status: 404
+                detail: no animation 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '409':
+          description: Not finished yet (`animation-not-ready`, with Retry-After), or failed or cancelled
+            (`animation-unavailable`).
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-not-ready
+                title: Animation not ready
+                status: 409
+                detail: the animation is still running (42 %); poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors:
+                - field: status
+                  reason: running
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: Invalid path parameter.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-request
+                title: Invalid body request
+                status: 422
+                detail: 'job_id: invalid'
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+  /clips:
+    get:
+      tags:
+      - animations
+      summary: The clip library
+      description: 'Motion clips to animate bodies with: the built-in ones (walk, run, jump, wave, idle;
+        generated
+
+        by the service) and any imported with `bodies clips import`.'
+      operationId: list_clips_clips_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ClipList'
+  /clips/{clip_id}.bvh:
+    get:
+      tags:
+      - animations
+      summary: A library clip as BVH
+      description: The BVH of a library clip (metres, Y up, facing +Z for the built-in ones).
+      operationId: get_clip_clips__clip_id__bvh_get
+      parameters:
+      - name: clip_id
+        in: path
+        required: true
+        schema:
+          type: string
+          examples:
+          - walk
+          title: Clip Id
+      responses:
+        '200':
+          description: The BVH file.
+          content:
+            text/plain:
+              schema:
+                type: string
+              example: "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0.95 0\n  ..."
+        '304':
+          description: Not modified.
+        '404':
+          description: No library clip has this id.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/clip-not-found
+                title: Clip not found
+                status: 404
+                detail: no clip 'moonwalk'
+                instance: /clips/moonwalk.bvh
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: Invalid path parameter.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-request
+                title: Invalid body request
+                status: 422
+                detail: 'job_id: invalid'
+                instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
   /healthz:
     get:
       tags:
@@ -654,6 +1269,77 @@ components:
         solver: refine
         strict: false
         warnings: []
+    ClipInfo:
+      properties:
+        id:
+          type: string
+          title: Id
+        name:
+          type: string
+          title: Name
+        description:
+          type: string
+          title: Description
+        duration_s:
+          type: number
+          title: Duration S
+        fps:
+          type: number
+          title: Fps
+        joints:
+          type: integer
+          title: Joints
+        frames:
+          type: integer
+          title: Frames
+        loop:
+          type: boolean
+          title: Loop
+        builtin:
+          type: boolean
+          title: Builtin
+        links:
+          additionalProperties:
+            type: string
+          type: object
+          title: Links
+      type: object
+      required:
+      - id
+      - name
+      - description
+      - duration_s
+      - fps
+      - joints
+      - frames
+      - loop
+      - builtin
+      - links
+      title: ClipInfo
+    ClipList:
+      properties:
+        clips:
+          items:
+            $ref: '#/components/schemas/ClipInfo'
+          type: array
+          title: Clips
+      type: object
+      required:
+      - clips
+      title: ClipList
+      examples:
+      - clips:
+        - builtin: true
+          description: A steady walk cycle.
+          duration_s: 3.0
+          fps: 30.0
+          frames: 90
+          id: walk
+          joints: 22
+          links:
+            bvh: /clips/walk.bvh
+          loop: true
+          name: walk
     FieldError:
       properties:
         field:
@@ -697,6 +1383,149 @@ components:
       - reason
       title: FieldError
       description: One reason a request was refused.
+    JobLinks:
+      properties:
+        self:
+          type: string
+          title: Self
+          description: 'This job: `/jobs/{job_id}`.'
+        result:
+          type: string
+          title: Result
+          description: 'The animation once `status` is `done`: `/animations/{job_id}.{format}`.'
+        body:
+          type: string
+          title: Body
+          description: The animated body.
+      type: object
+      required:
+      - self
+      - result
+      - body
+      title: JobLinks
+    JobResponse:
+      properties:
+        job_id:
+          type: string
+          title: Job Id
+        status:
+          type: string
+          enum:
+          - queued
+          - running
+          - done
+          - failed
+          - cancelled
+          title: Status
+        progress:
+          type: number
+          title: Progress
+          description: 0 to 1.
+        created:
+          type: string
+          title: Created
+          description: ISO 8601, UTC.
+        updated:
+          type: string
+          title: Updated
+          description: ISO 8601, UTC.
+        body_id:
+          type: string
+          title: Body Id
+        rig:
+          type: string
+          title: Rig
+        clip:
+          additionalProperties: true
+          type: object
+          title: Clip
+          description: 'Where the motion came from: `source` (`library` or `upload`), library `id` or
+            upload `filename`, `sha256`, `bytes`.'
+        options:
+          additionalProperties: true
+          type: object
+          title: Options
+        error:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Error
+          description: 'Why the job failed: an RFC 9457 problem document.'
+        result:
+          anyOf:
+          - $ref: '#/components/schemas/JobResult'
+          - type: 'null'
+          description: The finished animation (when `status` is `done`).
+        links:
+          $ref: '#/components/schemas/JobLinks'
+      type: object
+      required:
+      - job_id
+      - status
+      - progress
+      - created
+      - updated
+      - body_id
+      - rig
+      - clip
+      - options
+      - links
+      title: JobResponse
+      description: An animation job. `job_id` is also the animation's id.
+      examples:
+      - body_id: 0123456789abeyJtIjp7fX0
+        clip:
+          bytes: 41234
+          id: walk
+          sha256: 5e1f...
+          source: library
+        created: '2025-01-01T12:00:00.000Z'
+        job_id: 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+        links:
+          body: /bodies/0123456789abeyJtIjp7fX0
+          result: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+          self: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+        options:
+          format: glb
+          fps: 30.0
+          in_place: false
+        progress: 0.42
+        rig: game_engine
+        status: running
+        updated: '2025-01-01T12:00:01.250Z'
+    JobResult:
+      properties:
+        media_type:
+          type: string
+          title: Media Type
+        bytes:
+          type: integer
+          title: Bytes
+        frames:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Frames
+        fps:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Fps
+        duration_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Duration S
+        etag:
+          type: string
+          title: Etag
+      type: object
+      required:
+      - media_type
+      - bytes
+      - etag
+      title: JobResult
     Links:
       properties:
         self:
@@ -951,5 +1780,7 @@ tags:
   description: Make and fetch bodies.
 - name: model
   description: What the loaded model offers.
+- name: animations
+  description: Animate bodies with motion capture (jobs).
 - name: operations
   description: Health, readiness and metrics.

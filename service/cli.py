@@ -1,4 +1,5 @@
-"""`bodies`: the command-line edge of the project (assets, population, measure, train, make, serve)."""
+"""`bodies`: the command-line edge of the project (assets, population, measure, train, make, serve,
+match, clips)."""
 
 from __future__ import annotations
 
@@ -205,7 +206,34 @@ def build_parser() -> argparse.ArgumentParser:
     mk.add_argument("-o", "--output", required=True, help="body.ply | body.obj | body.glb")
     mk.set_defaults(fn=_cmd_make)
     _add_serve(sub)
+    ma = sub.add_parser("match", help="print how a BVH skeleton maps onto a rig")
+    ma.add_argument("bvh")
+    ma.add_argument("--rig", default="game_engine", choices=["game_engine", "mixamo", "cmu_mb", "default"])
+    ma.set_defaults(fn=_cmd_match)
+    cl = sub.add_parser("clips", help="the clip library: build the built-in clips, import BVH files, list")
+    cl.add_argument("action", choices=["build", "import", "list"])
+    cl.add_argument("directory", nargs="?", help="folder of BVH files (import)")
+    cl.add_argument("--library", help="library folder (default $BODIES_CLIPS or $BODIES_DATA/clips)")
+    cl.set_defaults(fn=_cmd_clips)
     return p
+
+
+def _cmd_match(args) -> int:
+    from service.motion.bvh import BvhError
+    from service.motion.match import MatchError, match_command
+
+    try:
+        print(match_command(args.bvh, args.rig))
+    except (BvhError, MatchError, OSError) as exc:
+        print(f"error: {args.bvh}: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _cmd_clips(args) -> int:
+    from service.motion.clips import clips_command, default_library_dir
+
+    return clips_command(args.action, args.directory, args.library or str(default_library_dir()))
 
 
 def _add_serve(sub) -> None:

@@ -53,7 +53,8 @@ def test_document_independent_of_model(served, small_model_dir):
 def test_every_route_documented_with_examples(served):
     paths = served["paths"]
     assert set(paths) == {"/healthz", "/readyz", "/metrics", "/model", "/bodies", "/bodies/{body_id}",
-                          "/bodies/{body_id}.glb"}
+                          "/bodies/{body_id}.glb", "/bodies/{body_id}/animations", "/jobs/{job_id}",
+                          "/animations/{anim_id}.glb", "/animations/{anim_id}.npz", "/clips", "/clips/{clip_id}.bvh"}
     schemas = served["components"]["schemas"]
 
     def has_example(content: dict) -> bool:
@@ -67,8 +68,8 @@ def test_every_route_documented_with_examples(served):
 
     for path, item in paths.items():
         for method, op in item.items():
-            ok = {c: r for c, r in op["responses"].items() if c.startswith("2")}
-            assert any(has_example(r.get("content", {})) or "format" in str(r) for r in ok.values()), (method, path)
+            ok = {c: r for c, r in op["responses"].items() if c.startswith("2") and c != "204"}  # 204: no body
+            assert not ok and "204" in op["responses"] or any(has_example(r.get("content", {})) or "format" in str(r) for r in ok.values()), (method, path)
             for code, response in op["responses"].items():
                 if int(code) >= 400:
                     assert list(response["content"]) == ["application/problem+json"], (method, path, code)

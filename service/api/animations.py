@@ -178,6 +178,11 @@ class ClipInfo(BaseModel):
 class ClipList(BaseModel):
     clips: list[ClipInfo]
 
+    model_config = ConfigDict(json_schema_extra={"examples": [{"clips": [{
+        "id": "walk", "name": "walk", "description": "A steady walk cycle.", "duration_s": 3.0, "fps": 30.0,
+        "joints": 22, "frames": 90, "loop": True, "builtin": True,
+        "links": {"bvh": "/clips/walk.bvh"}}]}]})
+
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -564,7 +569,8 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
 
     @router.get("/clips/{clip_id}.bvh", summary="A library clip as BVH", response_class=Response,
                 responses={200: {"description": "The BVH file.",
-                                 "content": {"text/plain": {"schema": {"type": "string"}}}},
+                                 "content": {"text/plain": {"schema": {"type": "string"}, "example":
+                                             "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0.95 0\n  ..."}}},
                            304: {"description": "Not modified."}, 404: DOCS["clip404"], 422: DOCS["422path"]})
     def get_clip(request: Request, clip_id: str = PathParam(examples=["walk"])):
         """The BVH of a library clip (metres, Y up, facing +Z for the built-in ones)."""

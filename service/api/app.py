@@ -36,6 +36,7 @@ from starlette.datastructures import Headers, MutableHeaders
 from starlette.responses import PlainTextResponse, Response
 
 from service.api import problems
+from service.api.animations import mount_animations, request_body_limit
 from service.api.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE, Metrics
 from service.api.problems import Problem, ProblemError, problem_response, request_id_of
 from service.body.model import SOLVERS, RequestError
@@ -476,15 +477,16 @@ class RequestContext:
             return receive
         if path == "/bodies" and method == "POST":
             scope["route_label"] = "/bodies"  # for the metrics of requests refused before routing
+        limit = request_body_limit(method, path, MAX_BODY_BYTES)
 
         def too_large(size: str) -> Response:
             return problem_response(413, "payload-too-large", f"request body {size} exceeds the limit of "
-                                    f"{MAX_BODY_BYTES} bytes", path, request_id,
-                                    [{"field": "body", "reason": "too large", "max": MAX_BODY_BYTES, "unit": "bytes"}],
+                                    f"{limit} bytes", path, request_id,
+                                    [{"field": "body", "reason": "too large", "max": limit, "unit": "bytes"}],
                                     headers={"Connection": "close"})
 
         length = headers.get("content-length")
-        if length is not None and length.strip().isdigit() and int(length) > MAX_BODY_BYTES:
+        if length is not None and length.strip().isdigit() and int(length) > limit:
             return too_large(f"of {int(length)} bytes")
         chunks, total, more = [], 0, True
         while more:
@@ -493,7 +495,7 @@ class RequestContext:
                 return receive  # disconnected: let the app see it
             chunk = message.get("body", b"")
             total += len(chunk)
-            if total > MAX_BODY_BYTES:
+            if total > limit:
                 return too_large("(streamed)")
             chunks.append(chunk)
             more = message.get("more_body", False)
@@ -552,7 +554,9 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         if service.model_path is not None:
             threading.Thread(target=service.load, name="model-loader", daemon=True).start()
+        animations.start()
         yield
+        animations.close()
 
     app = FastAPI(
         title="Semantic Bodies",
@@ -565,11 +569,13 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
         lifespan=lifespan,
         openapi_tags=[{"name": "bodies", "description": "Make and fetch bodies."},
                       {"name": "model", "description": "What the loaded model offers."},
+                      {"name": "animations", "description": "Animate bodies with motion capture (jobs)."},
                       {"name": "operations", "description": "Health, readiness and metrics."}],
     )
     app.state.service = service
     app.add_middleware(RequestContext, service=service)
     problems.install_handlers(app)
+    animations = mount_animations(app, service)
 
     def _ready_model():
         return service.require_model()
