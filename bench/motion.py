@@ -27,9 +27,13 @@ _BONES = {
                       ("spine_01", "spine_03"): ("LowerBack", "Spine1")},
     "cmu_131_01.bvh": {("upperarm_l", "lowerarm_l"): ("LeftShoulder", "LeftElbow"),
                        ("lowerarm_r", "hand_r"): ("RightElbow", "RightWrist"),
-                       ("thigh_l", "calf_l"): ("LeftHip", "LeftKnee"), ("calf_r", "foot_r"): ("RightKnee", "RightAnkle"),
+                       ("thigh_l", "calf_l"): ("LeftHip", "LeftKnee"),
+                       ("calf_r", "foot_r"): ("RightKnee", "RightAnkle"),
                        ("spine_01", "spine_03"): ("lowerback", "Chest2")},
 }
+
+# hips and chest joints per clip, for the trunk chord (informative)
+_TRUNK = {"cmu_01_01.bvh": ("Hips", "Spine1"), "cmu_131_01.bvh": ("Hips", "Chest2")}
 
 
 def _best(fn, repeats: int) -> tuple[float, object]:
@@ -71,7 +75,14 @@ def _direction_error(data: bytes, motion, clip: str, first: int) -> dict:
         cos = np.sum(t * s, -1) / np.linalg.norm(t, axis=-1) / np.linalg.norm(s, axis=-1)
         angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
     angles = np.concatenate(angles)
-    return {"bone_angle_mean_deg": float(angles.mean()), "bone_angle_p99_deg": float(np.percentile(angles, 99))}
+    hips, chest = _TRUNK[clip]
+    t = fk[:, names.index("spine_03")] - fk[:, names.index("pelvis")]
+    s = src[:, motion.names.index(chest)] - src[:, motion.names.index(hips)]
+    cos = np.sum(t * s, -1) / np.linalg.norm(t, axis=-1) / np.linalg.norm(s, axis=-1)
+    trunk = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    return {"bone_angle_mean_deg": float(angles.mean()), "bone_angle_p99_deg": float(np.percentile(angles, 99)),
+            # Not a bone: the rig's pelvis bone (hip centre -> lumbar spine) has no CMU counterpart.
+            "hips_to_chest_chord_mean_deg": float(trunk.mean())}
 
 
 def _clip_figures(vertices: np.ndarray, path: Path, repeats: int) -> dict:

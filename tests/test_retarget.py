@@ -37,15 +37,19 @@ TARGET_BONES = {
     "thigh": ("thigh_{s}", "calf_{s}"),
     "shin": ("calf_{s}", "foot_{s}"),
     "spine": ("spine_01", "spine_03"),
+    "spine_lower": ("spine_01", "spine_02"),
+    "spine_upper": ("spine_02", "spine_03"),
 }
 SOURCE_BONES = {
     "cmu_01_01.bvh": {
         "upperarm": ("{S}Arm", "{S}ForeArm"), "forearm": ("{S}ForeArm", "{S}Hand"),
         "thigh": ("{S}UpLeg", "{S}Leg"), "shin": ("{S}Leg", "{S}Foot"), "spine": ("LowerBack", "Spine1"),
+        "spine_lower": ("LowerBack", "Spine"), "spine_upper": ("Spine", "Spine1"),
     },
     "cmu_131_01.bvh": {
         "upperarm": ("{S}Shoulder", "{S}Elbow"), "forearm": ("{S}Elbow", "{S}Wrist"),
         "thigh": ("{S}Hip", "{S}Knee"), "shin": ("{S}Knee", "{S}Ankle"), "spine": ("lowerback", "Chest2"),
+        "spine_lower": ("lowerback", "Chest"), "spine_upper": ("Chest", "Chest2"),
     },
 }
 CALIBRATION_FRAME = {"cmu_01_01.bvh": True, "cmu_131_01.bvh": False}
@@ -217,7 +221,8 @@ def test_npz_poses(mocap_dir, bodies):
 
 def test_time_range_rate_and_in_place(mocap_dir, bodies):
     clip = _clip(mocap_dir, "cmu_131_01.bvh")
-    result = animate_body(bodies["tall"], "game_engine", clip, AnimationOptions(fps=60.0, start=1.0, end=3.0, in_place=True))
+    options = AnimationOptions(fps=60.0, start=1.0, end=3.0, in_place=True)
+    result = animate_body(bodies["tall"], "game_engine", clip, options)
     assert result.frames == 121 and result.fps == 60.0 and abs(result.duration_s - 2.0) < 1e-9
     skeleton = read_glb_skinned(result.data)
     root = next(c for c in skeleton["animation"]["channels"] if c["path"] == "translation")

@@ -88,9 +88,8 @@ def animate_body(
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
     report(0.35)
-    clip = retarget(
-        motion, mapping, target, RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place)
-    )
+    settings = RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place)
+    clip = retarget(motion, mapping, target, settings)
     frames = len(clip.times)
     if fmt == "npz" and frames > MAX_NPZ_FRAMES:
         raise ValueError(f"{frames} frames exceed the NPZ limit of {MAX_NPZ_FRAMES}: shorten the range or lower fps")

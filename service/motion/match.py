@@ -279,7 +279,8 @@ def analyse_skeleton(parents: np.ndarray, rest: np.ndarray, tips: dict[int, np.n
         hips=hips,
         chest=chest,
         head=head,
-        leaves={"foot_l": feet["l"], "foot_r": feet["r"], "hand_l": hands["l"], "hand_r": hands["r"], "head": head_leaf},
+        leaves={"foot_l": feet["l"], "foot_r": feet["r"], "hand_l": hands["l"], "hand_r": hands["r"],
+                "head": head_leaf},
         chains=chains,
         rest=rest,
     )
@@ -543,7 +544,8 @@ def match_command(path: str, rig: str) -> str:
     motion = parse_bvh(Path(path).read_bytes())
     skeleton = load_rig(rig)
     vertices = _reference_body()
-    mapping = match_skeleton(motion, skeleton.bones, skeleton.parents, skeleton.heads(vertices), skeleton.tails(vertices))
+    heads, tails = skeleton.heads(vertices), skeleton.tails(vertices)
+    mapping = match_skeleton(motion, skeleton.bones, skeleton.parents, heads, tails)
     header = (
         f"{Path(path).name}: {motion.num_joints} joints, {motion.num_frames} frames at "
         f"{1.0 / motion.frame_time:.4g} fps, units {motion.source_units}, up {motion.up_axis}, "

@@ -409,7 +409,8 @@ def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.nd
     Without a clear axis on either side the shortest-arc propagation is kept.
     """
     out = {}
-    for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in (("upperarm", "forearm"), ("thigh", "shin"))):
+    limbs = (("upperarm", "forearm"), ("thigh", "shin"))
+    for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in limbs):
         t_up, t_low = tgt.chains[upper].points(tgt.rest), tgt.chains[lower].points(tgt.rest)
         bend = np.cross(_unit(t_up[-1] - t_up[0]), _unit(t_low[-1] - t_low[0]))
         if np.linalg.norm(bend) < _MIN_REST_BEND:
