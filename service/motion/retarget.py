@@ -59,6 +59,7 @@ _HORIZONTAL = np.sin(np.radians(20.0))
 # ... and some arm bone turned by more than this between frame 0 and frame 1.
 _TPOSE_JUMP_DEG = 25.0
 _FOLLOW, _HUB, _CHAIN, _ROTATE = 0, 1, 2, 3
+_SUPPORT_DIRECTIONS = 2048
 # Elbow / knee hinge alignment: the target's rest bend must exceed this (sine), the source's
 # joint must bend past this in the clip with its rotation axes this concentrated (eigenvalue ratio).
 _MIN_REST_BEND = np.sin(np.radians(4.0))
@@ -71,7 +72,7 @@ _HINGE_SAMPLES = 1000
 class TargetSkeleton:
     """The rig on one body: joint heads (bind pose), bone tails, and sole candidate vertices.
 
-    `sole_points [N, 3]` are rest positions of foot vertices (hull of the feet), skinned by
+    `sole_points [N, 3]` are rest positions of foot vertices (support points of the feet), skinned by
     `sole_weights [N, J]` (dense rows summing to 1), used to put the lowest foot point on the floor.
     """
 
@@ -196,10 +197,9 @@ def target_from_body(vertices: np.ndarray, rig) -> TargetSkeleton:
 
 
 def _sole_candidates(body, rig, parents, heads, tails) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Convex-hull vertices of each foot's skinned vertices (the lowest point of a nearly rigid
-    foot in any orientation is a hull vertex), with their skin weights as dense rows."""
-    from scipy.spatial import ConvexHull
-
+    """Support points of each foot's skinned vertices in 2048 directions (the lowest point of a
+    nearly rigid foot in any orientation is one of them, to a fraction of a millimetre), with
+    their skin weights as dense rows."""
     from service.motion.match import analyse_skeleton
 
     try:
@@ -212,19 +212,17 @@ def _sole_candidates(body, rig, parents, heads, tails) -> tuple[np.ndarray | Non
     for j, p in enumerate(parents):
         if p >= 0:
             children[p].append(j)
+    directions = _sphere_directions(_SUPPORT_DIRECTIONS)
     picked = []
     for side in ("l", "r"):
-        ankle = anatomy.chains[f"foot_{side}"].joints[0]
-        foot, stack = [], [ankle]
+        foot, stack = [], [anatomy.chains[f"foot_{side}"].joints[0]]
         while stack:
             j = stack.pop()
             foot.append(j)
             stack.extend(children[j])
         members = np.flatnonzero(np.isin(joints, foot).any(axis=1))
-        if len(members) < 4:
-            continue
-        hull = ConvexHull(body[members])
-        picked.append(members[hull.vertices])
+        if len(members):
+            picked.append(members[np.unique(np.argmin(directions @ body[members].T, axis=1))])
     if not picked:
         return None, None
     idx = np.unique(np.concatenate(picked))
@@ -232,6 +230,15 @@ def _sole_candidates(body, rig, parents, heads, tails) -> tuple[np.ndarray | Non
     np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
     dense /= dense.sum(axis=1, keepdims=True)
     return body[idx], dense
+
+
+def _sphere_directions(count: int) -> np.ndarray:
+    """Nearly uniform unit vectors (Fibonacci sphere)."""
+    k = np.arange(count) + 0.5
+    y = 1.0 - 2.0 * k / count
+    r = np.sqrt(1.0 - y * y)
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * k
+    return np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
 
 
 # --------------------------------------------------------------------------- time
