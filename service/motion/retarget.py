@@ -22,8 +22,9 @@ Target joints outside the chains (fingers, face, twist bones, the floor root) ke
 orientation relative to their parent: `T_j = T_parent`.
 
 Root. The target hips follow the source hips scaled by the ratio of hip heights (rest pose, legs
-straightened: girdle drop + thigh + shin + ankle height), starting over the origin (horizontal
-offset of the first frame removed; `in_place` removes all horizontal motion). The whole clip is
+straightened: girdle drop + thigh + shin + ankle height), starting over the rig's rest spot (the
+source's horizontal position at the first output frame is removed, its heading is kept;
+`in_place` removes all horizontal motion). The whole clip is
 then lifted so that its lowest foot point, linear-blend-skinned exactly like a viewer does on a
 set of sole candidate vertices, touches y = 0.
 
