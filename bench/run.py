@@ -8,13 +8,13 @@ animation retargeting when the motion modules are present.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import resource
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -101,39 +101,75 @@ def _start_server(model_path: str, workers: int) -> tuple[subprocess.Popen, int]
     raise RuntimeError("server did not become ready")
 
 
-async def _request(reader, writer, raw: bytes) -> tuple[int, bytes]:
-    """One HTTP/1.1 keep-alive request; a hand-rolled client because httpx's per-request overhead
-    would compete with the server for the same 2 cores and hide its throughput."""
-    writer.write(raw)
-    await writer.drain()
-    head = await reader.readuntil(b"\r\n\r\n")
-    status = int(head.split(b" ", 2)[1])
-    length = 0
-    for line in head.split(b"\r\n"):
-        if line.lower().startswith(b"content-length:"):
-            length = int(line.split(b":")[1])
-    body = await reader.readexactly(length) if length else b""
-    return status, body
+class _Connection:
+    """One HTTP/1.1 keep-alive connection on a blocking socket. Hand-rolled because the client shares
+    the 2 cores with the server: reading each 750 KB GLB with recv_into a preallocated buffer costs
+    a fraction of what asyncio streams or httpx spend, so the figures measure the server."""
+
+    def __init__(self, port: int):
+        self.sock = socket.create_connection(("127.0.0.1", port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.buf = bytearray(4 << 20)
+        self.pending = b""
+
+    def request(self, raw: bytes) -> tuple[int, dict[str, str], bytes]:
+        self.sock.sendall(raw)
+        head = self.pending
+        while b"\r\n\r\n" not in head:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("server closed the connection")
+            head += chunk
+        head, rest = head.split(b"\r\n\r\n", 1)
+        lines = head.decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        headers = {k.strip().lower(): v.strip() for k, v in (line.split(":", 1) for line in lines[1:])}
+        length = int(headers.get("content-length", 0))
+        view = memoryview(self.buf)
+        got = min(len(rest), length)
+        view[:got] = rest[:got]
+        self.pending = rest[length:]
+        while got < length:
+            n = self.sock.recv_into(view[got:length])
+            if not n:
+                raise ConnectionError("server closed the connection")
+            got += n
+        return status, headers, bytes(view[:length]) if length < 65536 else b""
+
+    def close(self) -> None:
+        self.sock.close()
 
 
-async def _load(port: int, make_raw, concurrency: int, total: int) -> dict:
-    latencies, errors = [], 0
+def _load(port: int, make_raw, concurrency: int, total: int) -> dict:
+    """`total` requests over `concurrency` keep-alive connections (one thread each)."""
+    latencies, errors, lock = [], [0], threading.Lock()
     counter = iter(range(total))
 
-    async def worker():
-        nonlocal errors
-        reader, writer = await asyncio.open_connection("127.0.0.1", port)
-        for i in counter:
-            s = time.perf_counter()
-            status, _ = await _request(reader, writer, make_raw(i))
-            latencies.append(time.perf_counter() - s)
-            errors += status >= 400
-        writer.close()
+    def worker():
+        conn = _Connection(port)
+        try:
+            while True:
+                with lock:
+                    i = next(counter, None)
+                if i is None:
+                    return
+                s = time.perf_counter()
+                status, _, _ = conn.request(make_raw(i))
+                elapsed = time.perf_counter() - s
+                with lock:
+                    latencies.append(elapsed)
+                    errors[0] += status >= 400
+        finally:
+            conn.close()
 
     start = time.perf_counter()
-    await asyncio.gather(*(worker() for _ in range(concurrency)))
+    threads = [threading.Thread(target=worker) for _ in range(concurrency)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
     wall = time.perf_counter() - start
-    return {**_stats(latencies), "per_s": total / wall, "errors": errors}
+    return {**_stats(latencies), "per_s": total / wall, "errors": errors[0]}
 
 
 def _post_raw(i: int) -> bytes:
@@ -142,19 +178,37 @@ def _post_raw(i: int) -> bytes:
             b"Accept: model/gltf-binary\r\nContent-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body)
 
 
+def _warm(port: int, requests: int = 60) -> None:
+    """Until every worker answers ready: fresh connections land on any of them."""
+    ok = 0
+    deadline = time.time() + 60
+    while ok < requests and time.time() < deadline:
+        conn = _Connection(port)
+        status, _, _ = conn.request(b"GET /readyz HTTP/1.1\r\nHost: bench\r\n\r\n")
+        conn.close()
+        ok = ok + 1 if status == 200 else 0
+        time.sleep(0.01 if status == 200 else 0.2)
+
+
 def bench_http(model_path: str, total: int = 600) -> dict:
     out = {}
     for workers in (1, 2):
         proc, port = _start_server(model_path, workers)
         try:
-            asyncio.run(_load(port, _post_raw, 2, 40))  # warm-up
+            _warm(port)
+            _load(port, lambda i: _post_raw(i + 100_000), 2, 40)  # warm-up (other bodies than measured)
             for concurrency in (1, 8):
-                out[f"post_glb_w{workers}_c{concurrency}"] = asyncio.run(_load(port, _post_raw, concurrency, total))
-            status, body = asyncio.run(_one(port, _post_json()))
-            doc = json.loads(body)
-            etag = asyncio.run(_etag(port, doc["links"]["glb"]))
-            raw = (f"GET {doc['links']['glb']} HTTP/1.1\r\nHost: bench\r\nIf-None-Match: {etag}\r\n\r\n").encode()
-            out[f"get_glb_304_w{workers}_c8"] = asyncio.run(_load(port, lambda i: raw, 8, total))
+                out[f"post_glb_w{workers}_c{concurrency}"] = _load(
+                    port, lambda i, c=concurrency: _post_raw(i + 1000 * c), concurrency, total)
+            conn = _Connection(port)
+            body = b'{"measurements": {"height": 175}}'
+            _, _, doc = conn.request(b"POST /bodies HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\n"
+                                     b"Content-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body)
+            glb = json.loads(doc)["links"]["glb"]
+            _, headers, _ = conn.request(f"GET {glb} HTTP/1.1\r\nHost: bench\r\n\r\n".encode())
+            conn.close()
+            raw = f"GET {glb} HTTP/1.1\r\nHost: bench\r\nIf-None-Match: {headers['etag']}\r\n\r\n".encode()
+            out[f"get_glb_304_w{workers}_c8"] = _load(port, lambda i: raw, 8, total)
             out[f"worker_rss_mib_w{workers}"] = _worker_rss_mib(proc.pid)
         finally:
             proc.terminate()
@@ -172,31 +226,6 @@ def _worker_rss_mib(pid: int) -> list[float]:
             if line.startswith("VmRSS:"):
                 rss.append(round(int(line.split()[1]) / 1024, 1))
     return rss
-
-
-def _post_json() -> bytes:
-    body = b'{"measurements": {"height": 175}}'
-    return (b"POST /bodies HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nContent-Length: "
-            + str(len(body)).encode() + b"\r\n\r\n" + body)
-
-
-async def _one(port: int, raw: bytes) -> tuple[int, bytes]:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    try:
-        return await _request(reader, writer, raw)
-    finally:
-        writer.close()
-
-
-async def _etag(port: int, path: str) -> str:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    writer.write(f"GET {path} HTTP/1.1\r\nHost: bench\r\n\r\n".encode())
-    head = await reader.readuntil(b"\r\n\r\n")
-    writer.close()
-    for line in head.split(b"\r\n"):
-        if line.lower().startswith(b"etag:"):
-            return line.split(b":", 1)[1].strip().decode()
-    raise RuntimeError("no ETag")
 
 
 def bench_motion(model_path: str) -> dict:

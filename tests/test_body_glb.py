@@ -115,9 +115,12 @@ def test_normals_smooth_across_seams(bodies):
     template = load_template()
     mesh = body_mesh(bodies["short"], "cmu_mb")
     body = bodies["short"][:BODY_VERTEX_COUNT]
-    normals = vertex_normals(body, template.triangles)
+    normals = vertex_normals(body, template.quads)
     np.testing.assert_allclose(mesh.normals, normals[template.split_vertex], atol=1e-12)
-    np.testing.assert_allclose(np.linalg.norm(mesh.normals, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(mesh.normals, axis=1), 1.0, atol=1e-6)
+    by_triangles = vertex_normals(body, template.triangles)[template.split_vertex]
+    agreement = np.sum(mesh.normals * by_triangles, axis=1)  # quad and triangle vector areas agree,
+    assert np.median(agreement) > 0.999 and np.percentile(agreement, 1) > 0.9  # but on non-planar quads
     corners = body[template.triangles]
     face = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     # Outward: the divergence theorem gives 3 x volume > 0 for outward normals (~55 l body).

@@ -396,7 +396,7 @@ class Service:
             extras = {"semantic_bodies": {"id": body["id"], "model_version": body["model_version"],
                                           "requested": body["requested"], "achieved": body["achieved"],
                                           "rig": rig, "units": {"measurements": "cm, kg", "mesh": "m"}}}
-            data = body_glb(self.require_model().decode(weights), rig, extras=extras)
+            data = body_glb(self.require_model().decode_f32(weights), rig, extras=extras)
             cached = (data, glb_etag(body["id"], rig))
             self.glbs.put(key, cached)
             self.metrics.body_generated(canon["s"], "glb")

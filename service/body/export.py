@@ -22,33 +22,37 @@ from service.rig.rig import Rig, load_rig
 __all__ = ["body_mesh", "body_glb", "vertex_normals", "incidence_matrix"]
 
 
-def incidence_matrix(triangles: np.ndarray, vertex_count: int) -> sp.csr_matrix:
-    """Sparse [V, T] vertex-triangle incidence, so summing face normals is one product."""
-    triangles = np.asarray(triangles)
-    faces = np.repeat(np.arange(len(triangles)), 3)
-    return sp.csr_matrix((np.ones(triangles.size), (triangles.ravel(), faces)), shape=(vertex_count, len(triangles)))
+def incidence_matrix(faces: np.ndarray, vertex_count: int) -> sp.csr_matrix:
+    """Sparse [V, F] vertex-face incidence, so summing face normals is one product."""
+    faces = np.asarray(faces)
+    columns = np.repeat(np.arange(len(faces)), faces.shape[1])
+    return sp.csr_matrix((np.ones(faces.size), (faces.ravel(), columns)), shape=(vertex_count, len(faces)))
 
 
 @lru_cache(maxsize=1)
 def _body_incidence() -> sp.csr_matrix:
-    return incidence_matrix(load_template().triangles, BODY_VERTEX_COUNT)
+    return incidence_matrix(load_template().quads, BODY_VERTEX_COUNT)
 
 
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray, incidence: sp.csr_matrix | None = None) -> np.ndarray:
-    """Unit area-weighted vertex normals [V, 3]: the sum of the un-normalised (2 x area) normals
-    of the faces around each vertex. A vertex whose faces cancel out gets +Y rather than NaN.
-    `incidence` (from `incidence_matrix`) can be passed to skip rebuilding it."""
-    triangles = np.asarray(triangles)
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_matrix | None = None) -> np.ndarray:
+    """Unit area-weighted vertex normals [V, 3] of a triangle [F, 3] or quad [F, 4] mesh: the sum of
+    the vector areas of the faces around each vertex (a quad's is half the cross product of its
+    diagonals; the body's 13,378 quads take half the work of its 26,756 triangles). A vertex whose
+    faces cancel out gets +Y rather than NaN. `incidence` (from `incidence_matrix`) skips rebuilding it."""
+    faces = np.asarray(faces)
     # float32 gathers: normals are written as float32 anyway, and this halves the memory traffic.
     columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).T)  # [3, V]: per-axis gathers
-    a, b, c = (columns.take(triangles[:, k], axis=1) for k in range(3))
-    u, v = b - a, c - a
+    corners = [columns.take(faces[:, k], axis=1) for k in range(faces.shape[1])]
+    if faces.shape[1] == 4:
+        u, v = corners[2] - corners[0], corners[3] - corners[1]
+    else:
+        u, v = corners[1] - corners[0], corners[2] - corners[0]
     face = np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]], axis=1)
     if incidence is None:
-        incidence = incidence_matrix(triangles, columns.shape[1])
+        incidence = incidence_matrix(faces, columns.shape[1])
     normals = incidence @ face
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.where(length > 1e-12, normals / np.maximum(length, 1e-300), [0.0, 1.0, 0.0])
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]  # einsum: no strided axis-1 reduction
+    return np.where(length > 1e-12, normals / np.maximum(length, 1e-30), np.float32([0.0, 1.0, 0.0]))
 
 
 @lru_cache(maxsize=None)
@@ -72,7 +76,7 @@ def body_mesh(vertices: np.ndarray, rig: str | Rig = "game_engine", name: str = 
     14,517 glTF vertices (the body split at UV seams), normals smoothed across seams, the rig's
     joints placed from this body's joint cubes, and its 4-influence skin weights.
     """
-    vertices = np.asarray(vertices, dtype=np.float64)
+    vertices = np.asarray(vertices)
     if vertices.shape != (TOTAL_VERTEX_COUNT, 3):
         raise ValueError(f"vertices must be [{TOTAL_VERTEX_COUNT}, 3], got {vertices.shape}")
     if not np.all(np.isfinite(vertices)):
@@ -80,7 +84,7 @@ def body_mesh(vertices: np.ndarray, rig: str | Rig = "game_engine", name: str = 
     template = load_template()
     rig = _rig(rig)
     body = vertices[:BODY_VERTEX_COUNT]
-    normals = vertex_normals(body, template.triangles, _body_incidence())
+    normals = vertex_normals(body, template.quads, _body_incidence())
     split = template.split_vertex
     joints, weights = _split_skin(rig)
     return SkinnedMesh(

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 BODY_DENSITY_KG_M3 = 1010.0  # whole-body density of adults, lungs at rest (Siri-style two-compartment range)
-HULL_DIRECTIONS = 512  # support directions for the hull: vertices skipped have exterior angles < 0.7 deg
+HULL_DIRECTIONS = 256  # support directions for the hull: vertices skipped have exterior angles < 1.4 deg
 M_TO_CM = 100.0
 
 

@@ -79,6 +79,15 @@ class BodyModel:
         flat = self.mean + weights @ self.basis.reshape(self.k, -1)
         return flat.reshape(*weights.shape[:-1], -1, 3)
 
+    def decode_f32(self, weights: np.ndarray) -> np.ndarray:
+        """[V, 3] float32 body for export (glTF stores float32): half the memory traffic of decode."""
+        mean32, basis32 = self._f32
+        return (mean32 + weights.astype(np.float32) @ basis32).reshape(-1, 3)
+
+    @cached_property
+    def _f32(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.mean.astype(np.float32), self.basis.reshape(self.k, -1).astype(np.float32)
+
     @cached_property
     def _regressors(self) -> dict[str, OnnxRegressor]:
         return {f"{kind}:{name}": OnnxRegressor(self.path / f"{kind}_{name}.onnx")

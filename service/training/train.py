@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from service.body.assets import ANNY_SHA256, load_assets
 from service.body.definitions import define_measurements
-from service.body.measure import MeasurementSet
+from service.body.measure import HULL_DIRECTIONS, MeasurementSet
 from service.body.reduced import ReducedMeasurements, volume_polynomial
 from service.body.template import load_template
 from service.training.forest import ForestParams, fit_forest, fit_linear
@@ -157,7 +157,8 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
         return {"weights": w, "values": measure_weights(space, ms, w, "measure samples")}
 
     smp = stages.run("samples", {"pca": stages.keys["pca"], "k": k, "n": cfg.samples, "test": cfg.test_targets,
-                                 "seed": cfg.seed, "v": PIPELINE_VERSION, "measurements": _digest(ms)}, samples)
+                                 "seed": cfg.seed, "v": PIPELINE_VERSION, "measurements": _digest(ms),
+                                 "hull_directions": HULL_DIRECTIONS}, samples)
     w_all, m_all = smp["weights"], smp["values"]
     w_train, m_train = w_all[: cfg.samples], m_all[: cfg.samples]
     params = ForestParams(cfg.trees, cfg.depth, cfg.split_trials, cfg.min_leaf, seed=cfg.seed, n_jobs=cfg.jobs)
