@@ -229,13 +229,46 @@ def _worker_rss_mib(pid: int) -> list[float]:
 
 
 def bench_motion(model_path: str) -> dict:
-    try:
-        from bench.motion import run as motion_run
-    except ImportError:
-        return {"skipped": "motion benchmark not available"}
+    from bench.motion import run as motion_run
+
     if not MOCAP.is_dir():
-        return {"skipped": f"no mocap clips at {MOCAP}"}
-    return motion_run(model_path, MOCAP)
+        return {"skipped": f"no mocap clips at {MOCAP} (the benchmark needs ../shared/data/mocap)"}
+    return {**motion_run(model_path, MOCAP), "http_job": bench_animation_job(model_path)}
+
+
+def bench_animation_job(model_path: str, runs: int = 3) -> dict:
+    """A whole job over HTTP: upload cmu_01_01.bvh for a body (30 fps GLB), poll, fetch the result.
+    Each run uses another body so no finished result is reused; the first run includes the worker's
+    warm-up (its caches), so the median is reported with it."""
+    import tempfile
+
+    import httpx
+
+    clip = (MOCAP / "cmu_01_01.bvh").read_bytes()
+    with tempfile.TemporaryDirectory() as data_dir:
+        os.environ["BODIES_DATA"] = data_dir
+        proc, port = _start_server(model_path, 1)
+        try:
+            _warm(port, 5)
+            walls = []
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as api:
+                for i in range(runs):
+                    body = api.post("/bodies", json={"measurements": {"height": 170.0 + i}}).json()
+                    start = time.perf_counter()
+                    job = api.post(f"/bodies/{body['id']}/animations", files={"file": ("clip.bvh", clip)},
+                                   data={"fps": "30", "format": "glb"}).json()
+                    while (state := api.get(job["links"]["self"]).json())["status"] not in ("done", "failed"):
+                        time.sleep(0.02)
+                    glb = api.get(job["links"]["result"])
+                    walls.append(time.perf_counter() - start)
+                    if state["status"] != "done" or glb.status_code != 200:
+                        return {"error": state}
+            return {"clip": "cmu_01_01.bvh", "fps": 30, "runs_s": [round(w, 3) for w in walls],
+                    "median_s": float(np.median(walls)), "glb_bytes": len(glb.content)}
+        finally:
+            proc.terminate()
+            proc.wait(10)
+            os.environ.pop("BODIES_DATA", None)
 
 
 def _table(results: dict) -> str:
