@@ -140,7 +140,25 @@ def run(model_path: str | None, mocap_dir: str | Path, repeats: int = 5) -> dict
             path = Path(mocap_dir) / clip
             if path.is_file():
                 results[clip.removesuffix(".bvh")] = _clip_figures(vertices, path, repeats)
+        results["parse_100k_frames"] = _parse_long(Path(mocap_dir) / CLIPS[0])
     return results
+
+
+def _parse_long(path: Path, frames: int = 100_000) -> dict:
+    """Parse time of a 100,000-frame file of the 31-joint CMU skeleton (its motion rows repeated).
+    That file is 72 MB, over the reader's default 64 MiB limit, which is raised for this figure."""
+    from service.motion.bvh import BvhLimits, parse_bvh
+
+    text = path.read_text()
+    head, motion = text.split("MOTION", 1)
+    rows = [r for r in motion.strip().splitlines()[2:] if r.strip()]
+    body = "\n".join((rows * (frames // len(rows) + 1))[:frames])
+    frame_time = motion.strip().splitlines()[1]
+    data = f"{head}MOTION\nFrames: {frames}\n{frame_time}\n{body}\n".encode()
+    limits = BvhLimits(max_bytes=len(data) + 1)
+    seconds, motion_out = _best(lambda: parse_bvh(data, limits=limits), 3)
+    return {"frames": motion_out.num_frames, "joints": motion_out.num_joints, "megabytes": round(len(data) / 1e6, 1),
+            "seconds": seconds}
 
 
 def main() -> int:

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.motion import quat
-from service.motion.bvh import Motion
+from service.motion.bvh import Motion, forward_kinematics
 from service.motion.match import CHAIN_ROLES, Anatomy, Mapping, chain_correspondence, segment_at
 
 __all__ = [
@@ -117,73 +117,6 @@ class Retargeted:
 # np.cross/np.moveaxis call overhead, which dominates at a few hundred frames.
 
 
-def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of [..., 4] xyzw quaternions."""
-    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
-    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
-    return out
-
-
-def _conj_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """conjugate(a) * b."""
-    ax, ay, az, aw = -a[..., 0], -a[..., 1], -a[..., 2], a[..., 3]
-    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
-    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
-    return out
-
-
-def _rot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v [..., 3] by unit quaternions q [..., 4]: v + 2w(u x v) + 2u x (u x v)."""
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    out = np.empty(np.broadcast_shapes(q.shape[:-1] + (3,), v.shape))
-    out[..., 0] = vx + w * tx + (y * tz - z * ty)
-    out[..., 1] = vy + w * ty + (z * tx - x * tz)
-    out[..., 2] = vz + w * tz + (x * ty - y * tx)
-    return out
-
-
-def _between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Shortest arc from unit vectors u to (any length) v [..., 3]; quat.between when opposite."""
-    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
-    u, v = np.broadcast_arrays(u, v)
-    out = np.empty(u.shape[:-1] + (4,))
-    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
-    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
-    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-    out[..., 3] = 1.0 + np.einsum("...i,...i->...", u, v)
-    if np.any(out[..., 3] < 1e-9):
-        return quat.between(u, v)
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
-def _forward_kinematics(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
-    """World positions [F, J, 3] and rotations [F, J, 4] (as bvh.forward_kinematics)."""
-    frames, count = motion.num_frames, motion.num_joints
-    positions = np.empty((frames, count, 3))
-    rotations = np.empty((frames, count, 4))
-    positions[:, 0] = motion.root_positions
-    rotations[:, 0] = motion.rotations[:, 0]
-    for j in range(1, count):
-        p = motion.parents[j]
-        positions[:, j] = positions[:, p] + _rot(rotations[:, p], motion.translations.get(j, motion.offsets[j]))
-        rotations[:, j] = _mul(rotations[:, p], motion.rotations[:, j])
-    return positions, rotations
-
-
-# --------------------------------------------------------------------------- target from a body
-
-
 def target_from_body(vertices: np.ndarray, rig) -> TargetSkeleton:
     """The rig (a `Rig` or its name) placed on `vertices` [19158, 3], with sole candidates."""
     from service.body.assets import BODY_VERTEX_COUNT
@@ -255,7 +188,7 @@ def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
         root_positions=motion.root_positions[:2],
         translations={j: t[:2] for j, t in motion.translations.items()},
     )
-    pos, _ = _forward_kinematics(two)
+    pos, _ = forward_kinematics(two)
     horizontal, jump = True, 0.0
     for role in ("upperarm_l", "upperarm_r", "forearm_l", "forearm_r"):
         joints = anatomy.chains[role].joints
@@ -398,7 +331,7 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion | None = 
                 target_frame, source_frame = _frame(hinge[0], v), _frame(hinge[1], plan[j].rest_dir)
                 plan[j].correction = quat.from_matrix(source_frame @ target_frame.T)
             else:
-                plan[j].correction = _mul(_between(_unit(_rot(parent_c, v)), plan[j].rest_dir), parent_c)
+                plan[j].correction = quat.multiply(quat.between(_unit(quat.rotate(parent_c, v)), plan[j].rest_dir), parent_c)
         elif plan[j].kind in (_FOLLOW, _ROTATE):
             plan[j].correction = parent_c
     return plan
@@ -441,7 +374,7 @@ def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.nd
     step = max(1, motion.num_frames // _HINGE_SAMPLES)
     q = motion.rotations[::step, path[-2]]
     for j in reversed(path[:-2]):
-        q = _mul(q, motion.rotations[::step, j])
+        q = quat.multiply(q, motion.rotations[::step, j])
     q = np.where(q[:, 3:4] < 0, -q, q)
     sin = np.linalg.norm(q[:, :3], axis=1)
     angle = 2.0 * np.arctan2(sin, q[:, 3])
@@ -457,7 +390,7 @@ def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.nd
     up_dir = _unit(rest_up[-1] - rest_up[0])
     low = src.chains[lower].points(src.rest)
     low_dir = _unit(low[-1] - low[0])
-    posed = _rot(q, low_dir)
+    posed = quat.rotate(q, low_dir)
     flex = (up_dir[[1, 2, 0]] * posed[:, [2, 0, 1]] - up_dir[[2, 0, 1]] * posed[:, [1, 2, 0]]) @ axis
     return axis if np.sum(flex * angle) >= 0 else -axis
 
@@ -515,7 +448,7 @@ def retarget(
     animated = np.array([p.kind != _FOLLOW for p in plan])
     for j in np.flatnonzero(animated):
         p = parents[j]
-        local[:, j] = world[:, j] if p < 0 else _conj_mul(world[:, p], world[:, j])
+        local[:, j] = world[:, j] if p < 0 else quat.conjugate_multiply(world[:, p], world[:, j])
     local = quat.normalize(local)
 
     # Root: hips follow the scaled source hips.
@@ -534,7 +467,7 @@ def retarget(
     positions[:, 0] = root_translation
     for j in range(1, count):
         p = parents[j]
-        positions[:, j] = positions[:, p] + _rot(world[:, p], rest[j] - rest[p])
+        positions[:, j] = positions[:, p] + quat.rotate(world[:, p], rest[j] - rest[p])
 
     lift = -_lowest_point(positions, world, target, mapping.target)
     root_translation[:, 1] += lift
@@ -561,14 +494,14 @@ def _source_hips(clip: Motion, hips: int) -> np.ndarray:
     path = path[::-1]
     pos, rot = clip.root_positions.copy(), clip.rotations[:, 0]
     for j in path[1:]:
-        pos = pos + _rot(rot, clip.translations.get(j, clip.offsets[j]))
-        rot = _mul(rot, clip.rotations[:, j])
+        pos = pos + quat.rotate(rot, clip.translations.get(j, clip.offsets[j]))
+        rot = quat.multiply(rot, clip.rotations[:, j])
     return pos
 
 
 def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents: np.ndarray) -> np.ndarray:
     """World rotations [F, J, 4] of every target joint."""
-    src_pos, src_rot = _forward_kinematics(clip)
+    src_pos, src_rot = forward_kinematics(clip)
     frames = clip.num_frames
     src = mapping.source
     posed: dict[str, np.ndarray] = {}
@@ -577,7 +510,7 @@ def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents
         pts = src_pos[:, list(chain.joints)]
         if chain.tip is not None:
             last = chain.joints[-1]
-            tip = src_pos[:, last] + _rot(src_rot[:, last], chain.tip - src.rest[last])
+            tip = src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last])
             pts = np.concatenate([pts, tip[:, None]], axis=1)
         posed[role] = pts
     world = np.empty((frames, len(plan), 4))
@@ -587,17 +520,17 @@ def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents
             world[:, j] = identity if parents[j] < 0 else world[:, parents[j]]
             continue
         ref = src_rot[:, p.source]
-        base = _mul(ref, p.correction)
+        base = quat.multiply(ref, p.correction)
         if p.kind in (_HUB, _ROTATE):
             world[:, j] = base
             continue
         pts = posed[p.role]
         d = _lerp_point(pts, p.b) - _lerp_point(pts, p.a)
-        current = _rot(ref, p.rest_dir)
+        current = quat.rotate(ref, p.rest_dir)
         degenerate = np.einsum("fi,fi->f", d, d)[:, None] < 1e-18
         if np.any(degenerate):
             d = np.where(degenerate, current, d)
-        world[:, j] = _mul(_between(current, d), base)
+        world[:, j] = quat.multiply(quat.between(current, d), base)
     return world
 
 
