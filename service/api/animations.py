@@ -279,7 +279,7 @@ def _form_value(value: str) -> Any:
 
 def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIRouter:
     """The animation routes, bound to the API's `Service` (body lookup), a `JobManager` and a `ClipLibrary`."""
-    from service.api.app import SOLVERS, _etag_matches, decode_id
+    from service.api.app import _etag_matches
 
     router = APIRouter(tags=["animations"])
     durations: dict[str, float] = {}
@@ -290,19 +290,6 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
             manager.start()
         except ManagerClosed:
             raise ProblemError(503, "not-ready", "the server is shutting down", headers={"Retry-After": "2"}) from None
-
-    def canon_of(body_id: str) -> dict:
-        try:
-            canon = decode_id(body_id)
-        except ValueError as exc:
-            raise ProblemError(404, "body-not-found", f"malformed body id ({exc})") from None
-        model = service.require_model()
-        if canon["v"] != model.version:
-            raise ProblemError(404, "body-not-found", f"body made by model {canon['v']}; this server runs model "
-                               f"{model.version}")
-        if canon["r"] not in RIG_NAMES or canon["s"] not in SOLVERS:
-            raise ProblemError(404, "body-not-found", "body id names an unknown rig or solver")
-        return canon
 
     def vertices_of(canon: dict):
         _body, weights = service.body(canon)  # 422 problems (strict bodies) propagate
@@ -412,7 +399,7 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
 
     def prepare(body_id: str, options: AnimationRequest, upload: bytes | None, filename: str | None):
         """Everything synchronous (in a worker thread): body, clip, validation, submission."""
-        canon = canon_of(body_id)
+        canon = service.canon_of(body_id)
         if upload is not None:
             if options.clip is not None:
                 raise invalid("clip", "give either a library `clip` or an uploaded `file`, not both")

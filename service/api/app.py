@@ -351,6 +351,20 @@ class Service:
     def canonical(self, measurements: dict[str, float], rig: str, solver: str, strict: bool) -> dict:
         return canonical_request(measurements, rig, solver, strict, self.require_model().version)
 
+    def canon_of(self, body_id: str) -> dict:
+        """The canonical request a body id encodes; ProblemError 404 for malformed or foreign ids."""
+        try:
+            canon = decode_id(body_id)
+        except ValueError as exc:
+            raise ProblemError(404, "body-not-found", f"malformed body id ({exc})") from None
+        model = self.require_model()
+        if canon["v"] != model.version:
+            raise ProblemError(404, "body-not-found", f"body made by model {canon['v']}; this server runs model "
+                               f"{model.version}")
+        if canon["r"] not in RIG_NAMES or canon["s"] not in SOLVERS:
+            raise ProblemError(404, "body-not-found", "body id names an unknown rig or solver")
+        return canon
+
     def body(self, canon: dict):
         """(body JSON dict, PCA weights) of a canonical request; ProblemError 422 when refused."""
         body_id = encode_id(canon)
@@ -691,19 +705,6 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
         return Response(content, status_code=201, media_type=JSON,
                         headers={"Location": body["links"]["self"], "ETag": _json_etag(content)})
 
-    def _canon_of(body_id: str) -> dict:
-        try:
-            canon = decode_id(body_id)
-        except ValueError as exc:
-            raise ProblemError(404, "body-not-found", f"malformed body id ({exc})") from None
-        model = _ready_model()
-        if canon["v"] != model.version:
-            raise ProblemError(404, "body-not-found", f"body made by model {canon['v']}; this server runs model "
-                               f"{model.version}")
-        if canon["r"] not in RIG_NAMES or canon["s"] not in SOLVERS:
-            raise ProblemError(404, "body-not-found", "body id names an unknown rig or solver")
-        return canon
-
     def _cached(request: Request, etag: str, vary: bool) -> Response | None:
         if _etag_matches(request.headers.get("if-none-match"), etag):
             headers = {"ETag": etag, "Cache-Control": IMMUTABLE}
@@ -739,7 +740,7 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
         """The body's rigged GLB, recomputed from the id if not cached (immutable; `If-None-Match` -> 304)."""
         if negotiate(request.headers.get("accept"), (GLB,)) is None:
             _not_acceptable(request, (GLB,))
-        canon = _canon_of(body_id)
+        canon = service.canon_of(body_id)
         return _send_glb(request, canon, rig or canon["r"], vary=False)
 
     @app.get("/bodies/{body_id}", tags=["bodies"], summary="A body", response_model=BodyResponse,
@@ -753,7 +754,7 @@ def create_app(model_path: str | Path | None = None) -> FastAPI:
         media = negotiate(request.headers.get("accept"), OUTPUT_FORMATS)
         if media is None:
             _not_acceptable(request, OUTPUT_FORMATS)
-        canon = _canon_of(body_id)
+        canon = service.canon_of(body_id)
         if media == GLB:
             return _send_glb(request, canon, canon["r"], vary=True)
         body, _ = service.body(canon)
