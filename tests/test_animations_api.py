@@ -1,100 +1,53 @@
 """Animation routes against a real uvicorn server on loopback (a subprocess serving `small_model_dir`).
 
-The server's animation work is `api_work` below (through `BODIES_ANIMATION_WORK`): it is the real
-`animate_body` except for a few frame rates that script a slow job (cancellation, 409, queue full),
-a crashing worker, and a job that is still running when the server restarts. Skipped, with the
-reason, while the app does not mount the animation router (no `GET /clips`).
+The server's animation work is `api_work` below (through `BODIES_ANIMATION_WORK`): the real
+`animate_body`, with a few frame rates that first stall (a slow job for cancellation, 409 and a full
+queue; a job still running when the server restarts) or crash the worker process.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 import pytest
+from gltf_validator import assert_valid
+from live_server import REPO, LiveServer
 
-REPO = Path(__file__).resolve().parents[1]
 PROBLEM = "application/problem+json"
 GLB = "model/gltf-binary"
 IMMUTABLE = "public, max-age=31536000, immutable"
 SLOW_FPS, CRASH_FPS, RESTART_FPS = 1.5, 2.5, 3.5
-HAVE_ANIMATE = importlib.util.find_spec("service.motion.animate") is not None
-FACTORY = os.environ.get("BODIES_TEST_APP_FACTORY", "service.api.server:app_factory")
 
 
 def api_work(vertices, rig, bvh, options, progress=None):
-    """The server's work function: scripted by `options.fps`, else the real thing."""
-    import numpy as np
+    """The server's work function: the real `animate_body`, stalled or crashed by `options.fps`."""
+    from service.motion.animate import animate_body
 
     fps = float(options.fps)
     if fps in (SLOW_FPS, RESTART_FPS):
         seconds = 60.0 if fps == SLOW_FPS else 3.0
         for i in range(100):
             if progress:
-                progress(i, 100)
+                progress(i / 100)
             time.sleep(seconds / 100)
     if fps == CRASH_FPS:
         os._exit(7)
-    if HAVE_ANIMATE and fps not in (SLOW_FPS, RESTART_FPS):
-        from service.motion.animate import animate_body
-
-        return animate_body(vertices, rig, bvh, options, progress)
-    data = b"FAKE" + bvh[:64] + np.asarray(vertices, dtype=np.float32)[:4].tobytes()
-    return {"data": data, "media_type": GLB if options.format == "glb" else "application/x-npz", "frames": 3,
-            "fps": fps, "duration_s": 3 / fps, "mapping": {}}
+    return animate_body(vertices, rig, bvh, options, progress)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+class Server(LiveServer):
+    """The API with animation settings for the tests: 2 worker slots, a queue of 3, scripted work."""
 
-
-class Server:
     def __init__(self, model_dir: Path, data_dir: Path, log_path: Path):
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = log_path
-        env = {**os.environ, "BODIES_MODEL": str(model_dir), "PYTHONUNBUFFERED": "1", "BODIES_DATA": str(data_dir),
-               "BODIES_ANIMATION_WORKERS": "2", "BODIES_ANIMATION_QUEUE": "3",
+        env = {"BODIES_DATA": str(data_dir), "BODIES_ANIMATION_WORKERS": "2", "BODIES_ANIMATION_QUEUE": "3",
                "BODIES_ANIMATION_WORK": "test_animations_api:api_work",
                "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO), os.environ.get("PYTHONPATH", "")])}
-        env.pop("BODIES_CLIPS", None)
-        cmd = [sys.executable, "-m", "uvicorn", FACTORY, "--factory", "--host", "127.0.0.1", "--port",
-               str(self.port), "--no-access-log"]
-        self._log = open(log_path, "ab")
-        self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
-        self.client = httpx.Client(base_url=self.url, timeout=60)
-
-    def wait_ready(self, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                pytest.fail(f"server exited {self.proc.returncode}:\n{self.log_path.read_text()[-3000:]}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=5).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        pytest.fail(f"server not ready after {timeout} s:\n{self.log_path.read_text()[-3000:]}")
-
-    def stop(self) -> None:
-        self.client.close()
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        self._log.close()
+        os.environ.pop("BODIES_CLIPS", None)
+        super().__init__(model_dir, log_path, env=env, stop_signal=signal.SIGINT)
 
 
 @pytest.fixture(scope="module")
@@ -108,8 +61,6 @@ def server(small_model_dir, paths):
     srv = Server(small_model_dir, paths["data"], paths["log"])
     try:
         srv.wait_ready()
-        if srv.client.get("/clips").status_code == 404:
-            pytest.skip("the animation router is not mounted in service/api/app.py yet (GET /clips is 404)")
         yield srv
     finally:
         srv.stop()
@@ -202,13 +153,9 @@ def test_library_clip_end_to_end(client, body_id):
     assert client.get(f"/animations/{jid}.glb", headers={"If-None-Match": r.headers["etag"]}).status_code == 304
     assert_problem(client.get(f"/animations/{jid}.npz"), 404, "animation-not-found")
     assert_problem(client.get(f"/animations/{'0' * 32}.glb"), 404, "animation-not-found")
-    if HAVE_ANIMATE:
-        sys.path.insert(0, str(REPO / "tests"))
-        from gltf_validator import assert_valid
-
-        assert r.content[:4] == b"glTF"
-        assert_valid(r.content)
-        assert done["result"]["frames"] >= 60
+    assert r.content[:4] == b"glTF"
+    assert_valid(r.content)
+    assert done["result"]["frames"] >= 60
     again = animate(client, body_id, clip="walk", fps=30.0, rig="game_engine")  # the same request
     assert again.status_code == 200 and again.json()["job_id"] == jid and again.json()["status"] == "done"
     assert_problem(client.delete(f"/jobs/{jid}"), 409, "job-finished")
@@ -256,10 +203,9 @@ def test_request_validation(client, body_id, walk_bvh, mocap_dir):
                        ({"start": 10.0}, "start"), ({"end": 99.0}, "end"), ({"start": 2.0, "end": 1.0}, "end")):
         p = assert_problem(animate(client, body_id, clip="walk", **bad), 422)
         assert p["errors"][0]["field"] == field, (bad, p)
-    if HAVE_ANIMATE:  # the NPZ frame limit is checked before queuing
-        long_clip = (mocap_dir / "cmu_01_01.bvh").read_bytes()  # 22.9 s
-        p = assert_problem(upload(client, body_id, long_clip, format="npz", fps=120), 422)
-        assert p["errors"][0]["field"] == "fps" and "NPZ" in p["detail"]
+    long_clip = (mocap_dir / "cmu_01_01.bvh").read_bytes()  # 22.9 s; the NPZ frame limit is checked before queuing
+    p = assert_problem(upload(client, body_id, long_clip, format="npz", fps=120), 422)
+    assert p["errors"][0]["field"] == "fps" and "NPZ" in p["detail"]
     p = assert_problem(animate(client, body_id, clip="walk", format="fbx"), 422)
     assert p["errors"][0]["allowed"] == ["glb", "npz"]
     assert_problem(upload(client, body_id, walk_bvh, clip="walk"), 422)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import socket
 import subprocess
 import sys
 import time
@@ -18,66 +16,16 @@ import pytest
 from service.api.app import MAX_BODY_BYTES, canonical_request, decode_id, encode_id
 from service.rig.rig import RIG_NAMES
 from gltf_validator import assert_valid
+from live_server import REPO, LiveServer, free_port
 
-REPO = Path(__file__).resolve().parents[1]
 GLB = "model/gltf-binary"
 PROBLEM = "application/problem+json"
 IMMUTABLE = "public, max-age=31536000, immutable"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """`bodies serve` (or plain uvicorn) in a subprocess; stderr (the JSON logs) kept in a file."""
-
-    def __init__(self, model_dir: Path, log_path: Path, cli: bool = False, workers: int = 1):
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = log_path
-        env = {**os.environ, "BODIES_MODEL": str(model_dir), "PYTHONUNBUFFERED": "1"}
-        if cli:
-            cmd = [sys.executable, "-m", "service", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                   "--workers", str(workers), "--model", str(model_dir)]
-        else:
-            cmd = [sys.executable, "-m", "uvicorn", "service.api.server:app_factory", "--factory",
-                   "--host", "127.0.0.1", "--port", str(self.port), "--no-access-log"]
-        self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
-        self.client = httpx.Client(base_url=self.url, timeout=30)
-
-    def wait_ready(self, timeout: float = 60.0, workers: int = 1) -> None:
-        deadline, ready = time.monotonic() + timeout, 0
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                pytest.fail(f"server exited {self.proc.returncode}:\n{self.log_path.read_text()[-3000:]}")
-            try:
-                r = httpx.get(self.url + "/readyz", timeout=5)  # a new connection each time: any worker
-                ready = ready + 1 if r.status_code == 200 else 0
-                if ready >= 3 * workers:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        pytest.fail(f"server not ready after {timeout} s:\n{self.log_path.read_text()[-3000:]}")
-
-    def stop(self) -> None:
-        self.client.close()
-        self.proc.terminate()
-        try:
-            self.proc.wait(15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        self._log.close()
-
-
 @pytest.fixture(scope="module")
 def server(small_model_dir, tmp_path_factory):
-    srv = Server(small_model_dir, tmp_path_factory.mktemp("api") / "server.log")
+    srv = LiveServer(small_model_dir, tmp_path_factory.mktemp("api") / "server.log")
     try:
         srv.wait_ready()
         yield srv
@@ -257,7 +205,7 @@ def test_extreme_body(client, small_model, tmp_path):
 
 def test_id_stable_across_restart(server, body, small_model_dir, tmp_path):
     glb = server.client.get(body["links"]["glb"]).content
-    second = Server(small_model_dir, tmp_path / "second.log", cli=True, workers=2)  # `bodies serve`, 2 workers
+    second = LiveServer(small_model_dir, tmp_path / "second.log", cli=True, workers=2)  # `bodies serve`, 2 workers
     try:
         second.wait_ready(workers=2)
         r = second.client.get(body["links"]["self"])
@@ -482,9 +430,9 @@ def test_broken_model_not_ready(tmp_path):
 def test_serve_refuses_missing_manifest(tmp_path, capsys):
     from service.api.server import serve
 
-    assert serve("127.0.0.1", _free_port(), 1, tmp_path) == 2
+    assert serve("127.0.0.1", free_port(), 1, tmp_path) == 2
     assert "no manifest.json" in capsys.readouterr().err
-    assert serve("127.0.0.1", _free_port(), 1, tmp_path / "absent") == 2
+    assert serve("127.0.0.1", free_port(), 1, tmp_path / "absent") == 2
     r = subprocess.run([sys.executable, "-m", "service", "serve", "--model", str(tmp_path)], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "manifest" in r.stderr
