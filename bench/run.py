@@ -73,7 +73,7 @@ def _in_process(model_path: str, runs: int) -> dict:
         req = {"height": float(rng.uniform(lo + 5, hi - 5))}
         s = time.perf_counter()
         sol = model.solve(req)
-        body_glb(model.decode(sol.weights))
+        body_glb(model.decode_f32(sol.weights))
         times.append(time.perf_counter() - s)
     return {"body_refine_decode_glb": _stats(times[10:])}
 

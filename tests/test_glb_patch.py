@@ -17,9 +17,11 @@ def test_patched_glb_equals_full_writer(small_model, rig):
     fast = body_glb(vertices, rig, extras=extras)
     full = write_glb(body_mesh(vertices, rig), extras=extras)
     a, b = read_glb_skinned(fast), read_glb_skinned(full)
-    for key in ("positions", "normals", "uvs", "indices", "skin_joints", "skin_weights", "translations",
+    for key in ("positions", "uvs", "indices", "skin_joints", "skin_weights", "translations",
                 "inverse_bind_matrices", "parents"):
         np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), err_msg=key)
+    # write_glb renormalises normals in float64 once more: the two agree to float32 rounding
+    np.testing.assert_allclose(a["normals"], b["normals"], atol=1e-6)
     assert a["joint_names"] == b["joint_names"] and a["extras"] == b["extras"]
     assert_valid(fast)
 

@@ -26,7 +26,8 @@ def incidence_matrix(faces: np.ndarray, vertex_count: int) -> sp.csr_matrix:
     """Sparse [V, F] vertex-face incidence, so summing face normals is one product."""
     faces = np.asarray(faces)
     columns = np.repeat(np.arange(len(faces)), faces.shape[1])
-    return sp.csr_matrix((np.ones(faces.size), (faces.ravel(), columns)), shape=(vertex_count, len(faces)))
+    return sp.csr_matrix((np.ones(faces.size, dtype=np.float32), (faces.ravel(), columns)),
+                         shape=(vertex_count, len(faces)))
 
 
 @lru_cache(maxsize=1)
@@ -42,7 +43,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_ma
     faces = np.asarray(faces)
     # float32 gathers: normals are written as float32 anyway, and this halves the memory traffic.
     columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).T)  # [3, V]: per-axis gathers
-    corners = [columns.take(faces[:, k], axis=1) for k in range(faces.shape[1])]
+    corners = columns.take(faces.T, axis=1).transpose(1, 0, 2)  # [corner, axis, face]: one gather
     if faces.shape[1] == 4:
         u, v = corners[2] - corners[0], corners[3] - corners[1]
     else:
@@ -51,8 +52,12 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_ma
     if incidence is None:
         incidence = incidence_matrix(faces, columns.shape[1])
     normals = incidence @ face
-    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]  # einsum: no strided axis-1 reduction
-    return np.where(length > 1e-12, normals / np.maximum(length, 1e-30), np.float32([0.0, 1.0, 0.0]))
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))  # einsum: no strided axis-1 reduction
+    degenerate = length <= 1e-12
+    normals /= np.maximum(length, 1e-30)[:, None]
+    if degenerate.any():
+        normals[degenerate] = (0.0, 1.0, 0.0)
+    return normals
 
 
 @lru_cache(maxsize=None)

@@ -52,12 +52,13 @@ class Measurement:
 
 
 _ANGLES = np.linspace(0.0, 2.0 * np.pi, HULL_DIRECTIONS, endpoint=False)
-_DIRECTIONS_T = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)])  # [2, A]
+_DIRECTIONS = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)], axis=1)  # [A, 2]
 
 
 def _hull_support(p2: np.ndarray) -> np.ndarray:
-    """Indices [..., A] of the support point for each of A directions: the hull in angular order."""
-    return np.argmax(p2 @ _DIRECTIONS_T, axis=-2)
+    """Indices [..., A] of the support point for each of A directions: the hull in angular order.
+    (Dots laid out [..., A, P] so the argmax runs along contiguous memory.)"""
+    return np.argmax(_DIRECTIONS @ np.swapaxes(p2, -1, -2), axis=-1)
 
 
 def _hull_edges(p2: np.ndarray):
@@ -67,7 +68,7 @@ def _hull_edges(p2: np.ndarray):
     pa = np.take_along_axis(p2, sup[..., None], axis=-2)
     pb = np.take_along_axis(p2, nxt[..., None], axis=-2)
     d = pb - pa
-    length = np.linalg.norm(d, axis=-1)
+    length = np.sqrt(np.einsum("...i,...i->...", d, d))
     return sup, nxt, d, length
 
 
