@@ -134,9 +134,13 @@ def _cmd_make(args) -> int:
         errors = exc.errors if isinstance(exc, RequestError) else [{"field": "measurements", "reason": str(exc)}]
         print(json.dumps({"errors": errors}, indent=2), file=sys.stderr)
         return 2
-    vertices = model.decode(sol.weights)
-    _write_body(vertices, args.output, args.rig)
-    print(json.dumps(solution_json(targets, sol), indent=2))
+    report = solution_json(targets, sol)
+    if args.strict and sol.unmet:
+        print(json.dumps({"errors": [{"field": f"measurements.{w.split()[0]}", "reason": w}
+                                     for w in report["warnings"]], **report}, indent=2), file=sys.stderr)
+        return 3
+    _write_body(model.decode(sol.weights), args.output, args.rig)
+    print(json.dumps(report, indent=2))
     return 0
 
 
@@ -203,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     mk.add_argument("--solver", choices=["refine", "forest", "linear"], default="refine")
     mk.add_argument("--model", default=DEFAULT_MODEL)
     mk.add_argument("--rig", default="game_engine")
+    mk.add_argument("--strict", action="store_true", help="fail (exit 3, no file) when a measurement is not met")
     mk.add_argument("-o", "--output", required=True, help="body.ply | body.obj | body.glb")
     mk.set_defaults(fn=_cmd_make)
     _add_serve(sub)

@@ -36,6 +36,17 @@ def test_make_rejects_bad_measurements(small_model_dir, tmp_path):
     assert "outside the valid range" in bad.stderr and not (tmp_path / "b.ply").exists()
 
 
+def test_make_strict_refuses_an_unmeetable_body(small_model, small_model_dir, tmp_path):
+    (h_lo, _), (_, w_hi) = small_model.ranges["height"], small_model.ranges["waist_girth"]
+    request = json.dumps({"height": h_lo, "waist_girth": w_hi, "hip_girth": small_model.ranges["hip_girth"][0]})
+    out = tmp_path / "b.ply"
+    lenient = _bodies("make", "--model", str(small_model_dir), "--measurements", request, "-o", str(out))
+    assert lenient.returncode == 0 and json.loads(lenient.stdout)["warnings"]
+    out.unlink()
+    strict = _bodies("make", "--model", str(small_model_dir), "--measurements", request, "--strict", "-o", str(out))
+    assert strict.returncode == 3 and "not met" in strict.stderr and not out.exists()
+
+
 def test_measure_rejects_other_topology(small_model_dir, tmp_path):
     mesh = tmp_path / "cube.obj"
     mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
