@@ -11,6 +11,7 @@ body); patching a prepared template copies one buffer and rewrites those few fie
 from __future__ import annotations
 
 import json
+import re
 import struct
 from dataclasses import dataclass
 
@@ -20,6 +21,7 @@ from service.gltf.writer import _inverse_bind_matrices, _json_extras, _rest_offs
 
 _MAGIC, _VERSION = 0x46546C67, 2
 _JSON, _BIN = 0x4E4F534A, 0x004E4942
+_PLACEHOLDER = "@@%s@@"
 
 
 def split_glb(data: bytes) -> tuple[dict, bytes]:
@@ -36,12 +38,11 @@ def split_glb(data: bytes) -> tuple[dict, bytes]:
     return doc, data[bin_start + 8 : bin_start + 8 + bin_len]
 
 
-def join_glb(doc: dict, blob: bytes | list) -> bytes:
-    """GLB bytes of a document and its BIN chunk, given whole or as pieces joined in one copy
+def join_chunks(text: bytes, blob: bytes | list) -> bytes:
+    """GLB bytes of serialised JSON and a BIN chunk given whole or as pieces, joined in one copy
     (JSON padded with spaces, BIN with zeros)."""
     pieces = [blob] if isinstance(blob, (bytes, bytearray, memoryview)) else list(blob)
     length = sum(len(p) for p in pieces)
-    text = json.dumps(doc, separators=(",", ":"), sort_keys=True).encode()
     text += b" " * (-len(text) % 4)
     pad = b"\0" * (-length % 4)
     total = 12 + 8 + len(text) + 8 + length + len(pad)
@@ -56,7 +57,11 @@ class _Slot:
 
 
 class SkinnedGlbTemplate:
-    """A static (un-animated) skinned GLB made by `write_glb`, ready to take new shapes."""
+    """A static (un-animated) skinned GLB made by `write_glb`, ready to take new shapes.
+
+    The JSON chunk is pre-serialised around placeholders for the few values that change (POSITION
+    bounds, joint translations, scene extras), so a body fills in numbers instead of serialising
+    the whole document again."""
 
     def __init__(self, reference: bytes, parents: np.ndarray):
         self.doc, self.blob = split_glb(reference)
@@ -66,11 +71,23 @@ class SkinnedGlbTemplate:
         self.slots = {name: self._slot(attributes[name]) for name in ("POSITION", "NORMAL")}
         self.slots["IBM"] = self._slot(self.doc["skins"][0]["inverseBindMatrices"])
         self.joint_nodes = self.doc["skins"][0]["joints"]
+        self._json_parts = self._json_template()
 
     def _slot(self, accessor: int) -> _Slot:
         acc = self.doc["accessors"][accessor]
         view = self.doc["bufferViews"][acc["bufferView"]]
         return _Slot(view.get("byteOffset", 0) + acc.get("byteOffset", 0), view["byteLength"])
+
+    def _json_template(self) -> list[str]:
+        """The document's JSON split at quoted placeholders: [text, slot, text, slot, ..., text]."""
+        doc = json.loads(json.dumps(self.doc))
+        acc = doc["accessors"][self.position_accessor]
+        acc["min"], acc["max"] = _PLACEHOLDER % "min", _PLACEHOLDER % "max"
+        for joint, node in enumerate(self.joint_nodes):
+            doc["nodes"][node]["translation"] = _PLACEHOLDER % f"t{joint}"
+        doc["scenes"][0]["extras"] = _PLACEHOLDER % "extras"
+        text = json.dumps(doc, separators=(",", ":"), sort_keys=True)
+        return re.split(r'"@@([a-z0-9]+)@@"', text)
 
     def render(self, positions: np.ndarray, normals: np.ndarray, joint_positions: np.ndarray,
                extras: dict | None = None) -> bytes:
@@ -87,23 +104,14 @@ class SkinnedGlbTemplate:
             pieces += [self._static(cursor, slot.start), raw]
             cursor = slot.start + slot.length
         pieces.append(self._static(cursor, len(self.blob)))
-        doc = dict(self.doc)
-        doc["accessors"] = list(doc["accessors"])
-        acc = dict(doc["accessors"][self.position_accessor])
         columns = np.ascontiguousarray(positions.T)  # 25x faster than reducing a [V, 3] array over axis 0
-        acc["min"], acc["max"] = columns.min(axis=1).tolist(), columns.max(axis=1).tolist()
-        doc["accessors"][self.position_accessor] = acc
-        doc["nodes"] = list(doc["nodes"])
-        for joint, node in enumerate(self.joint_nodes):
-            doc["nodes"][node] = {**doc["nodes"][node], "translation": offsets[joint].tolist()}
-        scene = dict(doc["scenes"][0])
-        extras = _json_extras(extras)
-        if extras:
-            scene["extras"] = extras
-        else:
-            scene.pop("extras", None)
-        doc["scenes"] = [scene] + doc["scenes"][1:]
-        return join_glb(doc, pieces)
+        values = {"min": columns.min(axis=1).tolist(), "max": columns.max(axis=1).tolist(),
+                  "extras": _json_extras(extras)}
+        values.update((f"t{j}", row) for j, row in enumerate(offsets.tolist()))
+        parts = self._json_parts
+        text = "".join(part if i % 2 == 0 else json.dumps(values[part], separators=(",", ":"), sort_keys=True)
+                       for i, part in enumerate(parts))
+        return join_chunks(text.encode(), pieces)
 
     def _static(self, start: int, end: int) -> memoryview:
         return memoryview(self.blob)[start:end]
