@@ -1,13 +1,13 @@
 """Measurement definitions, chosen once, automatically, on a reference mesh (the model's mean body).
 
-Landmark heights are found from the reference geometry (bust point, narrowest waist, widest hip,
+Landmark heights are found from the reference geometry (bust points, narrowest waist, widest hip,
 crotch, acromion), and rings are the intersections of a plane with the template's edges, stored as
 (edge, fraction) pairs so that the same ring follows every other body of the same topology.
 
 | name | unit | definition | ISO 8559-1 term |
 |---|---|---|---|
 | height | cm | top of head to sole, vertical | stature (5.1.1) |
-| chest_girth | cm | horizontal convex-hull girth of the torso at the bust point level | chest girth / bust girth (5.3.4) |
+| chest_girth | cm | horizontal convex-hull girth of the torso at the height of the bust points (nipples) | chest girth / bust girth (5.3.4) |
 | waist_girth | cm | horizontal torso girth at the narrowest level between chest and hip | waist girth (5.3.10) |
 | hip_girth | cm | horizontal girth at the level of greatest buttock protrusion, arms excluded | hip girth (5.3.13) |
 | leg_length | cm | crotch point to sole, vertical | inside leg length (5.1.15) |
@@ -138,10 +138,11 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
     spine = centre("joint-spine-2")
     axis = lambda h: np.array([0.0, h, spine[2]])  # noqa: E731  (torso axis point at height h)
 
-    # Bust point: most forward torso point in the chest band.
-    band = torso & (y > floor + 0.66 * stature) & (y < floor + 0.78 * stature)
-    bust_y = y[np.flatnonzero(band)[np.argmax(z[band])]]
-    waist_y = _scan_level(body, edges, axis(0), floor + 0.56 * stature, bust_y - 0.08 * stature, np.argmin)
+    # Bust level: the height of the nipple landmarks (ISO's bust points). Neither the most forward
+    # torso point (on a mean body with a belly, the belly) nor the largest girth (it grows into the
+    # armpits) finds it.
+    bust_y = float(body[template.nipples, 1].mean())
+    waist_y = _scan_level(body, edges, axis(0), floor + 0.56 * stature, bust_y - 0.06 * stature, np.argmin)
     crotch_band = (np.abs(x) < 0.004) & (y > floor + 0.35 * stature) & (y < floor + 0.6 * stature)
     crotch = np.flatnonzero(crotch_band)[np.argmin(y[crotch_band])]
     hip_y = _scan_level(body, edges, axis(0), y[crotch] + 0.02 * stature, waist_y - 0.02 * stature, np.argmax,
@@ -166,7 +167,7 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
     ms = [
         Measurement("height", "vertical", "cm", "top of head to sole, vertical", "stature",
                     np.stack([np.arange(nb), np.arange(nb)]).astype(np.int32), -np.ones((2, nb))),
-        _girth("chest_girth", "horizontal convex-hull girth of the torso at the bust point level",
+        _girth("chest_girth", "horizontal convex-hull girth of the torso at the height of the bust points (nipples)",
                "chest girth / bust girth", body, edges, axis(bust_y), UP),
         _girth("waist_girth", "horizontal torso girth at the narrowest level between chest and hip",
                "waist girth", body, edges, axis(waist_y), UP),
