@@ -50,6 +50,11 @@ def join_chunks(text: bytes, blob: bytes | list) -> bytes:
                      struct.pack("<II", length + len(pad), _BIN), *pieces, pad])
 
 
+def _numbers(values: list[float]) -> str:
+    """A JSON array of floats: float repr is what json.dumps writes, at a tenth of its cost."""
+    return "[" + ",".join(map(repr, values)) + "]"
+
+
 @dataclass(frozen=True)
 class _Slot:
     start: int
@@ -105,12 +110,11 @@ class SkinnedGlbTemplate:
             cursor = slot.start + slot.length
         pieces.append(self._static(cursor, len(self.blob)))
         columns = np.ascontiguousarray(positions.T)  # 25x faster than reducing a [V, 3] array over axis 0
-        values = {"min": columns.min(axis=1).tolist(), "max": columns.max(axis=1).tolist(),
-                  "extras": _json_extras(extras)}
-        values.update((f"t{j}", row) for j, row in enumerate(offsets.tolist()))
+        values = {"min": _numbers(columns.min(axis=1).tolist()), "max": _numbers(columns.max(axis=1).tolist()),
+                  "extras": json.dumps(_json_extras(extras), separators=(",", ":"), sort_keys=True)}
+        values.update((f"t{j}", _numbers(row)) for j, row in enumerate(offsets.tolist()))
         parts = self._json_parts
-        text = "".join(part if i % 2 == 0 else json.dumps(values[part], separators=(",", ":"), sort_keys=True)
-                       for i, part in enumerate(parts))
+        text = "".join(part if i % 2 == 0 else values[part] for i, part in enumerate(parts))
         return join_chunks(text.encode(), pieces)
 
     def _static(self, start: int, end: int) -> memoryview:
