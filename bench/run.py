@@ -53,7 +53,7 @@ print(json.dumps({{"bodies": {count}, "population_s": t1 - t0, "pca_s": t2 - t1,
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_in_process(model_path: str, runs: int = 300) -> dict:
+def bench_in_process(model_path: str, runs: int = 1000) -> dict:
     """One body (refine + decode + GLB bytes) on one core, as a server worker makes it."""
     from threadpoolctl import threadpool_limits
 
