@@ -59,14 +59,6 @@ def _segments(assets: Assets) -> tuple[np.ndarray, tuple[str, ...]]:
     return np.argmax(w, axis=1).astype(np.int16), bones
 
 
-def _nipples(assets: Assets) -> np.ndarray:
-    """The bust points: the two vertices MakeHuman's nipple-point target moves the most (one a side)."""
-    idx, delta = assets.target("breast/nipple-point-incr")
-    order = idx[np.argsort(-np.linalg.norm(delta, axis=1))]
-    x = assets["vertices_dm"][order, 0]
-    return np.array([order[np.flatnonzero(x > 0)[0]], order[np.flatnonzero(x < 0)[0]]], dtype=np.int32)
-
-
 def build_template(assets: Assets) -> Template:
     quads = assets["body_quads"]
     triangles, split_vertex, split_uv, split_triangles = _split_uv_seams(quads, assets["body_quad_uvs"], assets["uvs"])
@@ -83,7 +75,7 @@ def build_template(assets: Assets) -> Template:
         joint_groups=groups,
         segments=segments,
         segment_names=segment_names,
-        nipples=_nipples(assets),
+        nipples=assets["landmark_nipples"],
     )
 
 
