@@ -138,6 +138,9 @@ class ReducedMeasurements:
         if m.kind == "girth":
             p2 = self._points(m, w) @ m.axes.T
             return float(M._hull_edges(p2)[3].sum() * M.M_TO_CM)
+        if m.kind == "mass":
+            c0, c1, c2, c3 = self._mass
+            return float(c0 + c1 @ w + w @ (c2 + c3 @ w) @ w)
         return self.value_and_grad(name, w)[0]
 
     def values(self, w: np.ndarray) -> dict[str, float]:
