@@ -239,34 +239,46 @@ paths:
               type: object
               required:
               - file
+              additionalProperties: false
               properties:
                 file:
                   type: string
                   format: binary
                   description: A BVH file (at most 16777216 bytes).
                 fps:
+                  default: 30.0
+                  description: Frame rate the clip is resampled to (frames per second).
+                  exclusiveMinimum: 0
+                  maximum: 240.0
                   type: number
-                  default: 30
                 start:
+                  description: 'First second of the clip to use (default: its start).'
+                  minimum: 0
                   type: number
                 end:
+                  description: 'Last second of the clip to use (default: its end).'
+                  exclusiveMinimum: 0
                   type: number
                 in_place:
-                  type: boolean
                   default: false
+                  description: Remove the horizontal root motion (walk on the spot).
+                  type: boolean
                 format:
-                  type: string
+                  default: glb
+                  description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:
+                    numpy arrays of the joint tracks.'
                   enum:
                   - glb
                   - npz
-                  default: glb
-                rig:
                   type: string
+                rig:
+                  description: 'Skeleton to animate (default: the body''s own rig).'
                   enum:
                   - game_engine
                   - mixamo
                   - cmu_mb
                   - default
+                  type: string
   /jobs/{job_id}:
     get:
       tags:

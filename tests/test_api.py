@@ -436,3 +436,15 @@ def test_serve_refuses_missing_manifest(tmp_path, capsys):
     r = subprocess.run([sys.executable, "-m", "service", "serve", "--model", str(tmp_path)], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "manifest" in r.stderr
+
+
+def test_method_not_allowed_lists_every_method_of_the_path(server):
+    """Schemathesis found Starlette's 405 naming only the first route's methods."""
+    r = server.client.request("OPTIONS", "/jobs/" + "0" * 32)
+    assert r.status_code == 405
+    assert {"GET", "DELETE"} <= {m.strip() for m in r.headers["allow"].split(",")}
+
+
+def test_strict_must_be_a_boolean(server):
+    r = server.client.post("/bodies", json={"measurements": {"height": 170.0}, "strict": 0})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "strict"

@@ -119,6 +119,22 @@ class AnimationRequest(BaseModel):
         None, description="Skeleton to animate (default: the body's own rig).")
 
 
+def _form_fields() -> dict:
+    """The multipart form fields: AnimationRequest's options with the same constraints (one source)."""
+    props = AnimationRequest.model_json_schema()["properties"]
+    fields = {}
+    for name in ("fps", "start", "end", "in_place", "format", "rig"):
+        spec = dict(props[name])
+        spec.pop("title", None)
+        choices = [s for s in spec.pop("anyOf", []) if s.get("type") != "null"]
+        if choices:  # optional fields: a form omits them rather than sending null
+            spec.update(choices[0])
+        if spec.get("default", 0) is None:
+            del spec["default"]
+        fields[name] = spec
+    return fields
+
+
 class JobLinks(BaseModel):
     self: str = Field(description="This job: `/jobs/{job_id}`.")
     result: str = Field(description="The animation once `status` is `done`: `/animations/{job_id}.{format}`.")
@@ -437,13 +453,11 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
                                 "options": {"summary": "All options", "value": {
                                     "clip": "run", "fps": 24, "start": 0.5, "end": 2.5, "in_place": True,
                                     "format": "npz", "rig": "mixamo"}}}},
-            MULTIPART: {"schema": {"type": "object", "required": ["file"], "properties": {
+            MULTIPART: {"schema": {"type": "object", "required": ["file"], "additionalProperties": False,
+                                   "properties": {
                 "file": {"type": "string", "format": "binary", "description": f"A BVH file (at most "
                                                                                 f"{MAX_UPLOAD_BYTES} bytes)."},
-                "fps": {"type": "number", "default": 30}, "start": {"type": "number"}, "end": {"type": "number"},
-                "in_place": {"type": "boolean", "default": False},
-                "format": {"type": "string", "enum": list(FORMATS), "default": "glb"},
-                "rig": {"type": "string", "enum": list(RIG_NAMES)}}}}}}},
+                **_form_fields()}}}}}},
         responses={
             202: {"description": "Queued (or joined the identical job in flight).",
                   "headers": {"Location": {"description": "`/jobs/{job_id}`", "schema": {"type": "string"}}}},

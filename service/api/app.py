@@ -139,7 +139,8 @@ class BodyRequest(BaseModel):
     solver: SolverName = Field(
         DEFAULT_SOLVER, description="`refine`: exact (Gauss-Newton on the measurements, within 2 mm / 0.1 kg); "
                                     "`forest` / `linear`: the regression maps alone (need a full input set).")
-    strict: bool = Field(False, description="Refuse (422) instead of warning when a measurement cannot be met.")
+    strict: bool = Field(False, strict=True,
+                         description="Refuse (422) instead of warning when a measurement cannot be met.")
 
 
 class Links(BaseModel):
