@@ -101,3 +101,24 @@ def test_stages_are_cached(small_model_dir, tmp_path):
     assert first["model_version"] == second["model_version"]
     timings = json.loads((out / "timings.json").read_text())
     assert timings["samples"] < 1.0 and timings["forest"] < 1.0
+
+
+def test_train_on_a_scan_folder(small_model, tmp_path):
+    """`bodies train --scans DIR`: registered meshes (here, bodies of the small model, in mm) train a model."""
+    import trimesh
+
+    from service.body.template import load_template
+    from service.training.train import TrainConfig, train
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    rng = np.random.default_rng(7)
+    for i in range(6):
+        body = small_model.decode(rng.standard_normal(small_model.k))
+        trimesh.Trimesh(body * 1000.0, load_template().triangles, process=False).export(scans / f"s{i}.ply")
+    cfg = TrainConfig(scans=str(scans), samples=300, test_targets=0, trees=2, depth=4, min_leaf=30, report=False)
+    manifest = train(tmp_path / "mine", cfg)
+    assert manifest["components"] == 5 and manifest["template_vertex_count"] == 19158
+    model = BodyModel.load(tmp_path / "mine")
+    sol = model.solve({"height": float(np.mean(model.ranges["height"]))}, validate=False)
+    assert not sol.unmet
