@@ -206,6 +206,8 @@ def test_request_validation(client, body_id, walk_bvh, mocap_dir):
     long_clip = (mocap_dir / "cmu_01_01.bvh").read_bytes()  # 22.9 s; the NPZ frame limit is checked before queuing
     p = assert_problem(upload(client, body_id, long_clip, format="npz", fps=120), 422)
     assert p["errors"][0]["field"] == "fps" and "NPZ" in p["detail"]
+    p = assert_problem(animate(client, body_id, clip="walk", fps=0.00004), 422)  # rounds to 0 in the job
+    assert p["errors"][0]["field"] == "fps"
     p = assert_problem(animate(client, body_id, clip="walk", format="fbx"), 422)
     assert p["errors"][0]["allowed"] == ["glb", "npz"]
     assert_problem(upload(client, body_id, walk_bvh, clip="walk"), 422)

@@ -448,3 +448,11 @@ def test_method_not_allowed_lists_every_method_of_the_path(server):
 def test_strict_must_be_a_boolean(server):
     r = server.client.post("/bodies", json={"measurements": {"height": 170.0}, "strict": 0})
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "strict"
+
+
+def test_unknown_methods_do_not_grow_the_metrics(server):
+    """Methods the HTTP parser accepts but no route knows (WebDAV's, say) share one label."""
+    for method in ("PROPFIND", "MKCOL", "LOCK"):
+        assert server.client.request(method, "/healthz").status_code == 405
+    text = server.client.get("/metrics").text
+    assert "PROPFIND" not in text and "MKCOL" not in text and 'method="OTHER"' in text

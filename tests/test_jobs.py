@@ -14,7 +14,7 @@ import pytest
 
 from service.motion.bvh import BvhError
 from service.motion.jobs import (CANCELLED, DONE, FAILED, QUEUED, RUNNING, JobFinished, JobManager, JobNotFound,
-                                 QueueFull, canonical_options, job_id)
+                                 ORPHAN_MARGIN_S, QueueFull, canonical_options, job_id)
 
 VERTS = np.arange(12, dtype=float).reshape(4, 3)
 OPTS = {"fps": 30, "format": "glb"}
@@ -218,6 +218,20 @@ def test_restart_keeps_results_and_reruns_unfinished(managers):
     rerun = m2.wait(running.id)
     assert rerun.state == DONE and rerun.attempts == 2
     assert m2.wait(queued.id).state == DONE
+
+
+def test_job_of_a_manager_on_another_host_is_requeued_after_its_timeout(managers):
+    """A recreated container has a new hostname: its old manager cannot be asked, so a job it claimed
+    longer ago than the timeout (plus a margin) goes back to the queue."""
+    m1 = managers()
+    job, _ = submit(m1, "sleep=30")
+    wait_state(m1, job.id, RUNNING)
+    m1.close()
+    with m1.store.transaction() as con:
+        con.execute("UPDATE jobs SET owner = 'gone-host:1:token', started = ? WHERE id = ?",
+                    (time.time() - m1.job_timeout_s - ORPHAN_MARGIN_S - 1, job.id))
+    m2 = managers(work=quick_work)
+    assert m2.wait(job.id).state == DONE
 
 
 def test_lost_result_file_reruns(managers):

@@ -47,7 +47,7 @@ from service.api.problems import ProblemError
 from service.motion.bvh import MIB, BvhError, BvhLimits, parse_bvh
 from service.motion.clips import CLIP_ID, ClipLibrary, default_library_dir
 from service.motion.jobs import (CANCELLED, DONE, FAILED, FORMATS, JOB_PROBLEMS, QUEUED, RUNNING, STATES, Job,
-                                 JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull)
+                                 JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull, canonical_options)
 from service.rig.rig import RIG_NAMES
 
 MAX_UPLOAD_BYTES = 16 * MIB  # uploaded BVH files (the whole multipart request)
@@ -382,8 +382,10 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
                              "allowed": [JSON, MULTIPART]}], headers={"Accept-Post": f"{JSON}, {MULTIPART}"})
 
     def clip_duration(data: bytes, clip_id: str | None) -> float:
-        if clip_id is not None and clip_id in durations:
-            return durations[clip_id]
+        # Keyed by content, not id: `bodies clips import` may replace a clip under the same id.
+        key = hashlib.sha256(data).hexdigest() if clip_id is not None else None
+        if key is not None and key in durations:
+            return durations[key]
         try:
             motion = parse_bvh(data, limits=UPLOAD_LIMITS)
         except BvhError as exc:
@@ -392,12 +394,16 @@ def animation_router(service, manager: JobManager, library: ClipLibrary) -> APIR
                 entry["line"] = exc.line
             raise ProblemError(422, "invalid-bvh", str(exc), [entry]) from None
         duration = motion.num_frames * motion.frame_time
-        if clip_id is not None:
-            durations[clip_id] = duration
+        if key is not None:
+            durations[key] = duration
         return duration
 
     def check_range(options: AnimationRequest, duration: float) -> None:
-        start, end = options.start, options.end
+        """Checks on the options as the job will see them (rounded to 1e-4, like the job id)."""
+        rounded = canonical_options(options.fps, options.start, options.end, options.in_place, options.format)
+        if rounded["fps"] <= 0:
+            raise invalid("fps", f"{options.fps:g} fps rounds to 0 (the job takes fps to 1e-4)", min=0.0001)
+        start, end = rounded["start"], rounded["end"]
         if start is not None and start >= duration:
             raise invalid("start", f"{start:g} s is not before the end of the clip ({duration:.3f} s)",
                           min=0.0, max=round(duration, 4), unit="s")

@@ -10,6 +10,7 @@ import threading
 from collections import defaultdict
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
 BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
 
@@ -31,6 +32,7 @@ class Metrics:
         self.in_flight = 0
 
     def observe(self, method: str, route: str, status: int, seconds: float) -> None:
+        method = method if method in KNOWN_METHODS else "OTHER"  # clients may send any token: bounded labels
         with self._lock:
             self.requests[(method, route, str(status))] += 1
             h = self.latency.setdefault((method, route), [0] * len(BUCKETS) + [0.0, 0])

@@ -94,8 +94,8 @@ class BodyModel:
                 for kind in ("forest", "linear") for name in self.input_sets}
 
     def regress(self, kind: str, targets: dict[str, float]) -> np.ndarray | None:
-        """Weights from the forest or linear map of the smallest input set that covers exactly
-        the given measurements' subset; None when no input set is fully given."""
+        """Weights from the forest or linear map of the largest input set whose measurements are
+        all given; None when no input set is fully given."""
         for name, inputs in sorted(self.input_sets.items(), key=lambda kv: -len(kv[1])):
             if all(i in targets for i in inputs):
                 x = np.array([[targets[i] for i in inputs]])

@@ -488,6 +488,7 @@ def execute_job(work: Callable | str, task: dict) -> dict:
 
 _LIVE: set[str] = set()  # owner tokens of the managers running in this process
 _HOST = socket.gethostname()
+ORPHAN_MARGIN_S = 60.0  # beyond its timeout, a running job's owner must have killed it
 
 
 def _owner_alive(owner: str | None) -> bool:
@@ -597,6 +598,7 @@ class JobManager:
             if self.store.exists():
                 self.store.init()
                 self._recover()
+                self._sweep_partial_results()
             self._thread = threading.Thread(target=self._loop, name="animation-jobs", daemon=True)
             self._started = True
             self._thread.start()
@@ -624,11 +626,27 @@ class JobManager:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def _sweep_partial_results(self) -> None:
+        """Half-written results older than any job may run (left by workers killed mid-write)."""
+        stale_before = time.time() - self.job_timeout_s - ORPHAN_MARGIN_S
+        for part in (self.store.results / ".tmp").glob("*.part"):
+            try:
+                if part.stat().st_mtime < stale_before:
+                    part.unlink(missing_ok=True)
+            except FileNotFoundError:
+                pass
+
     def _recover(self) -> None:
-        """`running` jobs of managers that are gone go back to the queue (they keep their turn)."""
+        """`running` jobs of managers that are gone go back to the queue (they keep their turn).
+
+        A manager on another host cannot be asked whether it lives (a recreated container has a new
+        hostname); a job claimed longer ago than the timeout plus a margin is orphaned all the same,
+        since a live owner would have killed it by then."""
+        stale_before = time.time() - self.job_timeout_s - ORPHAN_MARGIN_S
         with self.store.read() as con:
-            rows = con.execute("SELECT id, owner FROM jobs WHERE state = 'running'").fetchall()
-        orphans = [(row["id"], row["owner"]) for row in rows if not _owner_alive(row["owner"])]
+            rows = con.execute("SELECT id, owner, started FROM jobs WHERE state = 'running'").fetchall()
+        orphans = [(row["id"], row["owner"]) for row in rows
+                   if not _owner_alive(row["owner"]) or (row["started"] or 0) < stale_before]
         if not orphans:
             return
         with self.store.transaction() as con:
@@ -852,6 +870,8 @@ class JobManager:
             result = future.result()
         except BrokenProcessPool:
             self._stop_slot(slot)  # this slot only: a fresh executor next time
+            for part in (self.store.results / ".tmp").glob(f"{jid}.*.part"):  # a killed worker's half-written result
+                part.unlink(missing_ok=True)
             if outcome == "timeout":
                 self._fail(jid, problem("job-timed-out", 504, f"the animation took longer than "
                                         f"{self.job_timeout_s:g} s and was stopped", jid))
