@@ -456,3 +456,13 @@ def test_unknown_methods_do_not_grow_the_metrics(server):
         assert server.client.request(method, "/healthz").status_code == 405
     text = server.client.get("/metrics").text
     assert "PROPFIND" not in text and "MKCOL" not in text and 'method="OTHER"' in text
+
+
+def test_head_answers_like_get_without_a_body(server, body):
+    get = server.client.get(body["links"]["glb"])
+    head = server.client.head(body["links"]["glb"])
+    assert head.status_code == 200 and head.content == b""
+    assert head.headers["etag"] == get.headers["etag"]
+    assert head.headers["content-length"] == str(len(get.content))
+    cached = server.client.head(body["links"]["glb"], headers={"If-None-Match": get.headers["etag"]})
+    assert cached.status_code == 304

@@ -456,10 +456,17 @@ class RequestContext:
         metrics = self.service.metrics
         metrics.in_flight += 1
 
+        method = scope.get("method", "")
+        head = method == "HEAD"
+        if head:  # served as GET (same headers, ETag and 304s), body dropped below: caches probe with HEAD
+            scope = {**scope, "method": "GET"}
+
         async def send_wrapper(message):
             if message["type"] == "http.response.start":
                 state["status"], state["started"] = message["status"], True
                 MutableHeaders(scope=message)["X-Request-Id"] = request_id
+            elif head and message["type"] == "http.response.body":
+                message = {**message, "body": b""}
             await send(message)
 
         path = scope.get("path", "")
@@ -480,9 +487,9 @@ class RequestContext:
             metrics.in_flight -= 1
             seconds = time.perf_counter() - start
             route = getattr(scope.get("route"), "path", None) or scope.get("route_label", "unmatched")
-            metrics.observe(scope.get("method", ""), route, state["status"], seconds)
+            metrics.observe(method, route, state["status"], seconds)
             log.info("request", extra={"fields": {
-                "event": "request", "method": scope.get("method"), "path": path, "route": route,
+                "event": "request", "method": method, "path": path, "route": route,
                 "status": state["status"], "latency_ms": round(seconds * 1000, 2), "request_id": request_id}})
 
     async def _checked_body(self, scope, receive, headers: Headers, request_id: str):

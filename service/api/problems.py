@@ -165,7 +165,10 @@ def _allowed_methods(request: Request) -> list[str]:
     """Every method some route fully serves at this path (Starlette's 405 names only the first
     route's). Probed through `matches`, which also sees into included routers."""
     routes = request.app.router.routes
-    return [m for m in METHODS if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes)]
+    allowed = {m for m in METHODS if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes)}
+    if "GET" in allowed:
+        allowed.add("HEAD")  # the request middleware serves HEAD as GET without the body
+    return [m for m in METHODS if m in allowed]
 
 
 def install_handlers(app: FastAPI) -> None:
