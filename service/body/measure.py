@@ -72,16 +72,33 @@ def _hull_edges(p2: np.ndarray):
     return sup, nxt, d, length
 
 
+def hull_perimeter(p2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Perimeter [...] of the convex hull of points [..., P, 2] and its gradient [..., P, 2]
+    (each hull edge pulls its two ends along its direction). Shared by the vertex-space and the
+    weight-space (refinement) forms of every girth."""
+    sup, nxt, d, length = _hull_edges(p2)
+    u = np.where(length[..., None] > 1e-12, d / np.maximum(length, 1e-12)[..., None], 0.0)
+    return length.sum(axis=-1), _scatter_rows(nxt, u, p2.shape) - _scatter_rows(sup, u, p2.shape)
+
+
+def polyline_length(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Length [...] of the polyline through points [..., P, 3] and its gradient [..., P, 3]."""
+    d = np.diff(p, axis=-2)
+    length = np.linalg.norm(d, axis=-1)
+    u = d / np.maximum(length, 1e-12)[..., None]
+    g = np.zeros(p.shape)
+    g[..., 1:, :] += u
+    g[..., :-1, :] -= u
+    return length.sum(axis=-1), g
+
+
 def girth_value(m: Measurement, vertices: np.ndarray) -> np.ndarray:
     p2 = m.points(vertices) @ m.axes.T
     return _hull_edges(p2)[3].sum(axis=-1) * M_TO_CM
 
 
 def girth_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:
-    p2 = m.points(vertices) @ m.axes.T
-    sup, nxt, d, length = _hull_edges(p2)
-    u = np.where(length[..., None] > 1e-12, d / np.maximum(length, 1e-12)[..., None], 0.0)
-    g2 = _scatter_rows(nxt, u, p2.shape) - _scatter_rows(sup, u, p2.shape)
+    _, g2 = hull_perimeter(m.points(vertices) @ m.axes.T)
     return (g2 @ m.axes * M_TO_CM)[..., None, :] * m.w[..., None]
 
 
@@ -121,17 +138,11 @@ def vertical_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:
 
 
 def path_value(m: Measurement, vertices: np.ndarray) -> np.ndarray:
-    p = m.points(vertices)
-    return np.linalg.norm(np.diff(p, axis=-2), axis=-1).sum(axis=-1) * M_TO_CM
+    return polyline_length(m.points(vertices))[0] * M_TO_CM
 
 
 def path_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:
-    p = m.points(vertices)
-    d = np.diff(p, axis=-2)
-    u = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-    g = np.zeros(p.shape)
-    g[..., 1:, :] += u
-    g[..., :-1, :] -= u
+    _, g = polyline_length(m.points(vertices))
     return (g * M_TO_CM)[..., None, :] * m.w[..., None]
 
 

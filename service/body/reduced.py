@@ -113,20 +113,10 @@ class ReducedMeasurements:
         p = self._points(m, w)
         _, _, flat_b = self._affine[name]
         if m.kind == "girth":
-            p2 = p @ m.axes.T
-            sup, nxt, d, length = M._hull_edges(p2)
-            u = np.where(length[:, None] > 1e-12, d / np.maximum(length, 1e-12)[:, None], 0.0)
-            n = len(p2)
-            g2 = np.stack([np.bincount(nxt, u[:, c], n) - np.bincount(sup, u[:, c], n) for c in range(2)], axis=1)
-            gp = g2 @ m.axes
-            return float(length.sum() * M.M_TO_CM), (gp.reshape(-1) @ flat_b) * M.M_TO_CM
-        d = np.diff(p, axis=0)
-        length = np.linalg.norm(d, axis=1)
-        u = d / np.maximum(length, 1e-12)[:, None]
-        gp = np.zeros_like(p)
-        gp[1:] += u
-        gp[:-1] -= u
-        return float(length.sum() * M.M_TO_CM), (gp.reshape(-1) @ flat_b) * M.M_TO_CM
+            perimeter, g2 = M.hull_perimeter(p @ m.axes.T)
+            return float(perimeter * M.M_TO_CM), ((g2 @ m.axes).reshape(-1) @ flat_b) * M.M_TO_CM
+        length, gp = M.polyline_length(p)
+        return float(length * M.M_TO_CM), (gp.reshape(-1) @ flat_b) * M.M_TO_CM
 
     def evaluate(self, w: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
         out = [self.value_and_grad(n, w) for n in names]
