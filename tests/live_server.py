@@ -59,6 +59,17 @@ class LiveServer:
             time.sleep(0.1)
         pytest.fail(f"server not ready after {timeout} s:\n{self.log_path.read_text()[-3000:]}")
 
+    def __enter__(self) -> "LiveServer":
+        try:
+            self.wait_ready()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
     def stop(self) -> None:
         self.client.close()
         self.proc.send_signal(self.stop_signal)

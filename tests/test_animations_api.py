@@ -58,12 +58,8 @@ def paths(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="module")
 def server(small_model_dir, paths):
-    srv = Server(small_model_dir, paths["data"], paths["log"])
-    try:
-        srv.wait_ready()
+    with Server(small_model_dir, paths["data"], paths["log"]) as srv:
         yield srv
-    finally:
-        srv.stop()
 
 
 @pytest.fixture(scope="module")

@@ -25,12 +25,8 @@ IMMUTABLE = "public, max-age=31536000, immutable"
 
 @pytest.fixture(scope="module")
 def server(small_model_dir, tmp_path_factory):
-    srv = LiveServer(small_model_dir, tmp_path_factory.mktemp("api") / "server.log")
-    try:
-        srv.wait_ready()
+    with LiveServer(small_model_dir, tmp_path_factory.mktemp("api") / "server.log") as srv:
         yield srv
-    finally:
-        srv.stop()
 
 
 @pytest.fixture(scope="module")
