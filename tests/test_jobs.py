@@ -104,6 +104,11 @@ def test_runs_in_a_worker_process_and_dedups(managers):
     assert done.meta["frames"] == 10 and done.meta["fps"] == 30.0 and done.meta["bytes"] == path.stat().st_size
     assert done.meta["mapping"] == {"Hips": "pelvis", "rig": "game_engine"}
     assert done.media_type == "model/gltf-binary" and done.attempts == 1
+    # Inputs go once the job is finished: just after its state is committed (a crash in between
+    # must leave a re-runnable job), so a reader can briefly see `done` with them still there.
+    deadline = time.monotonic() + 5
+    while (m.data_dir / "inputs" / job.id).exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert not (m.data_dir / "inputs" / job.id).exists(), "inputs are removed once finished"
     reused, created3 = submit(m, "sleep=0.2")
     assert reused.id == job.id and not created3 and reused.state == DONE
