@@ -86,7 +86,7 @@ def _direction_error(data: bytes, motion, clip: str, first: int) -> dict:
 
 
 def _clip_figures(vertices: np.ndarray, path: Path, repeats: int) -> dict:
-    from service.motion.animate import AnimationOptions, animate_body
+    from service.assembly.animate import AnimationOptions, animate_body
     from service.motion.bvh import parse_bvh
     from service.motion.match import match_skeleton
     from service.motion.retarget import RetargetOptions, retarget, target_from_body

@@ -62,7 +62,7 @@ def bench_in_process(model_path: str, runs: int = 1000) -> dict:
 
 
 def _in_process(model_path: str, runs: int) -> dict:
-    from service.body.export import body_glb
+    from service.assembly.body_glb import body_glb
     from service.body.model import BodyModel
 
     model = BodyModel.load(model_path)

@@ -157,7 +157,7 @@ def solution_json(targets: dict, sol) -> dict:
 def _write_body(vertices: np.ndarray, output: str, rig: str) -> None:
     suffix = Path(output).suffix.lower()
     if suffix == ".glb":
-        from service.body.export import body_glb
+        from service.assembly.body_glb import body_glb
 
         Path(output).write_bytes(body_glb(vertices, rig))
         return

@@ -25,7 +25,7 @@ SLOW_FPS, CRASH_FPS, RESTART_FPS = 1.5, 2.5, 3.5
 
 def api_work(vertices, rig, bvh, options, progress=None):
     """The server's work function: the real `animate_body`, stalled or crashed by `options.fps`."""
-    from service.motion.animate import animate_body
+    from service.assembly.animate import animate_body
 
     fps = float(options.fps)
     if fps in (SLOW_FPS, RESTART_FPS):

@@ -13,7 +13,7 @@ from gltf_validator import assert_valid
 from scipy.spatial.transform import Rotation
 
 from service.body.assets import BODY_VERTEX_COUNT
-from service.body.export import body_glb, body_mesh, vertex_normals
+from service.assembly.body_glb import body_glb, body_mesh, vertex_normals
 from service.body.template import load_template
 from service.gltf import Animation, forward_kinematics_glb, read_glb_skinned
 from service.rig import RIG_NAMES, load_rig

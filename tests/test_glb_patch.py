@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from gltf_validator import assert_valid
 
-from service.body.export import body_glb, body_mesh
+from service.assembly.body_glb import body_glb, body_mesh
 from service.gltf.writer import read_glb_skinned, write_glb
 
 

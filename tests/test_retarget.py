@@ -16,7 +16,7 @@ import pytest
 from gltf_validator import assert_valid
 from service.gltf.writer import forward_kinematics_glb, read_glb_skinned
 from service.motion import quat
-from service.motion.animate import MAX_NPZ_FRAMES, AnimationOptions, animate_body
+from service.assembly.animate import MAX_NPZ_FRAMES, AnimationOptions, animate_body
 from service.motion.bvh import BvhError, forward_kinematics, parse_bvh
 from service.motion.match import MatchError, match_skeleton
 from service.motion.retarget import RetargetOptions, retarget, target_from_body

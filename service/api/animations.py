@@ -280,7 +280,7 @@ def _id_param():  # a fresh one per route: FastAPI binds a parameter object to i
 
 def _npz_frame_limit() -> int | None:
     try:
-        from service.motion.animate import MAX_NPZ_FRAMES
+        from service.assembly.animate import MAX_NPZ_FRAMES
     except ImportError:
         return None
     return int(MAX_NPZ_FRAMES)

@@ -324,7 +324,7 @@ class Service:
         self.compute_lock = threading.Lock()
 
     def load(self) -> None:
-        from service.body.export import body_glb
+        from service.assembly.body_glb import body_glb
         from service.body.model import BodyModel
 
         t0 = time.perf_counter()
@@ -406,7 +406,7 @@ class Service:
         key = (body["id"], rig)
         cached = self.glbs.get(key)
         if cached is None:
-            from service.body.export import body_glb
+            from service.assembly.body_glb import body_glb
 
             extras = {"semantic_bodies": {"id": body["id"], "model_version": body["model_version"],
                                           "requested": body["requested"], "achieved": body["achieved"],

@@ -61,7 +61,7 @@ QUEUE_ENV = "BODIES_ANIMATION_QUEUE"
 TIMEOUT_ENV = "BODIES_ANIMATION_TIMEOUT"
 DEFAULT_MAX_QUEUED = 64
 DEFAULT_TIMEOUT_S = 600.0
-DEFAULT_WORK = "service.motion.animate:animate_body"
+DEFAULT_WORK = "service.assembly.animate:animate_body"
 FORMATS = {"glb": "model/gltf-binary", "npz": "application/x-npz"}
 ID_CHARS = 32
 
@@ -416,7 +416,7 @@ class _Progress:
 
 def _make_options(options: dict):
     try:
-        from service.motion.animate import AnimationOptions
+        from service.assembly.animate import AnimationOptions
     except ImportError:
         from types import SimpleNamespace
 

@@ -110,7 +110,7 @@ def animate_body(
 
 
 def _glb(vertices: np.ndarray, rig: str, clip: Retargeted, mapping: dict[str, str | None]) -> bytes:
-    from service.body.export import body_glb
+    from service.assembly.body_glb import body_glb
     from service.gltf.writer import Animation
 
     animation = Animation(

@@ -1,0 +1,64 @@
+"""Every `BODIES_*` setting of the service, read from the environment in this one place.
+
+`Settings()` reads the environment (and nothing else reads it); the command line and the API
+build one and pass what each part needs as plain arguments, so worker processes get their
+settings as an argument, never through the environment. The README's settings table lists the
+same fields (a test checks it).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_WORK = "service.assembly.animate:animate_body"
+
+
+def _cores() -> int:
+    """CPUs this process may run on (the container's share, not the host's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+class Settings(BaseSettings):
+    """The service's configuration: each field is the environment variable `BODIES_<FIELD>`."""
+
+    model_config = SettingsConfigDict(env_prefix="BODIES_", frozen=True, extra="ignore")
+
+    cache: Path = Field(default_factory=lambda: Path.home() / ".cache" / "semantic-bodies",
+                        description="where `bodies assets` keeps the MakeHuman wheel and its parsed cache")
+    model: Path = Field(Path("model_store/default"), description="the trained model folder the API serves")
+    data: Path = Field(Path("data"), description="job store, animation inputs and results (SQLite + files)")
+    clips: Path | None = Field(None, description="the clip library folder (default: `<data>/clips`)")
+    animation_workers: int = Field(default_factory=_cores, ge=1,
+                                   description="animation worker processes per API process (default: one per core)")
+    animation_queue: int = Field(64, ge=1, description="queued animation jobs at most; more are answered 429")
+    animation_timeout: float = Field(600.0, gt=0, description="seconds one animation job may run before it fails")
+    animation_work: str = Field(DEFAULT_WORK, description="`module:function` that computes an animation (tests swap it)")
+
+    @field_validator("animation_work")
+    @classmethod
+    def _work_reference(cls, value: str) -> str:
+        module, sep, name = value.partition(":")
+        if not (module and sep and name):
+            raise ValueError(f"must be 'module:function', got {value!r}")
+        return value
+
+    @property
+    def clips_dir(self) -> Path:
+        """The clip library folder: `clips` if set, else `<data>/clips`."""
+        return self.clips if self.clips is not None else self.data / "clips"
+
+
+def export_model_path(model: str | Path) -> None:
+    """Hand the model folder to uvicorn's worker processes, which build their app from `Settings()`
+    (uvicorn's `--factory` takes no arguments, so the environment is the only way in)."""
+    os.environ["BODIES_MODEL"] = str(Path(model).resolve())
+
+
+__all__ = ["Settings", "DEFAULT_WORK", "export_model_path"]
