@@ -388,9 +388,7 @@ class Service:
                       for n, r in sol.unmet.items()]
             raise ProblemError(422, "unmet-measurements",
                                f"strict request: {', '.join(sol.unmet)} cannot be met by a plausible body", errors)
-        from service.cli import solution_json
-
-        data = solution_json(targets, sol)
+        data = sol.report(targets)
         data["residuals"] = {k: v + 0.0 for k, v in data["residuals"].items()}  # no -0.0
         data["plausibility"]["radius"] = round(float(model.manifest["plausible_radius"]), 4)
         body = {"id": body_id, "model_version": model.version, **data,

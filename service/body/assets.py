@@ -33,6 +33,7 @@ TARGET_FAMILIES = (
 )
 BODY_VERTEX_COUNT = 13380
 TOTAL_VERTEX_COUNT = 19158
+DM_TO_M = 0.1  # MakeHuman models in decimetres; everything here is metres
 
 
 class AssetError(RuntimeError):
@@ -228,6 +229,17 @@ class Assets:
     def __getitem__(self, key: str) -> np.ndarray:
         return self.arrays[key]
 
+    def base_vertices(self) -> np.ndarray:
+        """MakeHuman's base mesh [19158, 3] in metres, as modelled (origin near the groin)."""
+        return self.arrays["vertices_dm"] * DM_TO_M
+
+    def standing_base_vertices(self) -> np.ndarray:
+        """The base mesh in metres standing on y = 0 (its lowest body vertex on the floor): the
+        reference body of the rigs, the population and the measurement definitions."""
+        base = self.base_vertices()
+        base[:, 1] -= base[:BODY_VERTEX_COUNT, 1].min()
+        return base
+
     @property
     def target_names(self) -> list[str]:
         return [str(n) for n in self.arrays["target_names"]]
@@ -236,7 +248,7 @@ class Assets:
         """(vertex indices, offsets in metres) of one sparse target."""
         i = self._target_index()[name]
         lo, hi = self.arrays["target_offsets"][i : i + 2]
-        return self.arrays["target_indices"][lo:hi], self.arrays["target_deltas_dm"][lo:hi].astype(np.float64) * 0.1
+        return self.arrays["target_indices"][lo:hi], self.arrays["target_deltas_dm"][lo:hi].astype(np.float64) * DM_TO_M
 
     @lru_cache(maxsize=1)
     def _target_index(self) -> dict[str, int]:

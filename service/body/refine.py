@@ -29,6 +29,16 @@ class Solution:
     unmet: dict[str, float]  # measurement -> residual beyond tolerance
     iterations: int
 
+    def report(self, requested: dict[str, float]) -> dict:
+        """The solution as the API and `bodies make` print it (rounded to what a tape resolves)."""
+        return {
+            "requested": requested,
+            "achieved": {k: round(v, 4) for k, v in self.achieved.items()},
+            "residuals": {k: round(v, 5) for k, v in self.residuals.items()},
+            "plausibility": {"mahalanobis": round(self.mahalanobis, 4)},
+            "warnings": [f"{k} not met by {v:+.2f}" for k, v in self.unmet.items()],
+        }
+
 
 def refine(reduced: ReducedMeasurements, targets: dict[str, float], start: np.ndarray, radius: float,
            max_iter: int = 12) -> Solution:

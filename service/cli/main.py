@@ -134,24 +134,14 @@ def _cmd_make(args) -> int:
         errors = exc.errors if isinstance(exc, RequestError) else [{"field": "measurements", "reason": str(exc)}]
         print(json.dumps({"errors": errors}, indent=2), file=sys.stderr)
         return 2
-    report = solution_json(targets, sol)
+    report = sol.report(targets)
     if args.strict and sol.unmet:
-        print(json.dumps({"errors": [{"field": f"measurements.{w.split()[0]}", "reason": w}
-                                     for w in report["warnings"]], **report}, indent=2), file=sys.stderr)
+        print(json.dumps({"errors": [{"field": f"measurements.{name}", "reason": f"not met by {r:+.2f}"}
+                                     for name, r in sol.unmet.items()], **report}, indent=2), file=sys.stderr)
         return 3
     _write_body(model.decode(sol.weights), args.output, args.rig)
     print(json.dumps(report, indent=2))
     return 0
-
-
-def solution_json(targets: dict, sol) -> dict:
-    return {
-        "requested": targets,
-        "achieved": {k: round(v, 4) for k, v in sol.achieved.items()},
-        "residuals": {k: round(v, 5) for k, v in sol.residuals.items()},
-        "plausibility": {"mahalanobis": round(sol.mahalanobis, 4)},
-        "warnings": [f"{k} not met by {v:+.2f}" for k, v in sol.unmet.items()],
-    }
 
 
 def _write_body(vertices: np.ndarray, output: str, rig: str) -> None:

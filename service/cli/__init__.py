@@ -1,0 +1,1 @@
+"""The `bodies` command line: `service.cli.main:main`."""
