@@ -40,7 +40,7 @@ from service.body.template import load_template
 from service.training.pca import fit_pca
 from service.training.population import sample_population
 t0 = time.perf_counter()
-a = load_assets(); t = load_template(); base = t.base_vertices.copy(); base[:, 1] -= base[:13380, 1].min()
+a = load_assets(); t = load_template(); base = a.standing_base_vertices()
 pop = sample_population(a, define_measurements(t, base), {count}, 0)
 t1 = time.perf_counter()
 space = fit_pca(pop.vertices.astype('float32'))

@@ -158,7 +158,7 @@ def test_glb_valid_per_rig(client, body, rig):
 def _remeasure(glb: bytes, tmp_path: Path, small_model) -> dict[str, float]:
     """Every measurement of the GLB's (un-split) vertices: all of them read body vertices only."""
     from service.body.assets import BODY_VERTEX_COUNT
-    from service.cli.main import load_mesh_vertices
+    from service.cli.body import load_mesh_vertices
 
     path = tmp_path / "body.glb"
     path.write_bytes(glb)

@@ -122,3 +122,22 @@ def test_train_on_a_scan_folder(small_model, tmp_path):
     model = BodyModel.load(tmp_path / "mine")
     sol = model.solve({"height": float(np.mean(model.ranges["height"]))}, validate=False)
     assert not sol.unmet
+
+
+@pytest.mark.slow
+def test_report_compares_methods_with_the_sklearn_baseline(tmp_path):
+    """The training report evaluates forest, linear, refinement and scikit-learn's constant-leaf
+    forest on the same held-out targets; refinement meets its inputs, the baseline cannot."""
+    from service.training.train import TrainConfig, train
+
+    cfg = TrainConfig(population=16, samples=400, test_targets=12, trees=2, depth=4, min_leaf=30, report=True)
+    out = tmp_path / "reported"
+    train(out, cfg)
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["methods"]) == {"forest", "linear", "refine", "sklearn_forest"}
+    for method in report["methods"].values():
+        assert all(np.isfinite(s["mean"]) and np.isfinite(s["variance"]) for s in method.values())
+    assert report["methods"]["refine"]["height"]["within_2mm"] == 1.0
+    assert report["methods"]["sklearn_forest"]["height"]["within_2mm"] < 1.0
+    assert "sklearn_forest" in (out / "report.md").read_text()
+    assert (out / "figures" / "error_distributions.png").stat().st_size > 0

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from service.settings import Settings
+
 ANNY_VERSION = "0.6.2"
 ANNY_WHEEL = f"anny-{ANNY_VERSION}-py3-none-any.whl"
 ANNY_SHA256 = "bad70bdc2be0dfa9880d60129c3a1339678f08f493184f637dc2825c3e27b8d2"
@@ -41,8 +43,8 @@ class AssetError(RuntimeError):
 
 
 def cache_dir() -> Path:
-    """`$BODIES_CACHE` or `~/.cache/semantic-bodies`."""
-    return Path(os.environ.get("BODIES_CACHE") or Path.home() / ".cache" / "semantic-bodies")
+    """The asset cache folder (`Settings.cache`: `$BODIES_CACHE`, else `~/.cache/semantic-bodies`)."""
+    return Settings().cache
 
 
 def cache_file() -> Path:

@@ -205,7 +205,9 @@ class MeasurementSet:
     def jacobian(self, vertices: np.ndarray, names: list[str] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per measurement, (vertex indices [n], d value / d those vertices [..., n, 3]).
 
-        Sparse so that refinement can project it onto PCA components cheaply."""
+        The vertex-space gradient for any body of the topology; refinement does not use it (it
+        works in PCA space with `service.body.reduced`, about 10x faster), it is the reference
+        that the reduced gradients are checked against."""
         self.check_topology(vertices)
         out = []
         for m in self.measurements if names is None else [self[n] for n in names]:

@@ -12,15 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
+from service.errors import InputRejected
 from service.body.forest_runtime import OnnxRegressor
 from service.body.measure import MeasurementSet
 from service.body.reduced import ReducedMeasurements
 from service.body.refine import Solution, refine
+from service.body.shape import decode_bodies
 
 SOLVERS = ("refine", "forest", "linear")
 
 
-class RequestError(ValueError):
+class RequestError(InputRejected):
     """A body request the model cannot serve; `errors` lists (field, reason) pairs."""
 
     def __init__(self, errors: list[dict]):
@@ -76,8 +78,7 @@ class BodyModel:
 
     def decode(self, weights: np.ndarray) -> np.ndarray:
         """[..., V, 3] bodies (metres) from weights [..., K] in SD units."""
-        flat = self.mean + weights @ self.basis.reshape(self.k, -1)
-        return flat.reshape(*weights.shape[:-1], -1, 3)
+        return decode_bodies(self.mean, self.basis.reshape(self.k, -1), weights)
 
     def decode_f32(self, weights: np.ndarray) -> np.ndarray:
         """[V, 3] float32 body for export (glTF stores float32): half the memory traffic of decode."""

@@ -9,8 +9,6 @@ import numpy as np
 
 from service.body.assets import BODY_VERTEX_COUNT, Assets, load_assets
 
-DM_TO_M = 0.1
-
 
 @dataclass(frozen=True)
 class Template:
@@ -66,7 +64,7 @@ def build_template(assets: Assets) -> Template:
     groups = {str(n): members[offsets[i] : offsets[i + 1]] for i, n in enumerate(names)}
     segments, segment_names = _segments(assets)
     return Template(
-        base_vertices=assets["vertices_dm"] * DM_TO_M,
+        base_vertices=assets.base_vertices(),
         triangles=triangles,
         quads=quads,
         split_vertex=split_vertex,

@@ -155,12 +155,6 @@ def _depth_first(bones: dict[str, dict]) -> list[str]:
     return order
 
 
-def _base_body(assets: Assets) -> np.ndarray:
-    """The base mesh in metres standing on y = 0."""
-    base = assets["vertices_dm"] * 0.1
-    return base - np.array([0.0, base[:BODY_VERTEX_COUNT, 1].min(), 0.0])
-
-
 def _skin(
     assets: Assets, rig: str, bones: tuple[str, ...], synthetic: tuple[str, ...]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
@@ -232,7 +226,7 @@ def build_rig(name: str, assets: Assets) -> Rig:
 
     floor_head = np.concatenate([cubes[c] for c in _ANKLE_CUBES])
     floor_tail = np.concatenate([cubes[c] for c in _BALL_CUBES])
-    base = _base_body(assets)
+    base = assets.standing_base_vertices()
     floor_point = base[floor_head].mean(axis=0) * [1.0, 0.0, 1.0]
     root_head = base[heads[0]].mean(axis=0)
     offset = root_head - floor_point

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.body.shape import decode_bodies
+
 
 @dataclass(frozen=True)
 class ShapeSpace:
@@ -25,8 +27,7 @@ class ShapeSpace:
         """[..., V, 3] float64 bodies from weights [..., K] (the first K components)."""
         k = weights.shape[-1] if k is None else k
         basis = self.components[:k].astype(np.float64) * self.sd[:k, None]
-        flat = self.mean.astype(np.float64) + weights @ basis
-        return flat.reshape(*weights.shape[:-1], self.vertex_count, 3)
+        return decode_bodies(self.mean.astype(np.float64), basis, weights)
 
     def encode(self, vertices: np.ndarray, k: int | None = None) -> np.ndarray:
         """Weights [..., K] (SD units) of bodies [..., V, 3]."""

@@ -151,7 +151,7 @@ class _Blender:
         self.names = macro_names + local_names
         self.index = {n: i for i, n in enumerate(self.names)}
         self.dense = assets.dense_targets(self.names)  # [T, V*3] float32 metres
-        self.base = (assets["vertices_dm"] * 0.1).astype(np.float32).reshape(-1)
+        self.base = assets.base_vertices().astype(np.float32).reshape(-1)
 
     def weights(self, macro: dict, sliders, race, local: np.ndarray, local_pairs) -> np.ndarray:
         """[N, T] blend weights: macro combinations plus signed local amounts (decr below 0)."""

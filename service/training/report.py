@@ -17,10 +17,7 @@ from service.body.model import BodyModel  # noqa: E402
 from service.body.refine import TOLERANCE  # noqa: E402
 from service.body.template import load_template  # noqa: E402
 from service.training.preview import contact_sheet  # noqa: E402
-from service.training.train import INPUT_SETS, REFERENCE_SIX  # noqa: E402
-
-FOREST_SET = "reference6"  # the reference's inputs for the forest and linear tables
-REFINE_SET = "reference6_weight"  # refinement targets: the six plus weight
+from service.training.input_sets import FOREST_SET, INPUT_SETS, REFERENCE_SIX, REFINE_SET  # noqa: E402
 
 
 def _errors(model: BodyModel, targets: np.ndarray, solver: str, inputs: list[str]) -> np.ndarray:
@@ -31,6 +28,11 @@ def _errors(model: BodyModel, targets: np.ndarray, solver: str, inputs: list[str
         sol = model.solve({n: float(row[names.index(n)]) for n in inputs}, solver, validate=False)
         out[i] = np.array([sol.achieved[n] for n in names]) - row
     return out
+
+
+def _baseline_errors(model: BodyModel, targets: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Measured-minus-requested [n, M] of the bodies a baseline predicted as PCA weights [n, K]."""
+    return model.measurements.evaluate(model.decode(weights)) - targets
 
 
 def _stats(model: BodyModel, err: np.ndarray) -> dict:
@@ -102,7 +104,8 @@ def _figures(out: Path, model: BodyModel, errs: dict[str, np.ndarray], targets: 
 def _markdown(report: dict) -> str:
     lines = [f"# Model report `{report['model_version']}`", "",
              f"{report['test_targets']} held-out feasible targets (measurements of fresh random bodies).",
-             f"Forest and linear use the inputs {INPUT_SETS[FOREST_SET]}; refinement meets {INPUT_SETS[REFINE_SET]}.", "",
+             f"Forest, linear and the scikit-learn baseline (constant leaves) use the inputs {INPUT_SETS[FOREST_SET]}; "
+             f"refinement meets {INPUT_SETS[REFINE_SET]}.", "",
              "| measurement | unit | " + " | ".join(f"{m} mean | {m} var | {m} within 2 mm" for m in report["methods"]) + " |",
              "|---|---|" + "---|---|---|" * len(report["methods"])]
     for name in report["methods"]["forest"]:
@@ -118,12 +121,16 @@ def _markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
-def write_report(out: Path, w_test: np.ndarray, m_test: np.ndarray, timings: dict[str, float]) -> dict:
+def write_report(out: Path, m_test: np.ndarray, timings: dict[str, float],
+                 baselines: dict[str, np.ndarray] | None = None) -> dict:
+    """Evaluate the model in `out` on held-out measurements [n, M]; `baselines` are other methods'
+    predicted PCA weights [n, K] for the same targets (from the forest's inputs), compared alongside."""
     model = BodyModel.load(out)
     errs = {
         "forest": _errors(model, m_test, "forest", INPUT_SETS[FOREST_SET]),
         "linear": _errors(model, m_test, "linear", INPUT_SETS[FOREST_SET]),
         "refine": _errors(model, m_test, "refine", INPUT_SETS[REFINE_SET]),
+        **{name: _baseline_errors(model, m_test, w) for name, w in (baselines or {}).items()},
     }
     report = {
         "model_version": model.version,

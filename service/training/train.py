@@ -10,10 +10,11 @@ import hashlib
 import json
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import onnxruntime
 from scipy.stats import chi2
 from tqdm import tqdm
 
@@ -22,12 +23,14 @@ from service.body.definitions import define_measurements
 from service.body.measure import HULL_DIRECTIONS, MeasurementSet
 from service.body.reduced import ReducedMeasurements, volume_polynomial
 from service.body.template import load_template
+from service.training.baseline import constant_leaf_weights
 from service.training.forest import ForestParams, fit_forest, fit_linear
+from service.training.input_sets import FOREST_SET, INPUT_SETS
 from service.training.onnx_export import forest_to_onnx, linear_to_onnx
 from service.training.pca import ShapeSpace, fit_pca
-
-REFERENCE_SIX = ["height", "chest_girth", "waist_girth", "hip_girth", "leg_length", "shoulder_girth"]
-INPUT_SETS = {"reference6": REFERENCE_SIX, "reference6_weight": REFERENCE_SIX + ["weight"]}
+from service.training.population import sample_population
+from service.training.report import write_report
+from service.training.scans import load_scans
 SAMPLE_CHUNK = 500
 PIPELINE_VERSION = 1
 DEBIAS_STEPS = 2
@@ -49,7 +52,6 @@ class TrainConfig:
     seed: int = 0
     jobs: int = 2
     report: bool = True
-    extra: dict = field(default_factory=dict)
 
 
 class Stages:
@@ -81,8 +83,6 @@ class Stages:
 
 def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
     if cfg.scans:
-        from service.training.scans import load_scans
-
         def load():
             bodies, names = load_scans(cfg.scans, cfg.units, cfg.align)
             return {"vertices": bodies.astype(np.float32), "names": np.array(names)}
@@ -90,14 +90,10 @@ def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
         files = sorted(str(p.stat().st_mtime_ns) + p.name for p in Path(cfg.scans).iterdir())
         return stages.run("population", {"scans": files, "units": cfg.units, "align": cfg.align}, load)
 
-    from service.training.population import sample_population
-
     def sample():
         assets = load_assets()
-        template = load_template()
-        base = template.base_vertices.copy()
-        base[:, 1] -= base[: template.body_vertex_count, 1].min()
-        pop = sample_population(assets, define_measurements(template, base), cfg.population, cfg.seed)
+        reference = define_measurements(load_template(), assets.standing_base_vertices())
+        pop = sample_population(assets, reference, cfg.population, cfg.seed)
         return {"vertices": pop.vertices.astype(np.float32), "sex": pop.sex,
                 **{f"slider_{k}": v for k, v in pop.sliders.items()}}
 
@@ -188,10 +184,11 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
     manifest = _write_model(out, cfg, space, k, ms, w_train, m_train, maps, poly)
     stages.timings["export"] = time.perf_counter() - start_export
     if cfg.report:
-        from service.training.report import write_report
-
         start_report = time.perf_counter()
-        write_report(out, w_all[cfg.samples :], m_all[cfg.samples :], stages.timings)
+        cols = [ms.names.index(i) for i in INPUT_SETS[FOREST_SET]]
+        m_test = m_all[cfg.samples :]
+        baseline = constant_leaf_weights(m_train[:, cols], w_train, m_test[:, cols], params)
+        write_report(out, m_test, stages.timings, {"sklearn_forest": baseline})
         stages.timings["report"] = time.perf_counter() - start_report
     stages.timings["total"] = time.perf_counter() - t0
     (out / "timings.json").write_text(json.dumps(stages.timings, indent=2))
@@ -234,9 +231,6 @@ def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: Mea
              cov_mm=cov[k:, k:], mean_body_m=mean_body)
     ranges = {n: [round(float(np.percentile(m[:, i], 0.5)), 2), round(float(np.percentile(m[:, i], 99.5)), 2)]
               for i, n in enumerate(ms.names)}
-    import onnxruntime
-    import sklearn
-
     manifest = {
         "measurements": [{"name": d["name"], "unit": d["unit"], "description": d["definition"],
                           "iso_8559_1": d["iso_8559_1"]} for d in ms.table()],
@@ -250,7 +244,7 @@ def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: Mea
         "plausible_radius": float(np.sqrt(chi2.ppf(0.999, k))),
         "training": {**asdict(cfg), "sample_distribution": "normal truncated at 3 SD"},
         "libraries": {"numpy": np.__version__, "onnxruntime": onnxruntime.__version__,
-                      "scikit-learn": sklearn.__version__, "python": platform.python_version()},
+                      "python": platform.python_version()},
         "assets": {"anny": "0.6.2", "sha256": ANNY_SHA256, "license": "CC0 (MakeHuman)"},
     }
     digest = hashlib.sha256()
