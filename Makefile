@@ -8,7 +8,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 WORKERS ?= 1
 
-.PHONY: venv install assets model run test bench openapi clean
+.PHONY: venv install assets model run test test-fast bench readme openapi clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -38,10 +38,21 @@ run: venv model
 
 test: install
 	$(BODIES) assets
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
+
+# Skips the `slow` tests (training, live servers, whole clips): under a minute.
+test-fast: install
+	$(BODIES) assets
+	$(VENV)/bin/lint-imports
+	$(PY) -m pytest -q -m "not slow"
 
 bench: install model
 	$(PY) -m bench.run --model $(MODEL)
+
+# The README's settings, accuracy and performance tables, from the latest report and bench results.
+readme: venv
+	$(PY) tools/readme_tables.py --snapshot
 
 openapi: venv
 	$(PY) tools/export_openapi.py

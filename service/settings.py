@@ -34,9 +34,9 @@ class Settings(BaseSettings):
                         description="where `bodies assets` keeps the MakeHuman wheel and its parsed cache")
     model: Path = Field(Path("model_store/default"), description="the trained model folder the API serves")
     data: Path = Field(Path("data"), description="job store, animation inputs and results (SQLite + files)")
-    clips: Path | None = Field(None, description="the clip library folder (default: `<data>/clips`)")
+    clips: Path | None = Field(None, description="the clip library folder")
     animation_workers: int = Field(default_factory=_cores, ge=1,
-                                   description="animation worker processes per API process (default: one per core)")
+                                   description="animation worker processes per API process")
     animation_queue: int = Field(64, ge=1, description="queued animation jobs at most; more are answered 429")
     animation_timeout: float = Field(600.0, gt=0, description="seconds one animation job may run before it fails")
     animation_work: str = Field(DEFAULT_WORK, description="`module:function` that computes an animation (tests swap it)")

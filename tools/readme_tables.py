@@ -1,0 +1,136 @@
+"""Generate the README's settings, accuracy and performance tables (`make readme`).
+
+The figures come from snapshots committed under `docs/figures/`: `report.json` (the default model's
+training report) and `bench.json` (`make bench`'s `bench/results.json`). `--snapshot` copies the
+latest local ones there first. Each table sits between `<!-- NAME:begin -->` and `<!-- NAME:end -->`
+in README.md; a test checks the README holds exactly what `render` makes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+FIGURES = ROOT / "docs" / "figures"
+SOURCES = {"report.json": ROOT / "model_store" / "default" / "report.json", "bench.json": ROOT / "bench" / "results.json"}
+
+METHODS = (("forest", "forest"), ("linear", "linear"), ("sklearn_forest", "scikit-learn forest"),
+           ("refine", "forest + refine"))
+
+
+def settings_table() -> str:
+    sys.path.insert(0, str(ROOT))
+    from service.settings import Settings
+
+    lines = ["| variable | default | meaning |", "|---|---|---|"]
+    for name, field in Settings.model_fields.items():
+        if field.default_factory is not None:
+            default = {"cache": "`~/.cache/semantic-bodies`", "animation_workers": "one per core"}[name]
+        else:
+            default = "`$BODIES_DATA/clips`" if field.default is None else f"`{field.default}`"
+        lines.append(f"| `BODIES_{name.upper()}` | {default} | {field.description} |")
+    return "\n".join(lines)
+
+
+def accuracy_table(report: dict) -> str:
+    methods = [(key, label) for key, label in METHODS if key in report["methods"]]
+    head = " | ".join(f"{label} mean | {label} var" for _, label in methods)
+    lines = [f"| measurement | {head} | refine within 2 mm |", "|---|" + "---|---|" * len(methods) + "---|"]
+    for name, refine in report["methods"]["refine"].items():
+        cells = [f"{report['methods'][k][name]['mean']:.4g} | {report['methods'][k][name]['variance']:.4g}"
+                 for k, _ in methods]
+        lines.append(f"| {name} ({refine['unit']}) | " + " | ".join(cells) + f" | {100 * refine['within_2mm']:.1f} % |")
+    latency = report.get("latency_ms", {})
+    lines += ["", f"{report['test_targets']} held-out targets, model `{report['model_version']}`; latency on one core: "
+              f"ONNX forest {latency.get('forest_onnx_row', float('nan')):.3f} ms per row, refinement "
+              f"{latency.get('refine_body', float('nan')):.2f} ms per body (median)."]
+    return "\n".join(lines)
+
+
+def _latency(figure: dict) -> str:
+    return f"median {figure['median_ms']:.2f} ms, p99 {figure['p99_ms']:.2f} ms, n = {figure['n']}"
+
+
+def _load_row(figure: dict) -> str:
+    return f"{figure['per_s']:.0f} /s; {_latency(figure)}; {figure['errors']} errors"
+
+
+def performance_table(bench: dict) -> str:
+    rows: list[tuple[str, str]] = []
+    pop = bench.get("population")
+    if pop:
+        rows.append((f"population of {pop['bodies']:,} bodies + PCA",
+                     f"{pop['total_s']:.0f} s, peak {pop['peak_rss_gib']:.1f} GiB"))
+    body = bench.get("in_process", {}).get("body_refine_decode_glb")
+    if body:
+        rows.append(("one body in process (refine + decode + GLB bytes), one core", _latency(body)))
+    http = bench.get("http", {})
+    for workers in (1, 2):
+        for concurrency in (1, 8):
+            figure = http.get(f"post_glb_w{workers}_c{concurrency}")
+            if figure:
+                rows.append((f"`POST /bodies` -> GLB, {workers} worker(s), concurrency {concurrency}", _load_row(figure)))
+        cached = http.get(f"get_glb_304_w{workers}_c8")
+        if cached:
+            rows.append((f"cached `GET /bodies/{{id}}.glb` (304), {workers} worker(s), concurrency 8", _load_row(cached)))
+        rss = http.get(f"worker_rss_mib_w{workers}")
+        if rss:
+            rows.append((f"resident memory per serving process, {workers} worker(s)", ", ".join(f"{r:.0f} MiB" for r in rss)))
+    motion = bench.get("motion", {})
+    parse = motion.get("parse_100k_frames")
+    if parse:
+        rows.append((f"BVH parse, {parse['frames']:,} frames x {parse['joints']} joints", f"{parse['seconds']:.2f} s"))
+    clip = motion.get("cmu_01_01")
+    if clip:
+        rows.append((f"retarget cmu_01_01 ({clip['source_joints']} -> {clip['target_joints']} joints), one core",
+                     f"{clip['retarget_native_frames_per_s']:,.0f} frames/s (every frame); "
+                     f"{clip['retarget_30fps_output_frames_per_s']:,.0f} output frames/s at 30 fps"))
+    job = motion.get("http_job")
+    if job and "median_s" in job:
+        rows.append(("whole animation job over HTTP (cmu_01_01, 30 fps, GLB)",
+                     f"median {job['median_s']:.2f} s (runs: {', '.join(f'{r:.2f}' for r in job['runs_s'])} s)"))
+    machine = bench.get("machine", {})
+    lines = ["| figure | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
+    lines += ["", f"Measured on {machine.get('cpus', '?')} CPUs, Python {machine.get('python', '?')}; "
+              "the load client runs on the same cores as the server."]
+    return "\n".join(lines)
+
+
+def render(readme: str, figures: Path = FIGURES) -> str:
+    """The README with every generated table replaced by what the current sources make."""
+    tables = {"settings": settings_table()}
+    if (figures / "report.json").exists():
+        tables["accuracy"] = accuracy_table(json.loads((figures / "report.json").read_text()))
+    if (figures / "bench.json").exists():
+        tables["performance"] = performance_table(json.loads((figures / "bench.json").read_text()))
+    for name, table in tables.items():
+        pattern = re.compile(rf"(<!-- {name}:begin -->\n).*?(<!-- {name}:end -->)", re.S)
+        if not pattern.search(readme):
+            raise SystemExit(f"README.md has no <!-- {name}:begin --> ... <!-- {name}:end --> block")
+        readme = pattern.sub(lambda m: m.group(1) + table + "\n" + m.group(2), readme)
+    return readme
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--snapshot", action="store_true", help="copy the latest report.json and bench results first")
+    args = p.parse_args()
+    if args.snapshot:
+        FIGURES.mkdir(parents=True, exist_ok=True)
+        for name, source in SOURCES.items():
+            if source.exists():
+                shutil.copyfile(source, FIGURES / name)
+                print(f"snapshot {source} -> {FIGURES / name}")
+    README.write_text(render(README.read_text()))
+    print(f"tables written to {README}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
