@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from service.motion import bvh, quat
-from service.motion.bvh import BvhError, BvhLimits, Motion
+from service.motion import orientation, quat
+from service.motion.io.bvh_read import BvhError, BvhLimits, parse_bvh
+from service.motion.io.bvh_write import write_bvh
+from service.motion.ops import end_site_positions, forward_kinematics, reorient, rest_positions
+from service.motion.skeleton import Motion
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared/data/mocap"
 needs_mocap = pytest.mark.skipif(not MOCAP.is_dir(), reason=f"mocap test data not found at {MOCAP}")
@@ -52,29 +55,29 @@ def edit(line: int, new: str | None, text: str = SIMPLE) -> str:
 
 
 def fk(motion: Motion) -> np.ndarray:
-    return bvh.forward_kinematics(motion)[0]
+    return forward_kinematics(motion)[0]
 
 
 @pytest.fixture(scope="module")
 def cmu() -> Motion:
     if not MOCAP.is_dir():
         pytest.skip(f"mocap test data not found at {MOCAP}")
-    return bvh.parse_bvh((MOCAP / "cmu_01_01.bvh").read_bytes())
+    return parse_bvh((MOCAP / "cmu_01_01.bvh").read_bytes())
 
 
 # --------------------------------------------------------------------------- basics
 
 
 def test_simple_forward_kinematics_by_hand() -> None:
-    m = bvh.parse_bvh(SIMPLE, **FIXED)
+    m = parse_bvh(SIMPLE, **FIXED)
     assert m.names == ["Hips", "Chest"] and m.parents.tolist() == [-1, 0]
     assert m.frame_time == pytest.approx(0.04) and m.scale == 0.01
     np.testing.assert_allclose(m.offsets, [[0, 0, 0], [0, 0.1, 0]])
-    pos, rot = bvh.forward_kinematics(m)
+    pos, rot = forward_kinematics(m)
     np.testing.assert_allclose(pos[1], [[0.01, 0.9, 0], [-0.09, 0.9, 0]], atol=1e-12)
-    tips = bvh.end_site_positions(m, pos, rot)
+    tips = end_site_positions(m, pos, rot)
     np.testing.assert_allclose(tips[1][1], [-0.14, 0.9, 0], atol=1e-12)
-    np.testing.assert_allclose(bvh.rest_positions(m), [[0, 0, 0], [0, 0.1, 0]])
+    np.testing.assert_allclose(rest_positions(m), [[0, 0, 0], [0, 0.1, 0]])
 
 
 @pytest.mark.parametrize("order", ["XYZ", "ZXY", "YZX", "ZYX"])
@@ -82,7 +85,7 @@ def test_any_channel_order_is_intrinsic(order: str) -> None:
     channels = " ".join(f"{a}rotation" for a in order)
     text = edit(5, f"CHANNELS 6 Xposition {channels} Yposition Zposition")
     text = edit(19, "0 10 -20 30 90 0 0 0 0", text)
-    m = bvh.parse_bvh(text, **FIXED)
+    m = parse_bvh(text, **FIXED)
     expected = Rotation.from_euler(order, [10, -20, 30], degrees=True).as_quat()
     assert quat.angle(m.rotations[0, 0], expected) < 1e-12
     np.testing.assert_allclose(m.root_positions[0], [0, 0.9, 0])
@@ -93,12 +96,12 @@ def test_partial_channels_and_non_root_positions() -> None:
     text = edit(9, "CHANNELS 4 Xrotation Xposition Zposition Yposition", text)
     text = edit(19, "90 0 30 1 2 3", text)
     text = edit(20, "80 90 0 4 5 6", text)
-    m = bvh.parse_bvh(text, **FIXED)
+    m = parse_bvh(text, **FIXED)
     np.testing.assert_allclose(m.root_positions, [[0, 0.9, 0], [0, 0.8, 0]])
     np.testing.assert_allclose(m.translations[1], [[0.01, 0.03, 0.02], [0.04, 0.06, 0.05]])
     pos = fk(m)
     np.testing.assert_allclose(pos[1, 1], [-0.06, 0.84, 0.05], atol=1e-12)  # Rz(90) (4, 6, 5) cm
-    again = bvh.parse_bvh(bvh.write_bvh(m), **{**FIXED, "units": "m"})
+    again = parse_bvh(write_bvh(m), **{**FIXED, "units": "m"})
     np.testing.assert_allclose(fk(again), pos, atol=1e-9)
 
 
@@ -106,15 +109,15 @@ def test_tabs_crlf_scientific_one_frame_bom_blank_lines() -> None:
     text = "\ufeff" + edit(17, "Frames:\t1", edit(20, None))
     text = text.replace("  ", "\t").replace("\n", "\r\n")
     text = text.replace("0 90 0 0 0 0 0 0 0", "\t0.0e0  9.0E+01 0 -0 0 0\t0 0 0  \r\n\r\n")
-    m = bvh.parse_bvh(text.encode("utf-8"), **FIXED)
+    m = parse_bvh(text.encode("utf-8"), **FIXED)
     assert m.num_frames == 1
-    np.testing.assert_allclose(fk(m), fk(bvh.parse_bvh(SIMPLE, **FIXED))[:1])
+    np.testing.assert_allclose(fk(m), fk(parse_bvh(SIMPLE, **FIXED))[:1])
 
 
 def test_str_and_bytes_and_names_with_spaces() -> None:
     text = edit(6, "  JOINT Left Upper Arm")
-    assert bvh.parse_bvh(text, **FIXED).names == ["Hips", "Left Upper Arm"]
-    np.testing.assert_array_equal(fk(bvh.parse_bvh(text, **FIXED)), fk(bvh.parse_bvh(text.encode(), **FIXED)))
+    assert parse_bvh(text, **FIXED).names == ["Hips", "Left Upper Arm"]
+    np.testing.assert_array_equal(fk(parse_bvh(text, **FIXED)), fk(parse_bvh(text.encode(), **FIXED)))
 
 
 def test_deep_chain_does_not_recurse() -> None:
@@ -125,20 +128,20 @@ def test_deep_chain_does_not_recurse() -> None:
         + joints + "}\n" * (depth + 1)
         + "MOTION\nFrames: 1\nFrame Time: 0.1\n" + " ".join(["0"] * (depth + 3)) + "\n"
     )
-    m = bvh.parse_bvh(text, limits=BvhLimits(max_joints=depth + 1), **FIXED)
+    m = parse_bvh(text, limits=BvhLimits(max_joints=depth + 1), **FIXED)
     assert m.num_joints == depth + 1
     np.testing.assert_allclose(fk(m)[0, -1], [0, depth * 0.01, 0], atol=1e-9)
 
 
 def test_write_rejects_what_it_cannot_express() -> None:
-    m = bvh.parse_bvh(SIMPLE, **FIXED)
+    m = parse_bvh(SIMPLE, **FIXED)
     with pytest.raises(ValueError, match="permutation"):
-        bvh.write_bvh(m, order="XYZX")
+        write_bvh(m, order="XYZX")
     with pytest.raises(ValueError, match="up="):
-        bvh.write_bvh(m, up="X")
+        write_bvh(m, up="X")
     m.names[1] = "bad\tname"
     with pytest.raises(ValueError, match="joint names"):
-        bvh.write_bvh(m)
+        write_bvh(m)
 
 
 def test_motion_validates_topological_order() -> None:
@@ -179,7 +182,7 @@ def test_motion_validates_topological_order() -> None:
 )
 def test_errors_name_the_line(text: str, line: int, fragment: str) -> None:
     with pytest.raises(BvhError) as caught:
-        bvh.parse_bvh(text, **FIXED)
+        parse_bvh(text, **FIXED)
     assert caught.value.line == line, str(caught.value)
     assert fragment in str(caught.value)
     assert f"line {line}" in str(caught.value)
@@ -187,24 +190,24 @@ def test_errors_name_the_line(text: str, line: int, fragment: str) -> None:
 
 def test_limits_are_checked_before_numbers() -> None:
     with pytest.raises(BvhError, match="larger than") as caught:
-        bvh.parse_bvh(SIMPLE, limits=BvhLimits(max_bytes=100))
+        parse_bvh(SIMPLE, limits=BvhLimits(max_bytes=100))
     assert caught.value.line is None
     garbage = edit(17, "Frames: 5000000", edit(19, "not numbers at all"))
     with pytest.raises(BvhError, match="exceed the limit") as caught:
-        bvh.parse_bvh(garbage)
+        parse_bvh(garbage)
     assert caught.value.line == 17
     with pytest.raises(BvhError, match="more than 1 joints") as caught:
-        bvh.parse_bvh(SIMPLE, limits=BvhLimits(max_joints=1))
+        parse_bvh(SIMPLE, limits=BvhLimits(max_joints=1))
     assert caught.value.line == 6
 
 
 def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="units"):
-        bvh.parse_bvh(SIMPLE, units="furlong")
+        parse_bvh(SIMPLE, units="furlong")
     with pytest.raises(ValueError, match="perpendicular"):
-        bvh.parse_bvh(SIMPLE, up="Y", forward="-Y")
+        parse_bvh(SIMPLE, up="Y", forward="-Y")
     with pytest.raises(ValueError, match="axis"):
-        bvh.parse_bvh(SIMPLE, up="W")
+        parse_bvh(SIMPLE, up="W")
 
 
 # --------------------------------------------------------------------------- real files
@@ -215,12 +218,12 @@ def test_bad_arguments() -> None:
     ("name", "frames", "rest_height"), [("cmu_01_01.bvh", 2752, 1.448), ("cmu_131_01.bvh", 994, 1.370)]
 )
 def test_cmu_files(name: str, frames: int, rest_height: float) -> None:
-    m = bvh.parse_bvh((MOCAP / name).read_bytes())
+    m = parse_bvh((MOCAP / name).read_bytes())
     assert (m.num_joints, m.num_frames) == (31, frames)
     assert m.frame_time == pytest.approx(1 / 120, rel=1e-3)
     assert (m.source_units, m.up_axis, m.forward_axis, m.facing_source) == ("cmu", "+Y", "+Z", "feet")
     assert m.scale == pytest.approx(0.0564, rel=1e-3)
-    rest = bvh.rest_positions(m)
+    rest = rest_positions(m)
     tips = np.array([rest[j] + site for j, site in m.end_sites.items()])
     height = np.ptp(np.vstack([rest, tips])[:, 1])
     # CMU rest skeletons stop at the head joint's end site: shorter than the
@@ -238,7 +241,7 @@ def test_cmu_files(name: str, frames: int, rest_height: float) -> None:
 
 @needs_mocap
 def test_sinusoidal_xyz_chain() -> None:
-    m = bvh.parse_bvh((MOCAP / "sinusoidal.bvh").read_bytes(), units="m")
+    m = parse_bvh((MOCAP / "sinusoidal.bvh").read_bytes(), units="m")
     assert m.names[:3] == ["base", "child1", "child2"] and m.facing_source == "default"
     raw = np.loadtxt((MOCAP / "sinusoidal.bvh").read_text().split("Frame Time:")[1].splitlines()[1:])
     expected = Rotation.from_euler("XYZ", raw[:, 3:6], degrees=True).as_quat()
@@ -250,7 +253,7 @@ def test_sinusoidal_xyz_chain() -> None:
 @pytest.mark.parametrize("units", ["m", "dm", "cm", "mm", "inch", "cmu"])
 def test_round_trip_and_unit_detection(cmu: Motion, units: str) -> None:
     clip = _shorter(cmu)
-    again = bvh.parse_bvh(bvh.write_bvh(clip, units=units))
+    again = parse_bvh(write_bvh(clip, units=units))
     assert again.source_units == units
     assert again.names == clip.names
     np.testing.assert_allclose(fk(again), fk(clip), atol=1e-6)
@@ -258,7 +261,7 @@ def test_round_trip_and_unit_detection(cmu: Motion, units: str) -> None:
 
 @needs_mocap
 def test_units_override(cmu: Motion) -> None:
-    m = bvh.parse_bvh((MOCAP / "cmu_01_01.bvh").read_bytes(), units="cm")
+    m = parse_bvh((MOCAP / "cmu_01_01.bvh").read_bytes(), units="cm")
     assert m.source_units == "cm" and m.scale == 0.01
     np.testing.assert_allclose(m.root_positions[0], cmu.root_positions[0] * 0.01 / cmu.scale)
 
@@ -267,18 +270,18 @@ def test_units_override(cmu: Motion) -> None:
 @pytest.mark.parametrize("order", ["XYZ", "YXZ", "ZXY"])
 def test_write_orders_and_file(cmu: Motion, order: str, tmp_path: Path) -> None:
     clip = _shorter(cmu)
-    text = bvh.write_bvh(clip, tmp_path / "clip.bvh", order=order)
+    text = write_bvh(clip, tmp_path / "clip.bvh", order=order)
     assert (tmp_path / "clip.bvh").read_text() == text
     assert f"CHANNELS 3 {' '.join(a + 'rotation' for a in order)}" in text
-    np.testing.assert_allclose(fk(bvh.parse_bvh(text)), fk(clip), atol=1e-6)
+    np.testing.assert_allclose(fk(parse_bvh(text)), fk(clip), atol=1e-6)
 
 
 @needs_mocap
 def test_z_up_variant_is_detected_and_gives_same_fk(cmu: Motion) -> None:
-    text = bvh.write_bvh(cmu, units="cmu", up="Z")
+    text = write_bvh(cmu, units="cmu", up="Z")
     head = text.split("MOTION")[0]
     assert "OFFSET 1.36306 -0.83929 -1.79463" in head  # LeftUpLeg: Y-up (x, y, z) -> (x, -z, y)
-    zup = bvh.parse_bvh(text)
+    zup = parse_bvh(text)
     assert (zup.up_axis, zup.forward_axis, zup.source_units) == ("+Z", "-Y", "cmu")
     np.testing.assert_allclose(fk(zup), fk(cmu), atol=1e-5)
     np.testing.assert_allclose(zup.root_positions[0], cmu.root_positions[0], atol=1e-6)
@@ -300,11 +303,11 @@ FACINGS = {
 @pytest.mark.parametrize(("axes", "rotation"), FACINGS.items(), ids=[f"{u}{f}" for u, f in FACINGS])
 def test_detects_up_and_facing(cmu: Motion, axes: tuple[str, str], rotation: np.ndarray) -> None:
     clip = _shorter(cmu)
-    text = bvh.write_bvh(bvh.reorient(clip, rotation), units="cm")
-    m = bvh.parse_bvh(text)
+    text = write_bvh(reorient(clip, rotation), units="cm")
+    m = parse_bvh(text)
     assert (m.up_axis, m.forward_axis, m.source_units, m.facing_source) == (*axes, "cm", "feet")
     np.testing.assert_allclose(fk(m), fk(clip), atol=1e-6)
-    overridden = bvh.parse_bvh(text, units="cm", up=axes[0], forward=axes[1])
+    overridden = parse_bvh(text, units="cm", up=axes[0], forward=axes[1])
     assert overridden.facing_source == "override"
     np.testing.assert_allclose(fk(overridden), fk(clip), atol=1e-6)
 
@@ -383,9 +386,9 @@ def test_facing_without_feet_uses_names(left: str, right: str, lx: str, forward:
     """Straight stick legs give no toe direction: names decide left and right."""
     rx = "-1" if lx == "1" else "1"
     text = STICK.format(left=left, right=right, lx=lx, rx=rx, zeros=" ".join(["0"] * 27))
-    m = bvh.parse_bvh(text)
+    m = parse_bvh(text)
     assert (m.source_units, m.up_axis, m.forward_axis, m.facing_source) == ("cm", "+Y", forward, source)
-    rest = bvh.rest_positions(m)
+    rest = rest_positions(m)
     if source == "names":
         assert rest[m.names.index(f"{left}Leg"), 0] > 0  # the character's left ends on +X
 
@@ -399,5 +402,5 @@ def test_facing_without_feet_uses_names(left: str, right: str, lx: str, forward:
     ],
 )
 def test_side_names(name: str, side: str | None) -> None:
-    found = {s for s, pattern in (("left", bvh._LEFT), ("right", bvh._RIGHT)) if pattern.search(name)}
+    found = {s for s, pattern in (("left", orientation._LEFT), ("right", orientation._RIGHT)) if pattern.search(name)}
     assert found == ({side} if side else set())

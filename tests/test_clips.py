@@ -7,9 +7,12 @@ import shutil
 import numpy as np
 import pytest
 
-from service.motion import clips, quat
-from service.motion.bvh import end_site_positions, forward_kinematics, parse_bvh
-from service.motion.clips import BUILTIN_IDS, ClipLibrary, build_library, clips_command
+from service.cli.motion import clips_command
+from service.motion import quat, synth
+from service.motion.io.bvh_read import parse_bvh
+from service.motion.library import ClipLibrary, CorruptIndexError, build_library
+from service.motion.ops import end_site_positions, forward_kinematics
+from service.motion.synth import BUILTIN_IDS
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +36,7 @@ def _foot_points(motion, pos, rot, ends, side: str) -> np.ndarray:
     """Ball, toe tip and heel of one foot: [F, 3, 3]."""
     j = {n: i for i, n in enumerate(motion.names)}
     ankle = j[f"{side}Foot"]
-    heel = pos[:, ankle] + quat.rotate(rot[:, ankle], clips.HEEL)
+    heel = pos[:, ankle] + quat.rotate(rot[:, ankle], synth.HEEL)
     return np.stack([pos[:, j[f"{side}ToeBase"]], ends[j[f"{side}ToeBase"]], heel], axis=1)
 
 
@@ -172,3 +175,25 @@ def test_read_only_library_serves_what_is_there(tmp_path, library, monkeypatch):
 
     monkeypatch.setattr(ClipLibrary, "build", refuse)
     assert lib.ids() == ["walk"] and lib.get("walk") == library.get("walk")
+
+
+@pytest.mark.parametrize("corrupt", ['{"cmu-01_01": {"name": "trunc', "[]", '{"walk": 3}', "\xff\xfe junk"])
+def test_corrupt_index_is_reported_and_never_overwritten(tmp_path, library, mocap_dir, capsys, corrupt):
+    """A corrupt library.json used to read as {}: the next write kept only the new entries."""
+    lib_dir = tmp_path / "lib"
+    src = tmp_path / "src"
+    src.mkdir()
+    shutil.copy(mocap_dir / "cmu_01_01.bvh", src / "CMU 01_01.bvh")
+    ClipLibrary(lib_dir).import_dir(src)
+    index = lib_dir / "library.json"
+    index.write_bytes(corrupt.encode("latin-1"))
+    lib = ClipLibrary(lib_dir)
+    (src / "more.bvh").write_bytes(library.get("jump"))
+    for action in (lib.list, lib.build, lambda: lib.import_dir(src)):
+        with pytest.raises(CorruptIndexError, match="library.json") as caught:
+            action()
+        assert caught.value.path == index
+    assert not (lib_dir / "more.bvh").exists()
+    assert clips_command("list", None, str(lib_dir)) == 2
+    assert str(index) in capsys.readouterr().err
+    assert index.read_bytes() == corrupt.encode("latin-1")  # nothing rewrote it

@@ -7,8 +7,12 @@ import re
 import numpy as np
 import pytest
 
-from service.motion.bvh import parse_bvh
-from service.motion.match import MatchError, analyse_skeleton, match_command, match_skeleton
+from service.body.assets import load_assets
+from service.cli.motion import match_command
+from service.motion.anatomy import MatchError, analyse_skeleton
+from service.motion.io.bvh_read import parse_bvh
+from service.motion.match import match_skeleton
+from service.motion.ops import rest_positions
 from service.rig.rig import RIG_NAMES, load_rig
 
 # game_engine joint -> source joint, for the two CMU conventions.
@@ -38,9 +42,7 @@ _JOINT_LINE = re.compile(r"^(\s*(?:ROOT|JOINT)\s+)(.+?)\s*$", re.MULTILINE)
 
 @pytest.fixture(scope="module")
 def reference_body() -> np.ndarray:
-    from service.motion.match import _reference_body
-
-    return _reference_body()
+    return load_assets().standing_base_vertices()
 
 
 def _match(motion, rig_name: str, body: np.ndarray):
@@ -162,8 +164,6 @@ def _bvh_text(joints) -> str:
 
 def test_not_a_biped(mocap_dir):
     motion = parse_bvh((mocap_dir / "sinusoidal.bvh").read_bytes())
-    from service.motion.bvh import rest_positions
-
     with pytest.raises(MatchError):
         analyse_skeleton(motion.parents, rest_positions(motion))
     assert issubclass(MatchError, ValueError)

@@ -164,3 +164,10 @@ def test_angle_matches_scipy_and_is_accurate_when_small() -> None:
     np.testing.assert_allclose(quat.angle(a, -a), 0.0, atol=1e-12)
     tiny = quat.multiply(a, quat.from_axis_angle([1, 0, 0], 1e-9))
     np.testing.assert_allclose(quat.angle(a, tiny), 1e-9, rtol=1e-5)
+
+
+def test_unit_vectors_and_zero_vectors() -> None:
+    v = np.array([[3.0, 0.0, 4.0], [0.0, 0.0, 0.0], [1e-13, 0.0, 0.0]])
+    np.testing.assert_allclose(quat.unit(v), [[0.6, 0.0, 0.8], [0, 0, 0], [0, 0, 0]])  # no direction: zero
+    np.testing.assert_allclose(quat.unit([0.0, 2e-6, 0.0], eps=1e-6), [0.0, 1.0, 0.0])
+    assert not np.any(quat.unit([0.0, 5e-7, 0.0], eps=1e-6))

@@ -14,12 +14,16 @@ import numpy as np
 import pytest
 
 from gltf_validator import assert_valid
+from service.assembly.animate import MAX_NPZ_FRAMES, AnimationOptions, animate_body
+from service.assembly.targets import RigAnalysisError, target_from_body
+from service.errors import InputRejected
 from service.gltf.writer import forward_kinematics_glb, read_glb_skinned
 from service.motion import quat
-from service.assembly.animate import MAX_NPZ_FRAMES, AnimationOptions, animate_body
-from service.motion.bvh import BvhError, forward_kinematics, parse_bvh
-from service.motion.match import MatchError, match_skeleton
-from service.motion.retarget import RetargetOptions, retarget, target_from_body
+from service.motion.anatomy import MatchError
+from service.motion.io.bvh_read import BvhError, parse_bvh
+from service.motion.match import match_skeleton
+from service.motion.ops import forward_kinematics
+from service.motion.retarget import RetargetOptions, retarget
 from service.rig.rig import load_rig
 
 BODIES = {
@@ -286,3 +290,20 @@ def test_elbows_and_knees_bend_as_hinges(mocap_dir, bodies):
         bent = quat.angle(quat.identity(), local) > np.radians(10)
         axes = local[bent, :3] / np.linalg.norm(local[bent, :3], axis=1, keepdims=True)
         assert np.degrees(np.arccos(np.clip(np.abs(axes @ hinge), 0, 1))).max() < 1.0, upper
+
+
+def test_bad_input_is_input_rejected_and_a_broken_rig_is_not(mocap_dir, bodies):
+    """Client mistakes are `InputRejected` (a 4xx); the server's own rig failing its analysis on a
+    body is a defect: it used to be swallowed (the sole points silently dropped), now it raises."""
+    assert issubclass(BvhError, InputRejected) and issubclass(MatchError, InputRejected)
+    clip = _clip(mocap_dir, "cmu_131_01.bvh")
+    for bad in (AnimationOptions(format="fbx"), AnimationOptions(start=100.0), AnimationOptions(start=2.0, end=1.0)):
+        with pytest.raises(InputRejected):
+            animate_body(bodies["tall"], "game_engine", clip, bad)
+    collapsed = np.zeros_like(bodies["tall"])  # every joint on one point: no biped to find
+    with pytest.raises(RigAnalysisError, match="game_engine") as caught:
+        target_from_body(collapsed, "game_engine")
+    assert not isinstance(caught.value, ValueError)
+    assert isinstance(caught.value.__cause__, MatchError)
+    target = target_from_body(bodies["tall"], "game_engine")
+    assert target.sole_points is not None and len(target.sole_points) > 10

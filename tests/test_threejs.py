@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from live_server import REPO
-from service.assembly.body_glb import body_glb
 from service.assembly.animate import AnimationOptions, animate_body
+from service.assembly.body_glb import body_glb
 
 
 def _load(glb: bytes, tmp_path) -> dict:

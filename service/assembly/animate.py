@@ -1,9 +1,9 @@
 """Animate a body with a BVH clip: parse, match, retarget, then a GLB or an NPZ of poses.
 
-`animate_body` is the one entry point for the API and the CLI. Errors: the BVH reader's
-`BvhError` (malformed or over-limit file) is raised untouched; `MatchError` (not a biped) and
-`ValueError` (bad options: time range, fps, format, too many frames for NPZ) are raised as such.
-Both `BvhError` and `MatchError` subclass `ValueError`.
+`animate_body` is the one entry point for the API and the CLI. Errors caused by the request are
+`InputRejected`: the BVH reader's `BvhError` (malformed or over-limit file), `MatchError` (not a
+biped) and bad options (time range, fps, format, too many frames for NPZ). Anything else (such
+as `RigAnalysisError`) is a defect of the service.
 """
 
 from __future__ import annotations
@@ -13,10 +13,18 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
-from service.motion.bvh import parse_bvh
+from service.assembly.body_glb import body_glb
+from service.assembly.targets import target_from_body
+from service.body.assets import BODY_VERTEX_COUNT
+from service.errors import InputRejected
+from service.gltf.writer import Animation
+from service.motion import quat
+from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
-from service.motion.retarget import Retargeted, RetargetOptions, retarget, target_from_body
+from service.motion.retarget import Retargeted, RetargetOptions, TargetSkeleton, retarget
+from service.rig.rig import load_rig
 
 __all__ = [
     "AnimationOptions",
@@ -74,13 +82,13 @@ def animate_body(
     report = progress or (lambda fraction: None)
     fmt = options.format.lower()
     if fmt not in FORMATS:
-        raise ValueError(f"format must be one of {FORMATS}, got {options.format!r}")
+        raise InputRejected(f"format must be one of {FORMATS}, got {options.format!r}")
     try:
         fps = None if options.fps is None else float(options.fps)
     except (TypeError, ValueError):
-        raise ValueError(f"fps must be a positive number, got {options.fps!r}") from None
+        raise InputRejected(f"fps must be a positive number, got {options.fps!r}") from None
     if fps is not None and not (fps > 0 and np.isfinite(fps)):
-        raise ValueError(f"fps must be a positive number, got {options.fps!r}")
+        raise InputRejected(f"fps must be a positive number, got {options.fps!r}")
     vertices = np.asarray(vertices, dtype=np.float64)
     report(0.0)
     motion = parse_bvh(bvh)
@@ -92,12 +100,12 @@ def animate_body(
     clip = retarget(motion, mapping, target, settings)
     frames = len(clip.times)
     if fmt == "npz" and frames > MAX_NPZ_FRAMES:
-        raise ValueError(f"{frames} frames exceed the NPZ limit of {MAX_NPZ_FRAMES}: shorten the range or lower fps")
+        raise InputRejected(f"{frames} frames exceed the NPZ limit of {MAX_NPZ_FRAMES}: shorten the range or lower fps")
     report(0.6)
     if fmt == "glb":
         data, media = _glb(vertices, rig, clip, mapping.joints), GLB_MEDIA_TYPE
     else:
-        data, media = _npz(vertices, rig, clip, target.names, target.parents, report), NPZ_MEDIA_TYPE
+        data, media = _npz(vertices, rig, clip, target, report), NPZ_MEDIA_TYPE
     report(1.0)
     return AnimationResult(
         data=data,
@@ -110,9 +118,6 @@ def animate_body(
 
 
 def _glb(vertices: np.ndarray, rig: str, clip: Retargeted, mapping: dict[str, str | None]) -> bytes:
-    from service.assembly.body_glb import body_glb
-    from service.gltf.writer import Animation
-
     animation = Animation(
         times=clip.times,
         rotations=clip.rotations,
@@ -141,10 +146,6 @@ def skin_vertices(rest_vertices: np.ndarray, skin_joints: np.ndarray, skin_weigh
     Per frame each joint's 3x4 transform is blended per vertex through a sparse [V, J] weight
     matrix (four non-zeros a row), in chunks of frames.
     """
-    import scipy.sparse as sp
-
-    from service.motion import quat
-
     count_v = len(rest_vertices)
     frames, count_j = world_rotations.shape[:2]
     rows = np.repeat(np.arange(count_v), skin_joints.shape[1])
@@ -164,18 +165,14 @@ def skin_vertices(rest_vertices: np.ndarray, skin_joints: np.ndarray, skin_weigh
     return out
 
 
-def _npz(vertices, rig: str, clip: Retargeted, names: list[str], parents: np.ndarray, report) -> bytes:
-    from service.body.assets import BODY_VERTEX_COUNT
-    from service.rig.rig import load_rig
-
+def _npz(vertices: np.ndarray, rig: str, clip: Retargeted, target: TargetSkeleton,
+         report: Callable[[float], None]) -> bytes:
     skeleton = load_rig(rig)
-    rest_heads = skeleton.heads(vertices)
-    body = vertices[:BODY_VERTEX_COUNT]
     skinned = skin_vertices(
-        body,
+        vertices[:BODY_VERTEX_COUNT],
         np.asarray(skeleton.skin_joints[:BODY_VERTEX_COUNT]),
         np.asarray(skeleton.skin_weights[:BODY_VERTEX_COUNT]),
-        rest_heads,
+        target.rest,
         clip.world_rotations,
         clip.positions,
         progress=lambda f: report(0.6 + 0.3 * f),
@@ -186,7 +183,7 @@ def _npz(vertices, rig: str, clip: Retargeted, names: list[str], parents: np.nda
         vertices=skinned,
         joints=clip.positions.astype(np.float32),
         times=np.asarray(clip.times, dtype=np.float64),
-        joint_names=np.asarray(names),
-        parents=np.asarray(parents, dtype=np.int32),
+        joint_names=np.asarray(target.names),
+        parents=np.asarray(target.parents, dtype=np.int32),
     )
     return buffer.getvalue()

@@ -86,6 +86,14 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """Vectors ``[..., 3]`` scaled to unit length; shorter than ``eps`` they have no direction and
+    become zero (a zero bone then fails every alignment test instead of pointing anywhere)."""
+    v = np.asarray(v, dtype=float)
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(norm > eps, v / np.where(norm > eps, norm, 1.0), 0.0)
+
+
 def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotation of ``angle`` radians about ``axis [..., 3]`` (normalised here)."""
     axis = np.asarray(axis, dtype=float)

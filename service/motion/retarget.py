@@ -28,39 +28,32 @@ source's horizontal position at the first output frame is removed, its heading i
 then lifted so that its lowest foot point, linear-blend-skinned exactly like a viewer does on a
 set of sole candidate vertices, touches y = 0.
 
-Time. The source is cut to `[start, end]` seconds and resampled (local rotations by slerp, root by
-linear interpolation) to `fps` *before* retargeting, so only the output frames are computed. A
-CMU-style calibration first frame (arms horizontal and far from frame 1) is skipped first.
+Time. The source is cut to `[start, end]` seconds and resampled (`ops.resample`: local rotations
+by slerp, root by linear interpolation) to `fps` *before* retargeting, so only the output frames
+are computed. A CMU-style calibration first frame (arms horizontal and far from frame 1) is
+skipped first.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from service.errors import InputRejected
 from service.motion import quat
-from service.motion.bvh import Motion, forward_kinematics
-from service.motion.match import CHAIN_ROLES, Anatomy, Mapping, chain_correspondence, segment_at
+from service.motion.anatomy import CHAIN_ROLES, Anatomy
+from service.motion.match import Mapping, chain_correspondence, segment_at
+from service.motion.ops import forward_kinematics, resample, take_frames, world_position
+from service.motion.skeleton import Motion, ancestors
 
-__all__ = [
-    "TargetSkeleton",
-    "RetargetOptions",
-    "Retargeted",
-    "target_from_body",
-    "retarget",
-    "resample",
-    "detect_tpose",
-    "hip_height",
-]
+__all__ = ["TargetSkeleton", "RetargetOptions", "Retargeted", "retarget", "detect_tpose", "hip_height"]
 
 # T-pose calibration frame: every upper arm / forearm within this of horizontal (sin of 20 deg) ...
 _HORIZONTAL = np.sin(np.radians(20.0))
 # ... and some arm bone turned by more than this between frame 0 and frame 1.
 _TPOSE_JUMP_DEG = 25.0
 _FOLLOW, _HUB, _CHAIN, _ROTATE = 0, 1, 2, 3
-_SUPPORT_DIRECTIONS = 2048
 # Elbow / knee hinge alignment: the target's rest bend must exceed this (sine), the source's
 # joint must bend past this in the clip with its rotation axes this concentrated (eigenvalue ratio).
 _MIN_REST_BEND = np.sin(np.radians(4.0))
@@ -112,147 +105,23 @@ class Retargeted:
     source_start_s: float  # where the output starts, seconds into the source file
 
 
-# --------------------------------------------------------------------------- fast quaternion kernels
-# The same maths as service.motion.quat, written out per component: on [F, 4] arrays these avoid
-# np.cross/np.moveaxis call overhead, which dominates at a few hundred frames.
-
-
-def target_from_body(vertices: np.ndarray, rig) -> TargetSkeleton:
-    """The rig (a `Rig` or its name) placed on `vertices` [19158, 3], with sole candidates."""
-    from service.body.assets import BODY_VERTEX_COUNT
-    from service.rig.rig import load_rig
-
-    rig = load_rig(rig) if isinstance(rig, str) else rig
-    vertices = np.asarray(vertices, dtype=np.float64)
-    heads, tails = rig.heads(vertices), rig.tails(vertices)
-    parents = np.asarray(rig.parents, dtype=np.int64)
-    sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
-    return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights)
-
-
-def _sole_candidates(body, rig, parents, heads, tails) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Support points of each foot's skinned vertices in 2048 directions (the lowest point of a
-    nearly rigid foot in any orientation is one of them, to a fraction of a millimetre), with
-    their skin weights as dense rows."""
-    from service.motion.match import analyse_skeleton
-
-    try:
-        anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
-    except ValueError:
-        return None, None
-    joints = np.asarray(rig.skin_joints[: len(body)])
-    weights = np.asarray(rig.skin_weights[: len(body)])
-    children = [[] for _ in parents]
-    for j, p in enumerate(parents):
-        if p >= 0:
-            children[p].append(j)
-    directions = _sphere_directions(_SUPPORT_DIRECTIONS)
-    picked = []
-    for side in ("l", "r"):
-        foot, stack = [], [anatomy.chains[f"foot_{side}"].joints[0]]
-        while stack:
-            j = stack.pop()
-            foot.append(j)
-            stack.extend(children[j])
-        members = np.flatnonzero(np.isin(joints, foot).any(axis=1))
-        if len(members):
-            picked.append(members[np.unique(np.argmin(directions @ body[members].T, axis=1))])
-    if not picked:
-        return None, None
-    idx = np.unique(np.concatenate(picked))
-    dense = np.zeros((len(idx), len(parents)))
-    np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
-    dense /= dense.sum(axis=1, keepdims=True)
-    return body[idx], dense
-
-
-def _sphere_directions(count: int) -> np.ndarray:
-    """Nearly uniform unit vectors (Fibonacci sphere)."""
-    k = np.arange(count) + 0.5
-    y = 1.0 - 2.0 * k / count
-    r = np.sqrt(1.0 - y * y)
-    phi = np.pi * (3.0 - np.sqrt(5.0)) * k
-    return np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
-
-
-# --------------------------------------------------------------------------- time
+# --------------------------------------------------------------------------- calibration frame
 
 
 def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
     """True when frame 0 is a calibration pose: arms horizontal and far from frame 1's pose."""
     if motion.num_frames < 3:
         return False
-    two = dataclasses.replace(
-        motion,
-        rotations=motion.rotations[:2],
-        root_positions=motion.root_positions[:2],
-        translations={j: t[:2] for j, t in motion.translations.items()},
-    )
-    pos, _ = forward_kinematics(two)
+    pos, _ = forward_kinematics(take_frames(motion, slice(0, 2)))
     horizontal, jump = True, 0.0
     for role in ("upperarm_l", "upperarm_r", "forearm_l", "forearm_r"):
         joints = anatomy.chains[role].joints
         if len(joints) < 2:
             return False
-        d = pos[:, joints[-1]] - pos[:, joints[0]]
-        d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+        d = quat.unit(pos[:, joints[-1]] - pos[:, joints[0]])
         horizontal &= bool(abs(d[0, 1]) < _HORIZONTAL)
         jump = max(jump, float(np.degrees(np.arccos(np.clip(d[0] @ d[1], -1.0, 1.0)))))
     return horizontal and jump > _TPOSE_JUMP_DEG
-
-
-def resample(
-    motion: Motion, fps: float | None, start: float | None = None, end: float | None = None, first: int = 0
-) -> tuple[Motion, np.ndarray, float]:
-    """The motion from frame `first` on, cut to [start, end] s and sampled at `fps` (None: the
-    source frames themselves). Returns the new motion, its times from 0 and where it starts
-    (seconds after frame `first`)."""
-    frames = motion.num_frames - first
-    if frames < 1:
-        raise ValueError("the clip has no frames left")
-    ft = motion.frame_time
-    duration = (frames - 1) * ft
-    t0 = 0.0 if start is None else float(start)
-    t1 = duration if end is None else float(end)
-    if not (np.isfinite(t0) and np.isfinite(t1)):
-        raise ValueError("start and end must be finite")
-    t0, t1 = max(t0, 0.0), min(t1, duration)
-    if t1 < t0 or (start is not None and start > duration):
-        raise ValueError(f"empty time range: start {start}, end {end}, clip is {duration:.3f} s long")
-    if fps is None:
-        idx = np.arange(int(np.ceil(t0 / ft - 1e-9)), int(np.floor(t1 / ft + 1e-9)) + 1)
-        idx = idx[idx < frames] if len(idx) else np.array([0])
-        return _take(motion, idx + first), idx * ft - idx[0] * ft, float(idx[0] * ft)
-    if not (fps > 0 and np.isfinite(fps)):
-        raise ValueError(f"fps must be positive, got {fps}")
-    count = int(np.floor((t1 - t0) * fps + 1e-6)) + 1
-    times = np.arange(count) / fps
-    x = (t0 + times) / ft
-    i0 = np.clip(np.floor(x + 1e-9).astype(np.int64), 0, frames - 1)
-    i1 = np.minimum(i0 + 1, frames - 1)
-    f = np.clip(x - i0, 0.0, 1.0)
-    if np.allclose(f, 0.0, atol=1e-6):
-        return _take(motion, i0 + first), times, t0
-    rot = motion.rotations
-    rotations = quat.slerp(rot[i0 + first], rot[i1 + first], f[:, None])
-    lerp = lambda a: a[i0 + first] + (a[i1 + first] - a[i0 + first]) * f[:, None]  # noqa: E731
-    out = dataclasses.replace(
-        motion,
-        frame_time=1.0 / fps,
-        rotations=rotations,
-        root_positions=lerp(motion.root_positions),
-        translations={j: lerp(t) for j, t in motion.translations.items()},
-    )
-    return out, times, t0
-
-
-def _take(motion: Motion, idx: np.ndarray) -> Motion:
-    return dataclasses.replace(
-        motion,
-        rotations=motion.rotations[idx],
-        root_positions=motion.root_positions[idx],
-        translations={j: t[idx] for j, t in motion.translations.items()},
-    )
 
 
 # --------------------------------------------------------------------------- plan
@@ -295,7 +164,7 @@ def _lerp_point(points: np.ndarray, at: tuple[int, float]) -> np.ndarray:
     return points[..., k, :] * (1.0 - f) + points[..., k + 1, :] * f
 
 
-def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion | None = None) -> list[_Joint]:
+def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> list[_Joint]:
     src, tgt = mapping.source, mapping.target
     count = len(target_parents)
     plan = [_Joint(_FOLLOW) for _ in range(count)]
@@ -319,26 +188,23 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion | None = 
     # Rest corrections, parents first (the rig is topologically ordered).
     rest = tgt.rest
     child_on_chain = _bone_ends(tgt)
-    hinges = {} if motion is None else _hinges(motion, src, tgt)
+    hinges = _hinges(motion, src, tgt)
     for j in range(count):
         p = int(target_parents[j])
         parent_c = quat.identity() if p < 0 else plan[p].correction
         if plan[j].kind == _CHAIN:
             v = child_on_chain[j] - rest[j]
             hinge = hinges.get(plan[j].role)
-            if hinge is not None and abs(_unit(v) @ hinge[0]) < 0.9:
+            if hinge is not None and abs(quat.unit(v) @ hinge[0]) < 0.9:
                 # Upper arm / thigh: bone onto bone and elbow (knee) hinge onto hinge.
                 target_frame, source_frame = _frame(hinge[0], v), _frame(hinge[1], plan[j].rest_dir)
                 plan[j].correction = quat.from_matrix(source_frame @ target_frame.T)
             else:
-                plan[j].correction = quat.multiply(quat.between(_unit(quat.rotate(parent_c, v)), plan[j].rest_dir), parent_c)
+                arc = quat.between(quat.rotate(parent_c, v), plan[j].rest_dir)  # between() normalises
+                plan[j].correction = quat.multiply(arc, parent_c)
         elif plan[j].kind in (_FOLLOW, _ROTATE):
             plan[j].correction = parent_c
     return plan
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
 def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -353,12 +219,12 @@ def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.nd
     limbs = (("upperarm", "forearm"), ("thigh", "shin"))
     for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in limbs):
         t_up, t_low = tgt.chains[upper].points(tgt.rest), tgt.chains[lower].points(tgt.rest)
-        bend = np.cross(_unit(t_up[-1] - t_up[0]), _unit(t_low[-1] - t_low[0]))
+        bend = np.cross(quat.unit(t_up[-1] - t_up[0]), quat.unit(t_low[-1] - t_low[0]))
         if np.linalg.norm(bend) < _MIN_REST_BEND:
             continue
         h_s = _source_hinge(motion, src, upper, lower)
         if h_s is not None:
-            out[upper] = (_unit(bend), h_s)
+            out[upper] = (quat.unit(bend), h_s)
     return out
 
 
@@ -366,14 +232,13 @@ def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.nd
     if not src.chains[upper].owners or not src.chains[lower].owners:
         return None
     top, joint = src.chains[upper].owners[-1], src.chains[lower].owners[0]
-    path = [joint]
-    while path[-1] != top and motion.parents[path[-1]] >= 0:
-        path.append(int(motion.parents[path[-1]]))
-    if path[-1] != top:
+    above = ancestors(motion.parents, joint)
+    if top not in above[1:]:
         return None
+    below = above[: above.index(top)][::-1]  # from the child of `top` down to the elbow (knee)
     step = max(1, motion.num_frames // _HINGE_SAMPLES)
-    q = motion.rotations[::step, path[-2]]
-    for j in reversed(path[:-2]):
+    q = motion.rotations[::step, below[0]]
+    for j in below[1:]:
         q = quat.multiply(q, motion.rotations[::step, j])
     q = np.where(q[:, 3:4] < 0, -q, q)
     sin = np.linalg.norm(q[:, :3], axis=1)
@@ -387,9 +252,9 @@ def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.nd
     axis = vectors[:, -1]
     # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
     rest_up = src.chains[upper].points(src.rest)
-    up_dir = _unit(rest_up[-1] - rest_up[0])
+    up_dir = quat.unit(rest_up[-1] - rest_up[0])
     low = src.chains[lower].points(src.rest)
-    low_dir = _unit(low[-1] - low[0])
+    low_dir = quat.unit(low[-1] - low[0])
     posed = quat.rotate(q, low_dir)
     flex = (up_dir[[1, 2, 0]] * posed[:, [2, 0, 1]] - up_dir[[2, 0, 1]] * posed[:, [1, 2, 0]]) @ axis
     return axis if np.sum(flex * angle) >= 0 else -axis
@@ -434,7 +299,7 @@ def retarget(
 ) -> Retargeted:
     """Local rotations and root translation of `target` reproducing `motion` (see module doc)."""
     if options.end is not None and options.start is not None and options.end < options.start:
-        raise ValueError("end must not come before start")
+        raise InputRejected("end must not come before start")
     skipped = bool(options.skip_tpose and detect_tpose(motion, mapping.source))
     first = 1 if skipped else 0
     clip, times, offset = resample(motion, options.fps, options.start, options.end, first=first)
@@ -454,7 +319,7 @@ def retarget(
     # Root: hips follow the scaled source hips.
     sole_y = None if target.sole_points is None else float(target.sole_points[:, 1].min())
     scale = hip_height(mapping.target, sole_y) / hip_height(mapping.source)
-    hips = scale * _source_hips(clip, mapping.source.hips)
+    hips = scale * world_position(clip, mapping.source.hips)
     hips[:, [0, 2]] -= hips[0, [0, 2]]  # start over the rest spot
     if options.in_place:
         hips[:, [0, 2]] = 0.0
@@ -484,19 +349,6 @@ def retarget(
         skipped_tpose=skipped,
         source_start_s=float(first * motion.frame_time + offset),
     )
-
-
-def _source_hips(clip: Motion, hips: int) -> np.ndarray:
-    """World positions [F, 3] of the source hips (FK along the root path only)."""
-    path = [hips]
-    while clip.parents[path[-1]] >= 0:
-        path.append(int(clip.parents[path[-1]]))
-    path = path[::-1]
-    pos, rot = clip.root_positions.copy(), clip.rotations[:, 0]
-    for j in path[1:]:
-        pos = pos + quat.rotate(rot, clip.translations.get(j, clip.offsets[j]))
-        rot = quat.multiply(rot, clip.rotations[:, j])
-    return pos
 
 
 def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents: np.ndarray) -> np.ndarray:

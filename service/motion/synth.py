@@ -1,9 +1,8 @@
-"""The built-in clip library: parametric motions authored by the project itself, as BVH.
+"""The built-in clips: parametric motions authored by the project itself, generated procedurally.
 
-Nothing here is captured or downloaded. Each clip is generated procedurally on one canonical
-human skeleton (`SKELETON`: 22 joints, metres, Y up, facing +Z, +X the character's left, hips at
-0.95 m, T-pose rest, joint names in the common Mixamo/MotionBuilder style so retargeters recognise
-them) and written with `write_bvh`:
+Nothing here is captured or downloaded. Each clip is generated on one canonical human skeleton
+(`SKELETON`: 22 joints, metres, Y up, facing +Z, +X the character's left, hips at 0.95 m, T-pose
+rest, joint names in the common Mixamo/MotionBuilder style so retargeters recognise them):
 
 * the legs are posed by analytic two-bone IK from planned foot trajectories: a stance foot stays
   planted on the floor (y = 0 under the ball and toes), rolls from heel to toe, and the pelvis
@@ -14,36 +13,22 @@ them) and written with `write_bvh`:
 * looping clips hold a whole number of cycles and leave out the frame that would repeat the
   first one (the root of `walk` and `run` keeps moving forward; `in_place` removes that).
 
-`build_library(dir)` writes the clips and `library.json`; `ClipLibrary(dir)` lists and serves
-them, and imports user BVH files (validated with `parse_bvh`). `clips_command` is the
-`bodies clips build|import|list` command.
+`BUILTIN` lists them; `service.motion.library` writes them as BVH files.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import logging
 import math
-import os
-import re
-import sys
-import tempfile
-import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from service.motion import quat
-from service.motion.bvh import BvhError, BvhLimits, Motion, parse_bvh, write_bvh
-
-log = logging.getLogger("service.clips")
+from service.motion.skeleton import Motion
 
 FPS = 30.0
-INDEX = "library.json"
-CLIP_ID = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
-IMPORT_LIMITS = BvhLimits(max_bytes=16 << 20)  # the API's upload limit
 
 # ----------------------------------------------------------------------------- the skeleton
 
@@ -88,11 +73,7 @@ FOOT_LENGTH = float(BALL[2] - HEEL[2])
 ARM_DOWN = 78.0  # degrees the arms are lowered from the T-pose when hanging
 
 
-def _deg(values) -> np.ndarray:
-    return np.radians(np.asarray(values, dtype=float))
-
-
-def _rot(axis: str, degrees) -> np.ndarray:
+def _rot(axis: str, degrees: ArrayLike) -> np.ndarray:
     """Rotations [F, 4] (or [4]) about a canonical axis by angles in degrees."""
     a = np.asarray(degrees, dtype=float)
     vec = np.zeros((*a.shape, 3))
@@ -107,12 +88,12 @@ def _mul(*qs: np.ndarray) -> np.ndarray:
     return out
 
 
-def _smoothstep(x):
+def _smoothstep(x: ArrayLike) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
 
 
-def _ramp(t, t0: float, t1: float):
+def _ramp(t: ArrayLike, t0: float, t1: float) -> np.ndarray:
     """0 before t0, 1 after t1, smooth in between."""
     return _smoothstep((np.asarray(t, dtype=float) - t0) / (t1 - t0))
 
@@ -123,8 +104,8 @@ def _softmin(values: np.ndarray, tau: float, axis: int = 0) -> np.ndarray:
     return (m - tau * np.log(np.exp(-(values - m) / tau).sum(axis=axis, keepdims=True))).squeeze(axis)
 
 
-class _Pose:
-    """Per-frame local rotations and root position, filled part by part."""
+class _PoseTracks:
+    """A clip being authored: per-frame local rotations and root position, set joint by joint."""
 
     def __init__(self, frames: int):
         self.frames = frames
@@ -142,6 +123,7 @@ class _Pose:
 
 # ----------------------------------------------------------------------------- legs
 
+
 @dataclass
 class _Foot:
     """Planned foot: the ball's world position [F, 3], pitch (deg, + = heel up) and toe bend (deg)."""
@@ -150,8 +132,8 @@ class _Foot:
     pitch: np.ndarray
     toe: np.ndarray
 
-    def rotation(self, yaw: np.ndarray | float = 0.0) -> np.ndarray:
-        return _mul(_rot("Y", yaw), _rot("X", self.pitch))
+    def rotation(self) -> np.ndarray:
+        return _rot("X", self.pitch)
 
     def ankle(self) -> np.ndarray:
         """Ankle target: the foot pivots about the ball (heel up) or the heel (toes up)."""
@@ -162,11 +144,11 @@ class _Foot:
         return np.where((self.pitch >= 0)[:, None], about_ball, about_heel)
 
 
-def _hip_joint(pose: _Pose, side: str) -> np.ndarray:
+def _hip_joint(pose: _PoseTracks, side: str) -> np.ndarray:
     return pose.root + quat.rotate(pose.rot[:, 0], OFFSETS[J[f"{side}UpLeg"]])
 
 
-def _reach_bound(pose: _Pose, side: str, ankle: np.ndarray, reach: float) -> np.ndarray:
+def _reach_bound(pose: _PoseTracks, side: str, ankle: np.ndarray, reach: float) -> np.ndarray:
     """Highest root y [F] at which the leg still reaches `ankle` with length `reach`."""
     offset = quat.rotate(pose.rot[:, 0], OFFSETS[J[f"{side}UpLeg"]])
     horizontal = ankle[:, [0, 2]] - (pose.root[:, [0, 2]] + offset[:, [0, 2]])
@@ -174,7 +156,7 @@ def _reach_bound(pose: _Pose, side: str, ankle: np.ndarray, reach: float) -> np.
     return ankle[:, 1] - offset[:, 1] + np.sqrt(reach ** 2 - flat ** 2)
 
 
-def _solve_leg(pose: _Pose, side: str, foot: _Foot) -> None:
+def _solve_leg(pose: _PoseTracks, side: str, foot: _Foot) -> None:
     """Two-bone IK: hip abduction (Z) then flexion (X), knee flexion (X), ankle to the foot's rotation."""
     ankle = foot.ankle()
     root_q = pose.rot[:, 0]
@@ -201,7 +183,8 @@ def _standing_foot(frames: int, side: str) -> _Foot:
     return _Foot(ball, np.zeros(frames), np.zeros(frames))
 
 
-def _legs(pose: _Pose, feet: dict[str, _Foot], reach: float, tau: float, ceiling: np.ndarray | None = None) -> None:
+def _legs(pose: _PoseTracks, feet: dict[str, _Foot], reach: float, tau: float,
+          ceiling: ArrayLike | None = None) -> None:
     """Set the root height (highest both legs reach, at most `ceiling`) and solve both legs."""
     bounds = [_reach_bound(pose, side, foot.ankle(), reach) for side, foot in feet.items()]
     if ceiling is not None:
@@ -235,7 +218,9 @@ def _gait_foot(t: np.ndarray, period: float, offset: float, stride: float, speed
 
 # ----------------------------------------------------------------------------- upper body
 
-def _arms(pose: _Pose, swing_l, swing_r, elbow_l, elbow_r, down_l=ARM_DOWN, down_r=ARM_DOWN) -> None:
+
+def _arms(pose: _PoseTracks, swing_l: ArrayLike, swing_r: ArrayLike, elbow_l: ArrayLike, elbow_r: ArrayLike,
+          down_l: ArrayLike = ARM_DOWN, down_r: ArrayLike = ARM_DOWN) -> None:
     """Hanging arms: lowered from the T-pose, swung about X (+ = backwards), elbows bent forwards."""
     pose.set("LeftArm", _mul(_rot("X", swing_l), _rot("Z", -np.asarray(down_l, dtype=float))))
     pose.set("RightArm", _mul(_rot("X", swing_r), _rot("Z", np.asarray(down_r, dtype=float))))
@@ -245,7 +230,8 @@ def _arms(pose: _Pose, swing_l, swing_r, elbow_l, elbow_r, down_l=ARM_DOWN, down
     pose.set("RightHand", _rot("Z", 5.0))
 
 
-def _torso(pose: _Pose, lean, twist, side_bend=0.0, head_pitch=0.0, head_yaw=0.0) -> None:
+def _torso(pose: _PoseTracks, lean: ArrayLike, twist: ArrayLike, side_bend: ArrayLike = 0.0,
+           head_pitch: ArrayLike = 0.0, head_yaw: ArrayLike = 0.0) -> None:
     """Spine lean (+ = forwards, about X), thorax twist (about Y) and bend (about Z), spread over
     the three spine joints; neck and head keep the gaze level."""
     lean, twist, side_bend = (np.asarray(v, dtype=float) for v in (lean, twist, side_bend))
@@ -262,11 +248,12 @@ def _times(seconds: float) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- the clips
 
+
 def _gait(cycles: int, period: float, speed: float, stance: float, lift: float, reach: float, lean: float,
           arm_swing: float, elbow: float, elbow_swing: float, pelvis_yaw: float, pelvis_roll: float,
           bob: float | None, heel_strike: float, toe_off: float, roll: float, lead: float, width: float) -> Motion:
     t = _times(cycles * period)
-    pose = _Pose(len(t))
+    pose = _PoseTracks(len(t))
     w = 2 * math.pi * t / period  # left foot touches down at w = 0
     stride = speed * period
     pose.root[:, 0] = 0.015 * np.sin(w + 0.5 * math.pi) * (1.0 if bob is None else 0.3)  # over the stance foot
@@ -304,7 +291,7 @@ def jump() -> Motion:
     """A standing vertical jump: crouch with the arms back, push off, ~0.2 m flight, land, stand."""
     t = _times(2.6)
     frames = len(t)
-    pose = _Pose(frames)
+    pose = _PoseTracks(frames)
     standing = HIP_HEIGHT - 0.005
     crouch = _ramp(t, 0.35, 0.9) - _ramp(t, 0.9, 1.08)  # 0 -> 1 -> 0 (push-off)
     takeoff, land = 1.10, 1.50
@@ -343,7 +330,7 @@ def wave() -> Motion:
     """Standing, the right arm raised and the forearm waving side to side (looping)."""
     t = _times(3.0)
     frames = len(t)
-    pose = _Pose(frames)
+    pose = _PoseTracks(frames)
     w = 2 * math.pi * t / 3.0
     pose.root[:, 0] = -0.015 + 0.005 * np.sin(w)  # weight a little on the left leg
     pose.set("Hips", _rot("Z", 1.5 + 0.5 * np.sin(w)))
@@ -362,7 +349,7 @@ def idle() -> Motion:
     """Standing at ease: breathing, a slow weight shift between the legs, small head movements."""
     t = _times(4.0)
     frames = len(t)
-    pose = _Pose(frames)
+    pose = _PoseTracks(frames)
     w = 2 * math.pi * t / 4.0
     breath = np.sin(2 * w)  # two breaths per loop
     pose.root[:, 0] = 0.025 * np.sin(w)
@@ -378,11 +365,14 @@ def idle() -> Motion:
 
 @dataclass(frozen=True)
 class BuiltinClip:
+    """A clip the service authors: its library id, display name and description, whether it
+    loops, and the function that generates it."""
+
     id: str
     name: str
     description: str
     loop: bool
-    make: object  # () -> Motion
+    make: Callable[[], Motion]
 
 
 BUILTIN = (
@@ -395,239 +385,4 @@ BUILTIN = (
 BUILTIN_IDS = tuple(c.id for c in BUILTIN)
 
 
-def build_library(directory: str | Path) -> list[dict]:
-    """Write the built-in clips (`<id>.bvh`) and their entries in `library.json`; the entries."""
-    lib = ClipLibrary(directory, auto_build=False)
-    return lib.build()
-
-
-# ----------------------------------------------------------------------------- the library
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def clip_id_of(stem: str) -> str:
-    """A clip id from a file name: lower case, runs of other characters become '-'."""
-    slug = re.sub(r"[^a-z0-9_]+", "-", stem.lower()).strip("-_")[:64]
-    return slug or "clip"
-
-
-def describe(motion: Motion) -> dict:
-    frames = motion.num_frames
-    return {"duration_s": round(frames * motion.frame_time, 4), "fps": round(1.0 / motion.frame_time, 4),
-            "joints": motion.num_joints, "frames": frames}
-
-
-class ClipLibrary:
-    """BVH clips in a folder: `<id>.bvh` plus `library.json` (id -> name, description, loop, source,
-    duration_s, fps, joints, frames, sha256). With `auto_build` the built-in clips are written the
-    first time the library is read and a built-in clip is missing."""
-
-    def __init__(self, directory: str | Path, auto_build: bool = True):
-        self.dir = Path(directory)
-        self.auto_build = auto_build
-        self._lock = threading.RLock()
-        self._checked = False
-
-    # -- reading
-
-    def _index(self) -> dict:
-        try:
-            data = json.loads((self.dir / INDEX).read_text())
-            return data if isinstance(data, dict) else {}
-        except (OSError, ValueError):
-            return {}
-
-    def _ensure(self) -> None:
-        if self.auto_build and not self._checked:
-            with self._lock:
-                if not self._checked:
-                    if any(not (self.dir / f"{c}.bvh").is_file() for c in BUILTIN_IDS):
-                        try:
-                            self.build()
-                        except OSError as exc:  # a read-only library: serve what is there
-                            log.warning("cannot write the built-in clips", extra={"fields": {
-                                "event": "clip_build_failed", "dir": str(self.dir), "error": str(exc)}})
-                    self._checked = True
-
-    def list(self) -> list[dict]:
-        """Every clip present: {id, name, duration_s, fps, joints, frames, loop, builtin, description};
-        built-in clips first, then the others by id."""
-        self._ensure()
-        index = self._index()
-        out = []
-        for path in sorted(self.dir.glob("*.bvh")):
-            cid = path.stem
-            if not CLIP_ID.fullmatch(cid):
-                continue
-            entry = index.get(cid)
-            if not isinstance(entry, dict) or "frames" not in entry:
-                try:
-                    entry = {"name": cid, "description": "", "loop": False, "source": "file",
-                             **describe(parse_bvh(path.read_bytes(), limits=IMPORT_LIMITS))}
-                except (BvhError, OSError, ValueError):
-                    continue
-            out.append({"id": cid, "name": entry.get("name", cid), "duration_s": entry["duration_s"],
-                        "fps": entry["fps"], "joints": entry["joints"], "frames": entry["frames"],
-                        "loop": bool(entry.get("loop", False)), "builtin": cid in BUILTIN_IDS,
-                        "description": entry.get("description", "")})
-        rank = {c: i for i, c in enumerate(BUILTIN_IDS)}
-        return sorted(out, key=lambda e: (rank.get(e["id"], len(rank)), e["id"]))
-
-    def ids(self) -> list[str]:
-        return [e["id"] for e in self.list()]
-
-    def path(self, clip_id: str) -> Path:
-        if not isinstance(clip_id, str) or not CLIP_ID.fullmatch(clip_id):
-            raise KeyError(clip_id)
-        self._ensure()
-        path = self.dir / f"{clip_id}.bvh"
-        if not path.is_file():
-            raise KeyError(clip_id)
-        return path
-
-    def get(self, clip_id: str) -> bytes:
-        """The BVH bytes of a clip; KeyError when there is none."""
-        return self.path(clip_id).read_bytes()
-
-    # -- writing
-
-    def _write_index(self, update: dict) -> None:
-        index = self._index()
-        index.update(update)
-        _atomic_write(self.dir / INDEX, (json.dumps(index, indent=1, sort_keys=True) + "\n").encode())
-
-    def build(self) -> list[dict]:
-        """(Re)write the built-in clips; their entries."""
-        with self._lock:
-            self.dir.mkdir(parents=True, exist_ok=True)
-            entries = {}
-            for clip in BUILTIN:
-                text = write_bvh(clip.make()).encode()
-                _atomic_write(self.dir / f"{clip.id}.bvh", text)
-                motion = parse_bvh(text)
-                entries[clip.id] = {"name": clip.name, "description": clip.description, "loop": clip.loop,
-                                    "source": "built-in", "sha256": hashlib.sha256(text).hexdigest(),
-                                    **describe(motion)}
-            self._write_index(entries)
-            self._checked = True
-            return [{"id": k, **v} for k, v in entries.items()]
-
-    def import_dir(self, src_dir: str | Path) -> list[dict]:
-        """Copy every valid `*.bvh` of `src_dir` (not recursive) into the library.
-
-        One report per file: {file, id, status, error?}: status `imported`, `replaced`,
-        `unchanged` or `invalid` (with the parser's message, naming the line). Ids come from the
-        file names; the built-in ids are reserved (an import named `walk` becomes `walk-1`, ...).
-        """
-        src = Path(src_dir)
-        if not src.is_dir():
-            raise NotADirectoryError(f"{src} is not a folder")
-        reports, entries = [], {}
-        with self._lock:
-            self._ensure()
-            self.dir.mkdir(parents=True, exist_ok=True)
-            index = self._index()
-            for path in sorted(p for p in src.iterdir() if p.suffix.lower() == ".bvh" and p.is_file()):
-                report = {"file": str(path)}
-                try:
-                    data = path.read_bytes()
-                    motion = parse_bvh(data, limits=IMPORT_LIMITS)
-                except (BvhError, ValueError) as exc:
-                    reports.append({**report, "status": "invalid", "error": str(exc),
-                                    "line": getattr(exc, "line", None)})
-                    continue
-                except OSError as exc:
-                    reports.append({**report, "status": "invalid", "error": f"cannot read: {exc}", "line": None})
-                    continue
-                digest = hashlib.sha256(data).hexdigest()
-                cid = base = clip_id_of(path.stem)
-                n = 0
-                while cid in BUILTIN_IDS or (cid in entries):
-                    n += 1
-                    cid = f"{base[:60]}-{n}"
-                target = self.dir / f"{cid}.bvh"
-                existed = target.is_file()
-                if existed and index.get(cid, {}).get("sha256") == digest:
-                    reports.append({**report, "id": cid, "status": "unchanged"})
-                    entries[cid] = index[cid]
-                    continue
-                _atomic_write(target, data)
-                entries[cid] = {"name": path.stem, "description": f"imported from {path.name}", "loop": False,
-                                "source": "import", "sha256": digest, **describe(motion)}
-                reports.append({**report, "id": cid, "status": "replaced" if existed else "imported"})
-            if entries:
-                self._write_index(entries)
-        return reports
-
-
-# ----------------------------------------------------------------------------- command line
-
-def _print_list(lib: ClipLibrary, out) -> None:
-    for e in lib.list():
-        kind = "built-in" if e["builtin"] else "imported"
-        print(f"{e['id']:<24} {e['duration_s']:7.2f} s {e['fps']:6.1f} fps {e['joints']:4d} joints "
-              f"{e['frames']:6d} frames  {kind}", file=out)
-
-
-def clips_command(action: str, directory: str | None, library_dir: str) -> int:
-    """`bodies clips build` (write the built-in clips), `bodies clips import DIR`, `bodies clips list`.
-    0 on success; 1 when some imported files were invalid (each reported on stderr); 2 on usage errors."""
-    lib = ClipLibrary(library_dir, auto_build=False)
-    if action == "build":
-        try:
-            entries = lib.build()
-        except OSError as exc:
-            print(f"error: cannot write the clip library at {library_dir}: {exc}", file=sys.stderr)
-            return 2
-        print(f"wrote {len(entries)} built-in clips to {lib.dir}")
-        _print_list(lib, sys.stdout)
-        return 0
-    if action == "import":
-        if not directory:
-            print("error: `clips import` needs a folder of .bvh files", file=sys.stderr)
-            return 2
-        lib.auto_build = True
-        try:
-            reports = lib.import_dir(directory)
-        except (NotADirectoryError, OSError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        bad = [r for r in reports if r["status"] == "invalid"]
-        for r in reports:
-            if r["status"] == "invalid":
-                print(f"invalid: {r['file']}: {r['error']}", file=sys.stderr)
-            else:
-                print(f"{r['status']}: {r['file']} -> {r['id']}")
-        if not reports:
-            print(f"no .bvh files in {directory}", file=sys.stderr)
-            return 1
-        print(f"{len(reports) - len(bad)} of {len(reports)} files in the library at {lib.dir}")
-        return 1 if bad else 0
-    if action == "list":
-        lib.auto_build = True
-        _print_list(lib, sys.stdout)
-        return 0
-    print(f"error: unknown clips action {action!r} (expected build, import or list)", file=sys.stderr)
-    return 2
-
-
-def default_library_dir(data_dir: str | Path | None = None) -> Path:
-    """`$BODIES_CLIPS`, else `<data dir>/clips` (data dir: `$BODIES_DATA`, else `./data`)."""
-    if os.environ.get("BODIES_CLIPS"):
-        return Path(os.environ["BODIES_CLIPS"])
-    base = Path(data_dir) if data_dir else Path(os.environ.get("BODIES_DATA") or "data")
-    return base / "clips"
-
-
-__all__ = ["SKELETON", "BUILTIN", "BUILTIN_IDS", "ClipLibrary", "build_library", "clips_command",
-           "default_library_dir", "walk", "run", "jump", "wave", "idle"]
+__all__ = ["SKELETON", "BUILTIN", "BUILTIN_IDS", "BuiltinClip", "walk", "run", "jump", "wave", "idle"]

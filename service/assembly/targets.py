@@ -1,0 +1,73 @@
+"""The retarget's target: a rig placed on one body, with the foot vertices that can touch the floor.
+
+This is where the rig and the body meet motion: `service.motion` only knows joint trees and
+arrays (`TargetSkeleton`), the rig layer knows bones and skin weights.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.body.assets import BODY_VERTEX_COUNT
+from service.motion.anatomy import MatchError, analyse_skeleton
+from service.motion.retarget import TargetSkeleton
+from service.motion.skeleton import children, subtree
+from service.rig.rig import Rig, load_rig
+
+_SUPPORT_DIRECTIONS = 2048
+
+
+class RigAnalysisError(RuntimeError):
+    """The service's own rig, placed on a body, is not a recognisable biped: a defect of the rig
+    or the body model, never the client's input (so not an `InputRejected`)."""
+
+
+def target_from_body(vertices: np.ndarray, rig: Rig | str) -> TargetSkeleton:
+    """The rig (a `Rig` or its name) placed on `vertices` [19158, 3], with sole candidates."""
+    rig = load_rig(rig) if isinstance(rig, str) else rig
+    vertices = np.asarray(vertices, dtype=np.float64)
+    heads, tails = rig.heads(vertices), rig.tails(vertices)
+    parents = np.asarray(rig.parents, dtype=np.int64)
+    sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
+    return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights)
+
+
+def _sole_candidates(
+    body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.ndarray, tails: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Support points of each foot's skinned vertices in 2048 directions (the lowest point of a
+    nearly rigid foot in any orientation is one of them, to a fraction of a millimetre), with
+    their skin weights as dense rows; None when no body vertex is skinned to a foot."""
+    try:
+        anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
+    except MatchError as exc:
+        raise RigAnalysisError(f"rig {rig.name!r} on this body: {exc}") from exc
+    joints = np.asarray(rig.skin_joints[: len(body)])
+    weights = np.asarray(rig.skin_weights[: len(body)])
+    kids = children(parents)
+    directions = _sphere_directions(_SUPPORT_DIRECTIONS)
+    picked = []
+    for side in ("l", "r"):
+        foot = subtree(kids, anatomy.chains[f"foot_{side}"].joints[0])
+        members = np.flatnonzero(np.isin(joints, foot).any(axis=1))
+        if len(members):
+            picked.append(members[np.unique(np.argmin(directions @ body[members].T, axis=1))])
+    if not picked:
+        return None, None
+    idx = np.unique(np.concatenate(picked))
+    dense = np.zeros((len(idx), len(parents)))
+    np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
+    dense /= dense.sum(axis=1, keepdims=True)
+    return body[idx], dense
+
+
+def _sphere_directions(count: int) -> np.ndarray:
+    """Nearly uniform unit vectors (Fibonacci sphere)."""
+    k = np.arange(count) + 0.5
+    y = 1.0 - 2.0 * k / count
+    r = np.sqrt(1.0 - y * y)
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * k
+    return np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
+
+
+__all__ = ["RigAnalysisError", "target_from_body"]
