@@ -54,14 +54,14 @@ def _vertices(model_path: str | None) -> tuple[np.ndarray, str]:
             return model.decode(np.zeros(model.k)), f"mean body of {model_path}"
         except (OSError, ValueError, KeyError):
             pass
-    from service.motion.match import _reference_body
+    from service.body.assets import load_assets
 
-    return _reference_body(), "MakeHuman base mesh"
+    return load_assets().standing_base_vertices(), "MakeHuman base mesh"
 
 
 def _direction_error(data: bytes, motion, clip: str, first: int) -> dict:
     from service.gltf.writer import forward_kinematics_glb, read_glb_skinned
-    from service.motion.bvh import forward_kinematics
+    from service.motion.ops import forward_kinematics
 
     skeleton = read_glb_skinned(data)
     names, times = skeleton["joint_names"], skeleton["animation"]["times"]
@@ -87,9 +87,10 @@ def _direction_error(data: bytes, motion, clip: str, first: int) -> dict:
 
 def _clip_figures(vertices: np.ndarray, path: Path, repeats: int) -> dict:
     from service.assembly.animate import AnimationOptions, animate_body
-    from service.motion.bvh import parse_bvh
+    from service.motion.io.bvh_read import parse_bvh
     from service.motion.match import match_skeleton
-    from service.motion.retarget import RetargetOptions, retarget, target_from_body
+    from service.assembly.targets import target_from_body
+    from service.motion.retarget import RetargetOptions, retarget
     from service.rig.rig import load_rig
 
     data = path.read_bytes()
@@ -147,7 +148,7 @@ def run(model_path: str | None, mocap_dir: str | Path, repeats: int = 5) -> dict
 def _parse_long(path: Path, frames: int = 100_000) -> dict:
     """Parse time of a 100,000-frame file of the 31-joint CMU skeleton (its motion rows repeated).
     That file is 72 MB, over the reader's default 64 MiB limit, which is raised for this figure."""
-    from service.motion.bvh import BvhLimits, parse_bvh
+    from service.motion.io.bvh_read import BvhLimits, parse_bvh
 
     text = path.read_text()
     head, motion = text.split("MOTION", 1)
