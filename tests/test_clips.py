@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from service.cli.motion import clips_command
-from service.motion import quat, synth
+from service.geometry import quat
+from service.motion import synth
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.library import ClipLibrary, CorruptIndexError, build_library
 from service.motion.ops import end_site_positions, forward_kinematics

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from service.motion import quat
+from service.geometry import quat
 
 RNG = np.random.default_rng(1234)
 ORDERS = ["".join(p) for p in itertools.permutations("XYZ")]

@@ -18,7 +18,7 @@ from service.assembly.animate import MAX_NPZ_FRAMES, AnimationOptions, animate_b
 from service.assembly.targets import RigAnalysisError, target_from_body
 from service.errors import InputRejected
 from service.gltf.writer import forward_kinematics_glb, read_glb_skinned
-from service.motion import quat
+from service.geometry import quat
 from service.motion.anatomy import MatchError
 from service.motion.io.bvh_read import BvhError, parse_bvh
 from service.motion.match import match_skeleton

@@ -20,7 +20,7 @@ from service.assembly.targets import target_from_body
 from service.body.assets import BODY_VERTEX_COUNT
 from service.errors import InputRejected
 from service.gltf.writer import Animation
-from service.motion import quat
+from service.geometry import quat
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
 from service.motion.retarget import Retargeted, RetargetOptions, TargetSkeleton, retarget

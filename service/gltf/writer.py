@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 import pygltflib as gl
 
+from service.geometry import quat
+
 GENERATOR = "semantic-bodies"
 # Linear-space base colour of a neutral light-medium skin tone (about sRGB #DEB09A).
 SKIN_TONE: tuple[float, float, float, float] = (0.74, 0.44, 0.33, 1.0)
@@ -267,11 +269,7 @@ def _continuous_quaternions(rotations: np.ndarray) -> np.ndarray:
     q and -q are the same rotation, but LINEAR interpolation between opposite signs
     takes the long way round in players that do not correct for it.
     """
-    unit = _unit_rows(np.asarray(rotations, dtype=np.float64), "rotations")
-    dots = np.sum(unit[1:] * unit[:-1], axis=-1)
-    flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)
-    unit[1:] *= flips[..., None]
-    return unit
+    return quat.make_continuous(_unit_rows(np.asarray(rotations, dtype=np.float64), "rotations"))
 
 
 def _json_extras(extras: dict | None) -> dict:
@@ -441,21 +439,7 @@ def _sample_channel(times: np.ndarray, values: np.ndarray, at: np.ndarray, path:
     a, b = values[k], values[k + 1]
     if path != gl.ROTATION:
         return a + (b - a) * u
-    return _slerp(a, b, u)
-
-
-def _slerp(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Shortest-path spherical interpolation of unit xyzw quaternions."""
-    dot = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(dot < 0, -b, b)
-    dot = np.abs(dot)
-    angle = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin = np.sin(angle)
-    near = sin < 1e-6
-    wa = np.where(near, 1.0 - u, np.sin((1.0 - u) * angle) / np.where(near, 1.0, sin))
-    wb = np.where(near, u, np.sin(u * angle) / np.where(near, 1.0, sin))
-    result = wa * a + wb * b
-    return result / np.linalg.norm(result, axis=-1, keepdims=True)
+    return quat.slerp(a, b, u[:, 0])
 
 
 def _read_animation(gltf: gl.GLTF2, blob: bytes, joints: list[int]) -> dict | None:

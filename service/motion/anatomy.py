@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.errors import InputRejected
-from service.motion import quat
+from service.geometry import quat
 from service.motion.skeleton import ancestors, children, common_ancestor, leaves, path
 
 SIDES = ("l", "r")

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from service.errors import InputRejected
-from service.motion import quat
+from service.geometry import quat
 from service.motion.skeleton import Motion, ancestors
 
 

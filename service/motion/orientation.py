@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.errors import InputRejected
-from service.motion import quat
+from service.geometry import quat
 from service.motion.ops import chain_offsets
 from service.motion.skeleton import children, leaves
 

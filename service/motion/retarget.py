@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.errors import InputRejected
-from service.motion import quat
+from service.geometry import quat
 from service.motion.anatomy import CHAIN_ROLES, Anatomy
 from service.motion.match import Mapping, chain_correspondence, segment_at
 from service.motion.ops import forward_kinematics, resample, take_frames, world_position

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.motion import quat
+from service.geometry import quat
 
 
 @dataclass

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from service.motion import quat
+from service.geometry import quat
 from service.motion.skeleton import Motion
 
 FPS = 30.0

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.errors import InputRejected
-from service.motion import quat
+from service.geometry import quat
 from service.motion.ops import reorient
 from service.motion.orientation import check_units, detect_frame
 from service.motion.skeleton import Motion

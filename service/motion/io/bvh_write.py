@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.motion import quat
+from service.geometry import quat
 from service.motion.ops import reorient
 from service.motion.orientation import UNIT_SCALES
 from service.motion.skeleton import Motion, dfs_order
