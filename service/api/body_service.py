@@ -1,0 +1,173 @@
+"""The body service of one API process: the model (loaded once, in the background), the LRU caches
+of solved bodies and GLBs, and the production of body JSON and GLB from a canonical request.
+
+Bodies have no server-side state: the caches only save recomputing what an id already determines.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER, canonical_request, decode_id, encode_id
+from service.api.metrics import Metrics
+from service.api.problems import ProblemError
+from service.assembly.body_glb import body_glb
+from service.body.model import SOLVERS, BodyModel, RequestError
+from service.rig.rig import RIG_NAMES
+
+SOLUTION_CACHE = 128
+GLB_CACHE = 32  # ~0.75 MB each
+RETRY_AFTER_S = "2"
+
+log = logging.getLogger("service.api")
+
+
+class LRU:
+    """A thread-safe least-recently-used cache of at most `size` items."""
+
+    def __init__(self, size: int):
+        self.size, self.items, self.lock = size, OrderedDict(), threading.Lock()
+
+    def get(self, key):
+        with self.lock:
+            if key in self.items:
+                self.items.move_to_end(key)
+                return self.items[key]
+        return None
+
+    def put(self, key, value) -> None:
+        with self.lock:
+            self.items[key] = value
+            self.items.move_to_end(key)
+            while len(self.items) > self.size:
+                self.items.popitem(last=False)
+
+
+def glb_etag(body_id: str, rig: str) -> str:
+    """Strong ETag of a body GLB without hashing its 750 KB: the bytes are a deterministic function
+    of the id (which names the model version) and the rig, so hashing those identifies them."""
+    return f'"{hashlib.sha256(f"{body_id}:{rig}".encode()).hexdigest()[:32]}"'
+
+
+def _unmet_errors(model: BodyModel, sol, targets: dict[str, float]) -> list[dict]:
+    """The field errors of a strict request's unmet measurements, with residual and unit."""
+    units = {n: model.measurements[n].unit for n in sol.unmet}
+    return [{"field": f"measurements.{n}", "reason": f"not met: {sol.achieved[n]:.2f} {units[n]} achieved "
+             f"for {targets[n]:.2f} requested", "residual": round(r, 4), "unit": units[n],
+             "achieved": round(sol.achieved[n], 4), "requested": targets[n]}
+            for n, r in sol.unmet.items()]
+
+
+class BodyService:
+    """The per-process model and caches."""
+
+    def __init__(self, model_path: str | Path | None):
+        self.model_path = Path(model_path) if model_path else None
+        self.model: BodyModel | None = None
+        self.load_error: str | None = None if model_path else "no model configured"
+        self.metrics = Metrics()
+        self.solutions = LRU(SOLUTION_CACHE)  # body id -> (body json dict, PCA weights [K])
+        self.glbs = LRU(GLB_CACHE)  # (body id, rig) -> (bytes, etag)
+        self.compute_lock = threading.Lock()
+
+    def start_loading(self) -> None:
+        """Load the model in a background thread (the app answers /healthz meanwhile; /readyz waits)."""
+        if self.model_path is not None and self.model is None:
+            threading.Thread(target=self.load, name="model-loader", daemon=True).start()
+
+    def load(self) -> None:
+        """Load and warm up the model; a failure is kept in `load_error` (reported by /readyz) and logged."""
+        t0 = time.perf_counter()
+        try:
+            model = BodyModel.load(self.model_path)
+            sol = model.solve({}, DEFAULT_SOLVER)  # warm up: template, measurements, rig, writer
+            body_glb(model.decode(sol.weights), DEFAULT_RIG)
+        except Exception as exc:  # noqa: BLE001 - reported by /readyz and logged
+            self.load_error = f"model at {self.model_path} failed to load: {exc}"
+            log.exception("model load failed", extra={"fields": {"event": "model_load_failed"}})
+            return
+        self.model = model
+        log.info("model loaded", extra={"fields": {"event": "model_loaded", "model_version": model.version,
+                                                   "path": str(self.model_path),
+                                                   "seconds": round(time.perf_counter() - t0, 3)}})
+
+    def require_model(self) -> BodyModel:
+        """The loaded model; ProblemError 503 (with Retry-After) until it is loaded."""
+        if self.model is None:
+            detail = self.load_error or "the body model is loading"
+            raise ProblemError(503, "not-ready", detail, headers={"Retry-After": RETRY_AFTER_S})
+        return self.model
+
+    def canonical(self, measurements: dict[str, float], rig: str, solver: str, strict: bool) -> dict:
+        return canonical_request(measurements, rig, solver, strict, self.require_model().version)
+
+    def canon_of(self, body_id: str) -> dict:
+        """The canonical request a body id encodes; ProblemError 404 for malformed or foreign ids."""
+        try:
+            canon = decode_id(body_id)
+        except ValueError as exc:
+            raise ProblemError(404, "body-not-found", f"malformed body id ({exc})") from None
+        model = self.require_model()
+        if canon["v"] != model.version:
+            raise ProblemError(404, "body-not-found", f"body made by model {canon['v']}; this server runs model "
+                               f"{model.version}")
+        if canon["r"] not in RIG_NAMES or canon["s"] not in SOLVERS:
+            raise ProblemError(404, "body-not-found", "body id names an unknown rig or solver")
+        return canon
+
+    def body(self, canon: dict) -> tuple[dict, np.ndarray]:
+        """(body JSON dict, PCA weights) of a canonical request; ProblemError 422 when refused."""
+        body_id = encode_id(canon)
+        cached = self.solutions.get(body_id)
+        self.metrics.cache_lookup(cached is not None)
+        if cached is not None:
+            return cached
+        body, weights = self._solve(body_id, canon)
+        self.solutions.put(body_id, (body, weights))
+        self.metrics.body_generated(canon["s"], "json")
+        return body, weights
+
+    def _solve(self, body_id: str, canon: dict) -> tuple[dict, np.ndarray]:
+        model = self.require_model()
+        targets = canon["m"]
+        with self.compute_lock:
+            try:
+                sol = model.solve(targets, canon["s"])
+            except RequestError as exc:
+                raise ProblemError(422, "invalid-request", str(exc), exc.errors) from None
+        if canon["t"] and sol.unmet:
+            raise ProblemError(422, "unmet-measurements",
+                               f"strict request: {', '.join(sol.unmet)} cannot be met by a plausible body",
+                               _unmet_errors(model, sol, targets))
+        data = sol.report(targets)
+        data["residuals"] = {k: v + 0.0 for k, v in data["residuals"].items()}  # no -0.0
+        data["plausibility"]["radius"] = round(float(model.manifest["plausible_radius"]), 4)
+        body = {"id": body_id, "model_version": model.version, **data,
+                "rig": canon["r"], "solver": canon["s"], "strict": canon["t"],
+                "links": {"self": f"/bodies/{body_id}", "glb": f"/bodies/{body_id}.glb"}}
+        return body, sol.weights.copy()
+
+    def glb(self, canon: dict, rig: str) -> tuple[bytes, str, dict]:
+        """(GLB bytes, ETag, body JSON dict) of a canonical request rigged with `rig`."""
+        body, weights = self.body(canon)
+        key = (body["id"], rig)
+        cached = self.glbs.get(key)
+        if cached is None:
+            extras = {"semantic_bodies": {"id": body["id"], "model_version": body["model_version"],
+                                          "requested": body["requested"], "achieved": body["achieved"],
+                                          "rig": rig, "units": {"measurements": "cm, kg", "mesh": "m"}}}
+            data = body_glb(self.require_model().decode_f32(weights), rig, extras=extras)
+            cached = (data, glb_etag(body["id"], rig))
+            self.glbs.put(key, cached)
+            self.metrics.body_generated(canon["s"], "glb")
+        return cached[0], cached[1], body
+
+
+__all__ = ["BodyService", "LRU", "glb_etag", "SOLUTION_CACHE", "GLB_CACHE"]
