@@ -1,5 +1,3 @@
-"""The REST microservice: `create_app` (FastAPI app factory) and `serve` (uvicorn runner)."""
-
-from service.api.app import create_app
-
-__all__ = ["create_app"]
+"""The REST microservice: `service.api.app.create_app` (FastAPI app factory) and
+`service.api.server.serve` (uvicorn runner). Nothing is imported here, so importing one module of
+the package (a router, `http`, `deps`) does not build the whole app."""

@@ -7,7 +7,6 @@ Bodies have no server-side state: the caches only save recomputing what an id al
 from __future__ import annotations
 
 import hashlib
-import logging
 import threading
 import time
 from collections import OrderedDict
@@ -16,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER, canonical_request, decode_id, encode_id
+from service.api.logs import log
 from service.api.metrics import Metrics
 from service.api.problems import ProblemError
 from service.assembly.body_glb import body_glb
@@ -25,8 +25,6 @@ from service.rig.rig import RIG_NAMES
 SOLUTION_CACHE = 128
 GLB_CACHE = 32  # ~0.75 MB each
 RETRY_AFTER_S = "2"
-
-log = logging.getLogger("service.api")
 
 
 class LRU:
@@ -68,11 +66,11 @@ def _unmet_errors(model: BodyModel, sol, targets: dict[str, float]) -> list[dict
 class BodyService:
     """The per-process model and caches."""
 
-    def __init__(self, model_path: str | Path | None):
+    def __init__(self, model_path: str | Path | None, metrics: Metrics | None = None):
         self.model_path = Path(model_path) if model_path else None
         self.model: BodyModel | None = None
         self.load_error: str | None = None if model_path else "no model configured"
-        self.metrics = Metrics()
+        self.metrics = metrics if metrics is not None else Metrics()  # the app's, shared with the request middleware
         self.solutions = LRU(SOLUTION_CACHE)  # body id -> (body json dict, PCA weights [K])
         self.glbs = LRU(GLB_CACHE)  # (body id, rig) -> (bytes, etag)
         self.compute_lock = threading.Lock()

@@ -4,6 +4,8 @@
 request-validation errors and Starlette's HTTP errors (unknown route, wrong method) into
 `application/problem+json` with the request id. Problem `type`s are relative URIs under
 `/problems/`, each documented at that address by the service itself (`GET /problems/{slug}`).
+`PROBLEM_TYPES` is the one registry of them (body, job and animation problems alike), a literal
+that nothing mutates.
 """
 
 from __future__ import annotations
@@ -20,7 +22,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.responses import Response
 
-PROBLEM_JSON = "application/problem+json"
+from service.api.http import PROBLEM_JSON
+from service.body.model import SOLVERS
+from service.motion.jobs import FORMATS
+from service.rig.rig import RIG_NAMES
 
 # slug -> (title, explanation served at /problems/{slug})
 PROBLEM_TYPES: dict[str, tuple[str, str]] = {
@@ -45,10 +50,45 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "not-ready": ("Service not ready", "The body model is still loading (or failed to load); retry later."),
     "internal-error": ("Internal server error",
                        "An unexpected error; it was logged with the request id given here."),
+    "invalid-bvh": ("Invalid BVH file",
+                    "The motion file could not be read: `errors[0]` gives the reason and the 1-based `line` "
+                    "of the file where it was found (none when it concerns the whole file)."),
+    "worker-crashed": ("Animation worker crashed",
+                       "The process computing this animation exited unexpectedly (a crash, or killed, e.g. for "
+                       "running out of memory). Other jobs were not affected; request the animation again to "
+                       "retry."),
+    "job-timed-out": ("Animation timed out", "The animation took longer than the server's time limit per job."),
+    "animation-refused": ("Animation refused",
+                          "The clip cannot drive this body with these options: e.g. its skeleton is not a biped, "
+                          "the time range is empty, or the result would have too many frames; `detail` says why."),
+    "animation-error": ("Animation failed",
+                        "Computing the animation raised an unexpected error; `detail` says which."),
+    "input-lost": ("Job input lost",
+                   "The stored input of an unfinished job was missing after a restart; request it again."),
+    "job-not-found": ("Job not found", "No animation job has this id (or it was made on another data directory)."),
+    "job-finished": ("Job already finished",
+                     "The job is done or failed, so it can no longer be cancelled; a done animation stays "
+                     "available at its result link."),
+    "animation-not-found": ("Animation not found",
+                            "No animation has this id in this format. Animations are made by "
+                            "`POST /bodies/{body_id}/animations`; the `result` link of the job names the file."),
+    "animation-not-ready": ("Animation not ready",
+                            "The animation's job is still queued or running: poll `/jobs/{id}` (see Retry-After) "
+                            "and fetch the result once its status is `done`."),
+    "animation-unavailable": ("Animation unavailable",
+                              "The animation's job failed or was cancelled, so there is no result; `/jobs/{id}` "
+                              "has the reason. Requesting the animation again runs it again."),
+    "clip-not-found": ("Clip not found", "No clip in the library has this id; `GET /clips` lists them."),
+    "queue-full": ("Animation queue full",
+                   "Too many animations are waiting; retry after the number of seconds in Retry-After."),
 }
+
+# request fields with a closed set of values: their validation errors list the allowed ones
+ALLOWED_BY_FIELD: dict[str, list[str]] = {"rig": list(RIG_NAMES), "solver": list(SOLVERS), "format": list(FORMATS)}
 
 
 def problem_type(slug: str) -> str:
+    """The problem's `type` URI (relative: served by this service at that address)."""
     return f"/problems/{slug}"
 
 
@@ -135,9 +175,6 @@ def _field(loc: tuple) -> str:
     if parts and parts[0] in ("body", "query", "path", "header"):
         parts = parts[1:]
     return ".".join(parts) or "body"
-
-
-ALLOWED_BY_FIELD: dict[str, list[str]] = {}  # filled by app.py: rig, solver
 
 
 def validation_errors(exc: RequestValidationError) -> list[dict]:

@@ -1,31 +1,32 @@
 """Run the API with uvicorn: `serve(host, port, workers, model_path)` (the `bodies serve` command).
 
-Each worker process builds its own app with `app_factory` (the model path travels in the
-`BODIES_MODEL` environment variable), so each loads the model once at startup.
+Each worker process builds its own app with `app_factory` from `Settings()`; the model path reaches
+the workers through `export_model_path` (uvicorn's factory takes no arguments), so each worker
+loads the model once at startup.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
-MODEL_ENV = "BODIES_MODEL"
-DEFAULT_MODEL = "model_store/default"
+import uvicorn
+from fastapi import FastAPI
+from threadpoolctl import threadpool_limits
+
+from service.api.app import create_app
+from service.settings import Settings, export_model_path
+
+FACTORY = "service.api.server:app_factory"
 
 
-def app_factory():
-    """The app for one worker, with the model named by `BODIES_MODEL` (uvicorn `--factory`).
+def app_factory() -> FastAPI:
+    """The app for one worker, configured by `Settings()` (uvicorn `--factory`).
 
     BLAS is limited to one thread per worker: the server scales by processes, and two BLAS threads
     per worker on 2 cores made a body 3.6x slower (15.9 vs 4.4 ms, measured under load)."""
-    from threadpoolctl import threadpool_limits
-
-    from service.api.app import create_app
-
     threadpool_limits(1)
-
-    return create_app(os.environ.get(MODEL_ENV, DEFAULT_MODEL))
+    return create_app(Settings())
 
 
 def check_model(model_path: str | Path) -> str | None:
@@ -41,7 +42,7 @@ def check_model(model_path: str | Path) -> str | None:
 LOG_CONFIG = {  # uvicorn's own messages as JSON lines on stderr too (requests are logged by the app)
     "version": 1,
     "disable_existing_loggers": False,
-    "formatters": {"json": {"()": "service.api.app.JsonFormatter"}},
+    "formatters": {"json": {"()": "service.api.logs.JsonFormatter"}},
     "handlers": {"stderr": {"class": "logging.StreamHandler", "formatter": "json", "stream": "ext://sys.stderr"}},
     "loggers": {
         "uvicorn": {"handlers": ["stderr"], "level": "INFO", "propagate": False},
@@ -60,9 +61,10 @@ def serve(host: str, port: int, workers: int, model_path: str | Path) -> int:
     if workers < 1:
         print(f"error: --workers must be at least 1, got {workers}", file=sys.stderr)
         return 2
-    import uvicorn
-
-    os.environ[MODEL_ENV] = str(Path(model_path).resolve())  # inherited by the worker processes
-    uvicorn.run("service.api.server:app_factory", factory=True, host=host, port=port, workers=workers,
-                access_log=False, log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10)
+    export_model_path(model_path)  # read back by each worker's Settings()
+    uvicorn.run(FACTORY, factory=True, host=host, port=port, workers=workers, access_log=False,
+                log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10)
     return 0
+
+
+__all__ = ["app_factory", "serve", "check_model", "LOG_CONFIG", "FACTORY"]

@@ -1,0 +1,36 @@
+"""JSON log lines on stderr: one object per record (`ts`, `level`, `logger`, `message`, the record's
+`fields`, and the traceback if any), so log collectors need no parsing rules. uvicorn's own
+messages use the same formatter (`server.LOG_CONFIG`)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import traceback
+
+log = logging.getLogger("service.api")
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {"ts": round(record.created, 3), "level": record.levelname.lower(), "logger": record.name,
+                 "message": record.getMessage()}
+        entry.update(getattr(record, "fields", {}))
+        if record.exc_info:
+            entry["traceback"] = "".join(traceback.format_exception(*record.exc_info))
+        return json.dumps(entry, default=str)
+
+
+def configure_logging() -> None:
+    """The API logger writes JSON to stderr (once, however many apps a process builds)."""
+    if not any(getattr(h, "_bodies_json", False) for h in log.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(JsonFormatter())
+        handler._bodies_json = True  # type: ignore[attr-defined]
+        log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
+
+
+__all__ = ["log", "JsonFormatter", "configure_logging"]

@@ -1,0 +1,79 @@
+"""The OpenAPI document's error responses: routes declare them with `problem_responses(*codes)`,
+and `install_openapi` documents every 4xx/5xx as `application/problem+json` with an example. The
+document is generated once and does not depend on the model."""
+
+from __future__ import annotations
+
+import copy
+
+from fastapi import FastAPI
+
+from service.api.http import JSON, MAX_BODY_BYTES, OUTPUT_FORMATS, PROBLEM_JSON
+from service.api.problems import PROBLEM_TYPES, Problem, problem_type
+
+EXAMPLE_REQUEST_ID = "5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a"
+
+DESCRIPTIONS = {
+    400: "Malformed request.", 404: "Unknown or malformed body id.",
+    406: "The Accept header allows no media type this route produces.",
+    413: f"Request body over {MAX_BODY_BYTES} bytes.", 415: "Request body is not application/json.",
+    422: "Invalid request: out-of-range or unknown measurement, wrong type, NaN/infinity, unknown "
+         "rig or solver, or (strict) unmet measurements.",
+    503: "The model is not loaded yet.",
+}
+
+# status -> (slug, detail, instance, errors) of the example problem documented for it
+EXAMPLES = {
+    404: ("body-not-found", "malformed body id (checksum mismatch)", "/bodies/0123", []),
+    406: ("not-acceptable", "this route produces application/json, model/gltf-binary; Accept was 'text/html'",
+          "/bodies", [{"field": "Accept", "reason": "no acceptable media type", "allowed": list(OUTPUT_FORMATS)}]),
+    413: ("payload-too-large", f"request body of 70000 bytes exceeds the limit of {MAX_BODY_BYTES} bytes",
+          "/bodies", [{"field": "body", "reason": "too large", "max": MAX_BODY_BYTES, "unit": "bytes"}]),
+    415: ("unsupported-media-type", "request body must be application/json, got text/plain", "/bodies",
+          [{"field": "Content-Type", "reason": "unsupported media type", "allowed": [JSON]}]),
+    422: ("invalid-request", "measurements.height: 250.0 cm is outside the valid range", "/bodies",
+          [{"field": "measurements.height", "reason": "250.0 cm is outside the valid range", "min": 148.96,
+            "max": 190.01, "unit": "cm"}]),
+    503: ("not-ready", "the body model is loading", "/model", []),
+}
+
+
+def problem_responses(*codes: int) -> dict:
+    """The `responses` entries of a route's error statuses (documented as problem+json)."""
+    return {c: {"model": Problem, "description": DESCRIPTIONS[c]} for c in codes}
+
+
+def problem_example(status: int) -> dict:
+    """A fresh example document (shared objects would become YAML anchors in `openapi.yaml`)."""
+    slug, detail, instance, errors = EXAMPLES[status]
+    return {"type": problem_type(slug), "title": PROBLEM_TYPES[slug][0], "status": status,
+            "detail": detail, "instance": instance, "errors": copy.deepcopy(errors),
+            "request_id": EXAMPLE_REQUEST_ID}
+
+
+def _as_problems(schema: dict) -> dict:
+    """FastAPI documents every response as JSON: error responses become problem+json, with an example."""
+    for item in schema.get("paths", {}).values():
+        for operation in item.values():
+            for code, response in operation.get("responses", {}).items():
+                content = response.get("content", {})
+                if code.isdigit() and int(code) >= 400 and JSON in content:
+                    entry = content.pop(JSON)
+                    entry["example"] = problem_example(int(code))
+                    content[PROBLEM_JSON] = entry
+    return schema
+
+
+def install_openapi(app: FastAPI) -> None:
+    """`app.openapi()` with the error responses as problem+json; generated once."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            app.openapi_schema = _as_problems(base())
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+__all__ = ["install_openapi", "problem_responses", "problem_example"]
