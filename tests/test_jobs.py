@@ -6,15 +6,17 @@ says what its worker does; they stand in for `animate_body` and are picklable by
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 
 import numpy as np
 import pytest
 
-from service.motion.bvh import BvhError
-from service.motion.jobs import (CANCELLED, DONE, FAILED, QUEUED, RUNNING, JobFinished, JobManager, JobNotFound,
-                                 ORPHAN_MARGIN_S, QueueFull, canonical_options, job_id)
+from service.errors import InputRejected
+from service.jobs.manager import ORPHAN_MARGIN_S, JobFinished, JobManager, JobNotFound, QueueFull
+from service.jobs.store import CANCELLED, DONE, FAILED, QUEUED, RUNNING, canonical_options, job_id
+from service.motion.bvh import BvhError, BvhLimits
 
 VERTS = np.arange(12, dtype=float).reshape(4, 3)
 OPTS = {"fps": 30, "format": "glb"}
@@ -22,7 +24,7 @@ OPTS = {"fps": 30, "format": "glb"}
 
 def scripted_work(vertices, rig, bvh, options, progress=None):
     """Obeys `key=value` commands in the clip: sleep (s), exit (os._exit status), bvh (BvhError at
-    that line), raise (RuntimeError)."""
+    that line), raise (RuntimeError), refuse (InputRejected), numpy (a bare ValueError)."""
     commands = dict(part.split("=", 1) for part in bvh.decode().split(";") if "=" in part)
     steps = 10
     for i in range(steps):
@@ -37,7 +39,9 @@ def scripted_work(vertices, rig, bvh, options, progress=None):
             if "raise" in commands:
                 raise RuntimeError(commands["raise"])
             if "refuse" in commands:
-                raise ValueError(commands["refuse"])
+                raise InputRejected(commands["refuse"])
+            if "numpy" in commands:
+                np.zeros(3).reshape(int(commands["numpy"]))  # ValueError: cannot reshape
     data = b"ANIM" + bvh + np.asarray(vertices).tobytes()
     return {"data": data, "media_type": "model/gltf-binary", "frames": 10, "fps": options.fps,
             "duration_s": 10 / options.fps, "mapping": {"Hips": "pelvis", "rig": rig}}
@@ -176,8 +180,7 @@ def test_crash_fails_only_its_job(managers):
     crash, _ = submit(m, "sleep=0.2;exit=3")
     failed = m.wait(crash.id)
     assert failed.state == FAILED
-    assert failed.error["type"] == "/problems/worker-crashed" and failed.error["status"] == 500
-    assert "status 3" in failed.error["detail"] and failed.error["instance"] == f"/jobs/{crash.id}"
+    assert failed.error["kind"] == "worker-crashed" and "status 3" in failed.error["detail"]
     assert m.wait(slow.id).state == DONE, "the other worker carried on"
     after, _ = submit(m, "sleep=0")
     assert m.wait(after.id).state == DONE, "the crashed slot got a fresh process"
@@ -185,25 +188,60 @@ def test_crash_fails_only_its_job(managers):
     assert created and retry.id == crash.id and m.wait(retry.id).state == FAILED
 
 
-def test_worker_errors_become_problems(managers):
+def test_worker_errors_become_error_records(managers):
     m = managers()
     bad, _ = submit(m, "bvh=7")
     err = m.wait(bad.id).error
-    assert err["type"] == "/problems/invalid-bvh" and err["status"] == 422
-    assert err["errors"] == [{"field": "file", "reason": "BVH line 7: bad joint", "line": 7}]
+    assert err == {"kind": "invalid-bvh", "detail": "BVH line 7: bad joint",
+                   "errors": [{"field": "file", "reason": "BVH line 7: bad joint", "line": 7}]}
     boom, _ = submit(m, "raise=kaputt")
     err = m.wait(boom.id).error
-    assert err["type"] == "/problems/animation-error" and "RuntimeError: kaputt" in err["detail"]
+    assert err["kind"] == "animation-error" and "RuntimeError: kaputt" in err["detail"]
     refused, _ = submit(m, "refuse=not a biped")
     err = m.wait(refused.id).error
-    assert err["type"] == "/problems/animation-refused" and err["status"] == 422 and err["detail"] == "not a biped"
+    assert err == {"kind": "animation-refused", "detail": "not a biped",
+                   "errors": [{"field": "clip", "reason": "InputRejected: not a biped"}]}
+
+
+def test_a_bare_value_error_is_the_services_fault_and_logged(managers, caplog):
+    """Only InputRejected is the client's fault: a ValueError from numpy inside the work is an
+    `animation-error` (a 500), with its traceback in the server log."""
+    m = managers()
+    with caplog.at_level(logging.ERROR, logger="service.jobs"):
+        job, _ = submit(m, "numpy=7")
+        failed = m.wait(job.id)
+    assert failed.state == FAILED and failed.error["kind"] == "animation-error"
+    assert failed.error["detail"].startswith("ValueError: cannot reshape")
+    logged = [r for r in caplog.records if getattr(r, "fields", {}).get("job") == job.id]
+    assert logged and logged[0].fields["event"] == "animation_failed"
+    assert "Traceback" in logged[0].fields["traceback"] and "reshape" in logged[0].fields["traceback"]
+
+
+def test_a_worker_that_cannot_start_fails_its_job_clearly(managers, caplog):
+    """The worker's set-up (importing the work) failing is a job error naming why, and logged."""
+    m = managers(work="service.no_such_module:work")
+    with caplog.at_level(logging.ERROR, logger="service.jobs"):
+        job, _ = submit(m, "sleep=0")
+        failed = m.wait(job.id)
+    assert failed.state == FAILED and failed.error["kind"] == "animation-error"
+    assert "could not start" in failed.error["detail"] and "service.no_such_module" in failed.error["detail"]
+    logged = [r for r in caplog.records if getattr(r, "fields", {}).get("event") == "worker_init_failed"]
+    assert logged and "ModuleNotFoundError" in logged[0].fields["traceback"]
+
+
+def test_clips_over_the_job_limit_are_refused_by_the_worker(managers):
+    """The worker reads every clip with the limits the manager hands it with the job."""
+    m = managers(clip_limits=BvhLimits(max_bytes=8))
+    job, _ = submit(m, "sleep=0;too long")
+    assert m.wait(job.id).error == {"kind": "invalid-bvh", "detail": "BVH: file is larger than 8 bytes",
+                                    "errors": [{"field": "file", "reason": "BVH: file is larger than 8 bytes"}]}
 
 
 def test_timeout(managers):
     m = managers(job_timeout_s=0.5)
     job, _ = submit(m, "sleep=10")
     err = m.wait(job.id, timeout=10).error
-    assert err["type"] == "/problems/job-timed-out"
+    assert err["kind"] == "job-timed-out" and "0.5 s" in err["detail"]
 
 
 def test_restart_keeps_results_and_reruns_unfinished(managers):
@@ -256,3 +294,15 @@ def test_no_data_dir_until_used(tmp_path):
         assert not (tmp_path / "data").exists()
     finally:
         m.close()
+
+
+def test_errors_stored_as_problem_documents_read_as_records(managers):
+    """A data dir from before the error record held the problem document itself: it reads as a record."""
+    m = managers()
+    job, _ = submit(m, "bvh=3")
+    m.wait(job.id)
+    old = {"type": "/problems/invalid-bvh", "title": "Invalid BVH file", "status": 422, "detail": "BVH line 3: x",
+           "instance": f"/jobs/{job.id}", "errors": [{"field": "file", "reason": "BVH line 3: x", "line": 3}]}
+    with m.store.transaction() as con:
+        m.store.update(con, job.id, error=old)
+    assert m.get(job.id).error == {"kind": "invalid-bvh", "detail": "BVH line 3: x", "errors": old["errors"]}

@@ -1,0 +1,341 @@
+"""The job store: one SQLite table (`<data dir>/jobs.sqlite3`, WAL mode) and the files next to it.
+
+Data directory::
+
+    jobs.sqlite3            the job store (shared by every API process on the host)
+    inputs/<job id>/        what a queued or running job needs: clip.bvh, vertices.npy
+                            (removed when the job finishes, so a restart can re-run it)
+    results/<job id>.<fmt>  finished results (glb or npz), kept across restarts
+    results/.tmp/           results being written (moved into place atomically when done)
+
+States: `queued` -> `running` -> `done` | `failed`; `queued`/`running` -> `cancelled`.
+
+The job id is content-addressed: a hash of (body id, SHA-256 of the clip bytes, the options as
+canonical JSON, rig), so an identical request reuses the finished result or joins the job in
+flight. A failed job keeps its error as a plain record (`JobError`): what went wrong in the
+domain's terms; the API decides how to answer it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sqlite3
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypedDict
+
+import numpy as np
+
+FORMATS = {"glb": "model/gltf-binary", "npz": "application/x-npz"}
+ID_CHARS = 32
+
+QUEUED, RUNNING, DONE, FAILED, CANCELLED = "queued", "running", "done", "failed", "cancelled"
+STATES = (QUEUED, RUNNING, DONE, FAILED, CANCELLED)
+UNFINISHED = (QUEUED, RUNNING)
+FINISHED = (DONE, FAILED, CANCELLED)
+
+# the kinds of JobError.kind (problem slugs of the API's registry)
+INVALID_BVH, REFUSED, ANIMATION_ERROR = "invalid-bvh", "animation-refused", "animation-error"
+WORKER_CRASHED, TIMED_OUT, INPUT_LOST = "worker-crashed", "job-timed-out", "input-lost"
+ERROR_KINDS = (INVALID_BVH, REFUSED, ANIMATION_ERROR, WORKER_CRASHED, TIMED_OUT, INPUT_LOST)
+
+
+class JobError(TypedDict):
+    """Why a job failed: `kind` (one of ERROR_KINDS), `detail` and per-field `errors`."""
+
+    kind: str
+    detail: str
+    errors: list[dict[str, Any]]
+
+
+def job_error(kind: str, detail: str, errors: list[dict[str, Any]] | None = None) -> JobError:
+    return {"kind": kind, "detail": detail, "errors": errors or []}
+
+
+def canonical_options(fps: float = 30.0, start: float | None = None, end: float | None = None,
+                      in_place: bool = False, format: str = "glb") -> dict:
+    """The options as they enter the job id: floats rounded to 1e-4, fixed keys."""
+    def num(v: float | None) -> float | None:
+        return None if v is None else float(round(float(v), 4))
+
+    if format not in FORMATS:
+        raise ValueError(f"format must be one of {sorted(FORMATS)}, got {format!r}")
+    return {"end": num(end), "format": format, "fps": num(fps), "in_place": bool(in_place), "start": num(start)}
+
+
+def _canonical_json(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+def job_id(body_id: str, clip_sha256: str, options: dict, rig: str) -> str:
+    payload = _canonical_json({"b": body_id, "c": clip_sha256, "o": canonical_options(**options), "r": rig})
+    return hashlib.sha256(payload.encode()).hexdigest()[:ID_CHARS]
+
+
+def is_job_id(value: str) -> bool:
+    return isinstance(value, str) and len(value) == ID_CHARS and all(c in "0123456789abcdef" for c in value)
+
+
+@dataclass
+class Job:
+    id: str
+    state: str
+    progress: float
+    body_id: str
+    rig: str
+    clip: dict  # {"source": "library"|"upload", "id"?, "filename"?, "sha256", "bytes"}
+    options: dict  # canonical_options
+    created: float
+    updated: float
+    error: JobError | None = None
+    result: str | None = None  # path relative to the data dir
+    media_type: str | None = None
+    meta: dict = field(default_factory=dict)  # frames, fps, duration_s, bytes, sha256, mapping
+    started: float | None = None
+    finished: float | None = None
+    attempts: int = 0
+    owner: str | None = None
+
+    @property
+    def format(self) -> str:
+        return self.options["format"]
+
+
+_COLUMNS = ("id", "state", "progress", "body_id", "rig", "clip", "options", "created", "updated", "error",
+            "result", "media_type", "meta", "started", "finished", "attempts", "owner")
+_JSON_COLUMNS = {"clip", "options", "error", "meta"}
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY,
+    state TEXT NOT NULL CHECK (state IN ('queued', 'running', 'done', 'failed', 'cancelled')),
+    progress REAL NOT NULL DEFAULT 0,
+    body_id TEXT NOT NULL,
+    rig TEXT NOT NULL,
+    clip TEXT NOT NULL,
+    options TEXT NOT NULL,
+    created REAL NOT NULL,
+    updated REAL NOT NULL,
+    error TEXT,
+    result TEXT,
+    media_type TEXT,
+    meta TEXT,
+    started REAL,
+    finished REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    owner TEXT,
+    worker_pid INTEGER
+);
+CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created);
+"""
+
+
+def _error_record(stored: dict | None) -> JobError | None:
+    """The stored error as a JobError; stores written before the record existed hold the
+    problem document itself, whose `type` ends with the kind."""
+    if stored is None or "kind" in stored:
+        return stored  # type: ignore[return-value]
+    return job_error(str(stored.get("type", "")).rsplit("/", 1)[-1], stored.get("detail", ""),
+                     stored.get("errors"))
+
+
+def _row_to_job(row: sqlite3.Row) -> Job:
+    values = {}
+    for key in _COLUMNS:
+        v = row[key]
+        if key in _JSON_COLUMNS:
+            v = json.loads(v) if v else ({} if key == "meta" else None)
+        values[key] = v
+    values["error"] = _error_record(values["error"])
+    return Job(**values)
+
+
+def connect(path: Path) -> sqlite3.Connection:
+    """An autocommit connection (transactions are explicit) that waits up to 30 s for the lock."""
+    con = sqlite3.connect(path, timeout=30.0, isolation_level=None, check_same_thread=False)
+    con.row_factory = sqlite3.Row
+    con.execute("PRAGMA synchronous=NORMAL")
+    return con
+
+
+class JobStore:
+    """The jobs table of `<data dir>/jobs.sqlite3` and the files next to it. Nothing is created
+    on disk until the first job (`init`), so a server that never animates leaves no data dir."""
+
+    def __init__(self, data_dir: str | Path):
+        self.dir = Path(data_dir)
+        self.db = self.dir / "jobs.sqlite3"
+        self.results = self.dir / "results"
+        self.partial = self.results / ".tmp"
+        self.inputs = self.dir / "inputs"
+        self._ready = False
+        self._lock = threading.Lock()
+
+    def exists(self) -> bool:
+        return self._ready or self.db.is_file()
+
+    def init(self) -> None:
+        with self._lock:
+            if self._ready:
+                return
+            for d in (self.dir, self.results, self.partial, self.inputs):
+                d.mkdir(parents=True, exist_ok=True)
+            con = connect(self.db)
+            try:
+                con.execute("PRAGMA journal_mode=WAL")
+                con.executescript(SCHEMA)
+            finally:
+                con.close()
+            self._ready = True
+
+    @contextmanager
+    def read(self) -> Iterator[sqlite3.Connection]:
+        con = connect(self.db)
+        try:
+            yield con
+        finally:
+            con.close()
+
+    @contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction (BEGIN IMMEDIATE: one writer at a time across processes)."""
+        con = connect(self.db)
+        try:
+            con.execute("BEGIN IMMEDIATE")
+            try:
+                yield con
+            except BaseException:
+                con.execute("ROLLBACK")
+                raise
+            con.execute("COMMIT")
+        finally:
+            con.close()
+
+    def get(self, jid: str, con: sqlite3.Connection | None = None) -> Job | None:
+        if con is None:
+            if not self.exists():
+                return None
+            with self.read() as c:
+                return self.get(jid, c)
+        row = con.execute(f"SELECT {', '.join(_COLUMNS)} FROM jobs WHERE id = ?", (jid,)).fetchone()
+        return _row_to_job(row) if row else None
+
+    def states(self, jids: list[str]) -> dict[str, str]:
+        """The state of each of these jobs (those that exist)."""
+        with self.read() as con:
+            marks = ",".join("?" * len(jids))
+            return dict(con.execute(f"SELECT id, state FROM jobs WHERE id IN ({marks})", jids).fetchall())
+
+    def update(self, con: sqlite3.Connection, jid: str, **values: Any) -> None:
+        values.setdefault("updated", time.time())
+        sets = ", ".join(f"{k} = ?" for k in values)
+        args = [json.dumps(v) if k in _JSON_COLUMNS and v is not None else v for k, v in values.items()]
+        con.execute(f"UPDATE jobs SET {sets} WHERE id = ?", (*args, jid))
+
+    def count(self, state: str, con: sqlite3.Connection) -> int:
+        return con.execute("SELECT COUNT(*) FROM jobs WHERE state = ?", (state,)).fetchone()[0]
+
+    def counts(self) -> dict[str, int]:
+        out = dict.fromkeys(STATES, 0)
+        if self.exists():
+            with self.read() as con:
+                out.update(dict(con.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall()))
+        return out
+
+    def running(self) -> list[tuple[str, str | None, float | None]]:
+        """(id, owner, started) of every running job."""
+        with self.read() as con:
+            rows = con.execute("SELECT id, owner, started FROM jobs WHERE state = 'running'").fetchall()
+        return [(row["id"], row["owner"], row["started"]) for row in rows]
+
+    def requeue(self, jobs: list[tuple[str, str | None]]) -> list[tuple[str, str | None]]:
+        """Put these running (id, owner) jobs back in the queue unless they changed meanwhile;
+        those requeued."""
+        if not jobs:
+            return []
+        done = []
+        with self.transaction() as con:
+            for jid, owner in jobs:
+                cur = con.execute("UPDATE jobs SET state = 'queued', progress = 0, owner = NULL, worker_pid = NULL, "
+                                  "updated = ? WHERE id = ? AND state = 'running' AND owner IS ?",
+                                  (time.time(), jid, owner))
+                if cur.rowcount:
+                    done.append((jid, owner))
+        return done
+
+    def claim(self, owner: str) -> Job | None:
+        """Mark the oldest queued job `running` for `owner`; None when nothing is queued."""
+        with self.read() as con:  # the common case, nothing queued, takes no write lock
+            if con.execute("SELECT 1 FROM jobs WHERE state = 'queued' LIMIT 1").fetchone() is None:
+                return None
+        with self.transaction() as con:
+            row = con.execute("SELECT id FROM jobs WHERE state = 'queued' ORDER BY created, id LIMIT 1").fetchone()
+            if row is None:
+                return None
+            now = time.time()
+            con.execute("UPDATE jobs SET state = 'running', owner = ?, started = ?, updated = ?, progress = 0, "
+                        "attempts = attempts + 1, worker_pid = NULL WHERE id = ?", (owner, now, now, row["id"]))
+            return self.get(row["id"], con)
+
+    def insert(self, con: sqlite3.Connection, jid: str, body_id: str, rig: str, clip: dict, options: dict) -> Job:
+        """A fresh queued job in place of any earlier one with this id (failed, cancelled, result lost)."""
+        now = time.time()
+        con.execute("DELETE FROM jobs WHERE id = ?", (jid,))
+        con.execute("INSERT INTO jobs (id, state, progress, body_id, rig, clip, options, created, updated, meta, "
+                    "attempts) VALUES (?, 'queued', 0, ?, ?, ?, ?, ?, ?, '{}', 0)",
+                    (jid, body_id, rig, json.dumps(clip), json.dumps(options), now, now))
+        job = self.get(jid, con)
+        assert job is not None
+        return job
+
+    def recent_run_s(self, con: sqlite3.Connection) -> float | None:
+        """The mean run time of the last 20 done jobs (None before the first)."""
+        row = con.execute("SELECT AVG(finished - started) FROM (SELECT finished, started FROM jobs WHERE "
+                          "state = 'done' AND started IS NOT NULL ORDER BY finished DESC LIMIT 20)").fetchone()
+        return row[0] if row and row[0] else None
+
+    def reusable(self, job: Job) -> bool:
+        """Whether a request for this job joins it: unfinished, or done with its result still there."""
+        if job.state in UNFINISHED:
+            return True
+        if job.state == DONE:
+            path = self.result_path(job)
+            return path is not None and path.is_file()
+        return False
+
+    def input_dir(self, jid: str) -> Path:
+        return self.inputs / jid
+
+    def stage_inputs(self, jid: str, clip: bytes, vertices: np.ndarray) -> Path:
+        """The job's inputs written to a private folder, for `place_inputs` once the job is queued."""
+        staged = self.inputs / f".{jid}.{uuid.uuid4().hex[:8]}"
+        staged.mkdir(parents=True)
+        (staged / "clip.bvh").write_bytes(clip)
+        np.save(staged / "vertices.npy", vertices)
+        return staged
+
+    def place_inputs(self, staged: Path, jid: str) -> None:
+        target = self.input_dir(jid)
+        if target.exists():
+            shutil.rmtree(target, ignore_errors=True)
+        os.replace(staged, target)
+
+    def result_path(self, job: Job) -> Path | None:
+        return self.dir / job.result if job.result else None
+
+    def remove_inputs(self, jid: str) -> None:
+        shutil.rmtree(self.input_dir(jid), ignore_errors=True)
+
+
+__all__ = ["Job", "JobError", "JobStore", "job_error", "canonical_options", "job_id", "is_job_id", "connect",
+           "FORMATS", "STATES", "QUEUED", "RUNNING", "DONE", "FAILED", "CANCELLED", "UNFINISHED", "FINISHED",
+           "ERROR_KINDS", "INVALID_BVH", "REFUSED", "ANIMATION_ERROR", "WORKER_CRASHED", "TIMED_OUT",
+           "INPUT_LOST"]
