@@ -13,8 +13,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from service.api.server import FACTORY
+
 REPO = Path(__file__).resolve().parents[1]
-FACTORY = "service.api.server:app_factory"
 
 
 def free_port() -> int:

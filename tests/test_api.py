@@ -1,4 +1,6 @@
-"""The REST API against a real uvicorn server on loopback (a subprocess serving `small_model_dir`)."""
+"""The REST API: in-process (`TestClient`, the body service over `small_model_dir` injected with
+`dependency_overrides`), and against a real uvicorn server on loopback for what needs one (several
+workers, a restart, its log, real sockets and the HTTP parser)."""
 
 from __future__ import annotations
 
@@ -13,8 +15,15 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api.app import MAX_BODY_BYTES, canonical_request, decode_id, encode_id
+from fastapi.testclient import TestClient
+
+from service.api.app import create_app
+from service.api.body_ids import canonical_request, decode_id, encode_id
+from service.api.body_service import BodyService
+from service.api.deps import get_bodies
+from service.api.http import MAX_BODY_BYTES
 from service.rig.rig import RIG_NAMES
+from service.settings import Settings
 from gltf_validator import assert_valid
 from live_server import REPO, LiveServer, free_port
 
@@ -30,8 +39,15 @@ def server(small_model_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def client(server) -> httpx.Client:
-    return server.client
+def client(small_model_dir, tmp_path_factory) -> TestClient:
+    """The app in-process (no lifespan: no animation workers), its body service over the small model."""
+    app = create_app(Settings(model=small_model_dir, data=tmp_path_factory.mktemp("data")))
+    bodies = BodyService(small_model_dir, app.state.metrics)
+    bodies.load()
+    app.dependency_overrides[get_bodies] = lambda: bodies
+    c = TestClient(app, raise_server_exceptions=False)  # not `with`: that would run the lifespan
+    yield c
+    c.close()
 
 
 def post(client: httpx.Client, body: dict, **headers) -> httpx.Response:
@@ -228,9 +244,9 @@ def test_metrics(client, body):
         assert line.startswith("#") or len(line.rsplit(" ", 1)) == 2 and float(line.rsplit(" ", 1)[1]) >= 0
 
 
-def test_structured_logs(server, client):
+def test_structured_logs(server):
     rid = "log-check-42"
-    client.get("/healthz", headers={"X-Request-Id": rid})
+    server.client.get("/healthz", headers={"X-Request-Id": rid})
     time.sleep(0.2)
     entries = []
     for line in server.log_path.read_text().splitlines():
@@ -343,7 +359,7 @@ def test_406(client, body):
     assert post(client, {}, Accept="model/*").headers["content-type"] == GLB
 
 
-def test_413(client):
+def test_413(client, server):
     big = b'{"measurements": {}, "pad": "' + b"x" * (MAX_BODY_BYTES + 10) + b'"}'
     r = client.post("/bodies", content=big, headers={"Content-Type": "application/json"})
     assert assert_problem(r, 413)["errors"][0]["max"] == MAX_BODY_BYTES
@@ -352,7 +368,7 @@ def test_413(client):
         for _ in range(20):
             yield b" " * 8192
 
-    with httpx.Client(base_url=str(client.base_url), timeout=30) as fresh:
+    with httpx.Client(base_url=server.url, timeout=30) as fresh:
         r = fresh.post("/bodies", content=chunks(), headers={"Content-Type": "application/json"})
     assert_problem(r, 413)
 
@@ -395,10 +411,8 @@ def _asgi_get(app, path: str) -> httpx.Response:
     return asyncio.run(go())
 
 
-def test_unexpected_error_is_problem_500():
-    from service.api.app import create_app
-
-    app = create_app(None)
+def test_unexpected_error_is_problem_500(tmp_path):
+    app = create_app(Settings(data=tmp_path), bodies=BodyService(None))  # no model configured
 
     @app.get("/boom")
     def boom():
@@ -412,11 +426,9 @@ def test_unexpected_error_is_problem_500():
 
 
 def test_broken_model_not_ready(tmp_path):
-    from service.api.app import create_app
-
     (tmp_path / "manifest.json").write_text("{}")
-    app = create_app(tmp_path)
-    app.state.service.load()  # what the startup thread runs
+    app = create_app(Settings(model=tmp_path, data=tmp_path / "data"))
+    app.state.bodies.load()  # what the startup thread runs
     p = assert_problem(_asgi_get(app, "/readyz"), 503)
     assert "failed to load" in p["detail"]
     assert _asgi_get(app, "/healthz").status_code == 200
@@ -434,15 +446,15 @@ def test_serve_refuses_missing_manifest(tmp_path, capsys):
     assert r.returncode != 0 and "manifest" in r.stderr
 
 
-def test_method_not_allowed_lists_every_method_of_the_path(server):
+def test_method_not_allowed_lists_every_method_of_the_path(client):
     """Schemathesis found Starlette's 405 naming only the first route's methods."""
-    r = server.client.request("OPTIONS", "/jobs/" + "0" * 32)
+    r = client.request("OPTIONS", "/jobs/" + "0" * 32)
     assert r.status_code == 405
     assert {"GET", "DELETE"} <= {m.strip() for m in r.headers["allow"].split(",")}
 
 
-def test_strict_must_be_a_boolean(server):
-    r = server.client.post("/bodies", json={"measurements": {"height": 170.0}, "strict": 0})
+def test_strict_must_be_a_boolean(client):
+    r = client.post("/bodies", json={"measurements": {"height": 170.0}, "strict": 0})
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "strict"
 
 

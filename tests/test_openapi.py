@@ -14,6 +14,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
 
 import export_openapi  # noqa: E402
+from service.api.app import create_app  # noqa: E402
+from service.api.body_service import BodyService  # noqa: E402
+from service.settings import Settings  # noqa: E402
 
 
 def _served(app) -> dict:
@@ -29,10 +32,9 @@ def _served(app) -> dict:
 
 
 @pytest.fixture(scope="module")
-def served() -> dict:
-    from service.api.app import create_app
-
-    return _served(create_app(None))  # no model: the document does not depend on one
+def served(tmp_path_factory) -> dict:
+    settings = Settings(data=tmp_path_factory.mktemp("data"))
+    return _served(create_app(settings, bodies=BodyService(None)))  # no model: the document does not depend on one
 
 
 def test_file_matches_served_document(served):
@@ -41,12 +43,10 @@ def test_file_matches_served_document(served):
     assert (REPO / "openapi.yaml").read_text() == export_openapi.render(), "openapi.yaml is not the exporter's output"
 
 
-def test_document_independent_of_model(served, small_model_dir):
-    from service.api.app import create_app
-
-    app = create_app(small_model_dir)
-    app.state.service.load()
-    assert app.state.service.model is not None
+def test_document_independent_of_model(served, small_model_dir, tmp_path):
+    app = create_app(Settings(model=small_model_dir, data=tmp_path))
+    app.state.bodies.load()
+    assert app.state.bodies.model is not None
     assert _served(app) == served
 
 

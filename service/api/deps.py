@@ -8,7 +8,7 @@ from fastapi import Request
 from service.api.body_service import BodyService
 from service.api.metrics import Metrics
 from service.motion.clips import ClipLibrary
-from service.motion.jobs import JobManager
+from service.jobs import JobManager
 from service.settings import Settings
 
 

@@ -24,7 +24,7 @@ from starlette.responses import Response
 
 from service.api.http import PROBLEM_JSON
 from service.body.model import SOLVERS
-from service.motion.jobs import FORMATS
+from service.jobs.store import FORMATS
 from service.rig.rig import RIG_NAMES
 
 # slug -> (title, explanation served at /problems/{slug})
