@@ -12,7 +12,7 @@ import uuid
 from starlette.datastructures import Headers, MutableHeaders
 from starlette.responses import Response
 
-from service.api.animations import request_body_limit
+from service.api.routers.animations import request_body_limit
 from service.api.http import JSON, MAX_BODY_BYTES
 from service.api.logs import log
 from service.api.metrics import Metrics
