@@ -1,8 +1,12 @@
-"""Animation routes against a real uvicorn server on loopback (a subprocess serving `small_model_dir`).
+"""Animation routes: in-process (`TestClient`; the body service, job manager and clip library
+injected with `dependency_overrides`), and against a real uvicorn server on loopback (a subprocess
+serving `small_model_dir`, configured through the environment) for a worker killed mid-job and a
+server restart.
 
-The server's animation work is `api_work` below (through `BODIES_ANIMATION_WORK`): the real
-`animate_body`, with a few frame rates that first stall (a slow job for cancellation, 409 and a full
-queue; a job still running when the server restarts) or crash the worker process.
+The animation work is `api_work` below: the real `animate_body`, with a few frame rates that first
+stall (a slow job for cancellation, 409 and a full queue; a job still running when the server
+restarts), crash the worker process, or fail (a bare ValueError: the service's fault; an
+InputRejected: the client's).
 """
 
 from __future__ import annotations
@@ -13,20 +17,32 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 from gltf_validator import assert_valid
 from live_server import REPO, LiveServer
+
+from service.api.app import create_app
+from service.api.body_service import BodyService
+from service.api.deps import get_bodies, get_jobs, get_library
+from service.api.problems import PROBLEM_TYPES
+from service.api.routers.animations import error_problem
+from service.assembly.animate import animate_body
+from service.errors import InputRejected
+from service.jobs.manager import JobManager
+from service.jobs.store import ERROR_KINDS, FAILED, Job, job_error
+from service.motion.clips import ClipLibrary
+from service.settings import Settings
 
 PROBLEM = "application/problem+json"
 GLB = "model/gltf-binary"
 IMMUTABLE = "public, max-age=31536000, immutable"
-SLOW_FPS, CRASH_FPS, RESTART_FPS = 1.5, 2.5, 3.5
+SLOW_FPS, CRASH_FPS, RESTART_FPS, BUG_FPS, REFUSE_FPS = 1.5, 2.5, 3.5, 4.5, 5.5
 
 
 def api_work(vertices, rig, bvh, options, progress=None):
-    """The server's work function: the real `animate_body`, stalled or crashed by `options.fps`."""
-    from service.assembly.animate import animate_body
-
+    """The animation work of these tests: the real `animate_body`, stalled, crashed or failed by `options.fps`."""
     fps = float(options.fps)
     if fps in (SLOW_FPS, RESTART_FPS):
         seconds = 60.0 if fps == SLOW_FPS else 3.0
@@ -36,6 +52,10 @@ def api_work(vertices, rig, bvh, options, progress=None):
             time.sleep(seconds / 100)
     if fps == CRASH_FPS:
         os._exit(7)
+    if fps == BUG_FPS:
+        np.zeros(3).reshape(2)  # a bare ValueError: a bug, not bad input
+    if fps == REFUSE_FPS:
+        raise InputRejected("the clip cannot drive this body")
     return animate_body(vertices, rig, bvh, options, progress)
 
 
@@ -63,8 +83,26 @@ def server(small_model_dir, paths):
 
 
 @pytest.fixture(scope="module")
-def client(server) -> httpx.Client:
+def live(server) -> httpx.Client:
     return server.client
+
+
+@pytest.fixture(scope="module")
+def client(small_model_dir, tmp_path_factory):
+    """The app in-process (no lifespan: the routes start the job manager), with its body service over
+    the small model, a job manager (2 slots, a queue of 3, `api_work`) and a clip library injected."""
+    data = tmp_path_factory.mktemp("inproc")
+    app = create_app(Settings(model=small_model_dir, data=data))
+    bodies = BodyService(small_model_dir, app.state.metrics)
+    bodies.load()
+    jobs = JobManager(data / "jobs", workers=2, max_queued=3, work=api_work)
+    library = ClipLibrary(data / "clips")
+    app.dependency_overrides.update({get_bodies: lambda: bodies, get_jobs: lambda: jobs,
+                                     get_library: lambda: library})
+    c = TestClient(app, raise_server_exceptions=False)  # not `with`: that would run the lifespan
+    yield c
+    c.close()
+    jobs.close()
 
 
 @pytest.fixture(scope="module")
@@ -235,15 +273,46 @@ def test_slow_job_not_ready_then_cancelled(client, body_id):
     assert_problem(client.get("/jobs/whatever"), 404, "job-not-found")
 
 
-def test_crashed_worker_fails_its_job_only(client, body_id):
-    crash = animate(client, body_id, clip="jump", fps=CRASH_FPS).json()["job_id"]
-    ok = animate(client, body_id, clip="jump", fps=RESTART_FPS).json()["job_id"]
-    job = wait_job(client, crash)
+def test_crashed_worker_fails_its_job_only(live, body_id):
+    crash = animate(live, body_id, clip="jump", fps=CRASH_FPS).json()["job_id"]
+    ok = animate(live, body_id, clip="jump", fps=RESTART_FPS).json()["job_id"]
+    job = wait_job(live, crash)
     assert job["status"] == "failed"
-    err = job["error"]
-    assert err["type"] == "/problems/worker-crashed" and err["status"] == 500 and "status 7" in err["detail"]
-    assert wait_job(client, ok)["status"] == "done"
-    assert_problem(client.get(f"/animations/{crash}.glb"), 409, "animation-unavailable")
+    assert job["error"] == {"type": "/problems/worker-crashed", "title": "Animation worker crashed", "status": 500,
+                            "detail": "the worker process running this job exited unexpectedly with status 7; "
+                                      "other jobs were not affected", "instance": f"/jobs/{crash}", "errors": []}
+    assert wait_job(live, ok)["status"] == "done"
+    assert_problem(live.get(f"/animations/{crash}.glb"), 409, "animation-unavailable")
+
+
+def test_failed_jobs_answer_problem_documents(client, body_id):
+    """Only InputRejected is the client's fault (422); a bare ValueError inside the work is a 500."""
+    bug = wait_job(client, animate(client, body_id, clip="jump", fps=BUG_FPS).json()["job_id"])
+    assert bug["status"] == "failed"
+    assert bug["error"] == {"type": "/problems/animation-error", "title": "Animation failed", "status": 500,
+                            "detail": "ValueError: cannot reshape array of size 3 into shape (2,)",
+                            "instance": f"/jobs/{bug['job_id']}", "errors": []}
+    refused = wait_job(client, animate(client, body_id, clip="jump", fps=REFUSE_FPS).json()["job_id"])
+    assert refused["error"] == {"type": "/problems/animation-refused", "title": "Animation refused", "status": 422,
+                                "detail": "the clip cannot drive this body", "instance": f"/jobs/{refused['job_id']}",
+                                "errors": [{"field": "clip", "reason": "InputRejected: the clip cannot drive this "
+                                                                      "body"}]}
+    p = assert_problem(client.get(f"/animations/{bug['job_id']}.glb"), 409, "animation-unavailable")
+    assert p["detail"] == f"the animation's job failed: {bug['error']['detail']}; see /jobs/{bug['job_id']}"
+
+
+def test_every_job_error_kind_has_a_problem_type_and_status():
+    statuses = {}
+    for kind in ERROR_KINDS:
+        job = Job(id="f" * 32, state=FAILED, progress=0.0, body_id="b", rig="game_engine", clip={},
+                  options={"format": "glb"}, created=0.0, updated=0.0, error=job_error(kind, "why", [{"field": "x"}]))
+        problem = error_problem(job)
+        assert problem == {"type": f"/problems/{kind}", "title": PROBLEM_TYPES[kind][0],
+                           "status": problem["status"], "detail": "why", "instance": f"/jobs/{'f' * 32}",
+                           "errors": [{"field": "x"}]}
+        statuses[kind] = problem["status"]
+    assert statuses == {"invalid-bvh": 422, "animation-refused": 422, "animation-error": 500,
+                        "worker-crashed": 500, "job-timed-out": 504, "input-lost": 500}
 
 
 def test_queue_full(client, body_id):
@@ -261,12 +330,12 @@ def test_queue_full(client, body_id):
             client.delete(f"/jobs/{jid}")
 
 
-def test_restart_keeps_results_and_reruns_unfinished(server, client, body_id, small_model_dir, paths):
-    done = animate(client, body_id, clip="run").json()["job_id"]
-    assert wait_job(client, done)["status"] == "done"
-    etag = client.get(f"/animations/{done}.glb").headers["etag"]
-    pending = animate(client, body_id, clip="run", fps=RESTART_FPS).json()["job_id"]
-    wait_job(client, pending, ("running",), timeout=30)
+def test_restart_keeps_results_and_reruns_unfinished(server, live, body_id, small_model_dir, paths):
+    done = animate(live, body_id, clip="run").json()["job_id"]
+    assert wait_job(live, done)["status"] == "done"
+    etag = live.get(f"/animations/{done}.glb").headers["etag"]
+    pending = animate(live, body_id, clip="run", fps=RESTART_FPS).json()["job_id"]
+    wait_job(live, pending, ("running",), timeout=30)
     server.stop()
     fresh = Server(small_model_dir, paths["data"], paths["log"])
     try:

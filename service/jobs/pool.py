@@ -71,10 +71,11 @@ class WorkerProcess:
                          name=f"{self._name}-watch").start()
 
     def outcome(self) -> Outcome | None:
-        """The running job's outcome once there is one (None while it runs); never blocks."""
+        """The running job's outcome once there is one (None while it runs, or with no process:
+        stopped at shutdown, its job stays unfinished); never blocks."""
         conn, process = self._conn, self._process
         if conn is None or process is None:
-            return Crashed("exited unexpectedly")
+            return None
         alive = process.is_alive()  # before reading: an answer sent before the end is still in the pipe
         try:
             if conn.poll():
