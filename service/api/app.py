@@ -43,16 +43,16 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
                jobs: JobManager | None = None, library: ClipLibrary | None = None) -> FastAPI:
     """The API app; what is not given is built from `settings` (default: `Settings()`, the environment)."""
     configure_logging()
-    settings = settings or Settings()
+    settings = settings if settings is not None else Settings()
     app = FastAPI(title="Semantic Bodies", version=API_VERSION, description=DESCRIPTION, openapi_tags=TAGS,
                   summary="Rigged glTF human bodies from semantic body measurements (cm, kg).", lifespan=lifespan)
     app.state.settings = settings
-    app.state.bodies = bodies or BodyService(settings.model)
+    app.state.bodies = bodies if bodies is not None else BodyService(settings.model)
     app.state.metrics = app.state.bodies.metrics
-    app.state.jobs = jobs or JobManager(settings.data, workers=settings.animation_workers,
-                                        max_queued=settings.animation_queue,
-                                        job_timeout_s=settings.animation_timeout, work=settings.animation_work)
-    app.state.library = library or ClipLibrary(settings.clips_dir)
+    app.state.jobs = jobs if jobs is not None else JobManager(
+        settings.data, workers=settings.animation_workers, max_queued=settings.animation_queue,
+        job_timeout_s=settings.animation_timeout, work=settings.animation_work)
+    app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     install_handlers(app)
     for module in (animations, clips, operations, body_routes):
