@@ -60,7 +60,7 @@ def _vertices(model_path: str | None) -> tuple[np.ndarray, str]:
 
 
 def _direction_error(data: bytes, motion, clip: str, first: int) -> dict:
-    from service.gltf.writer import forward_kinematics_glb, read_glb_skinned
+    from service.gltf.reader import forward_kinematics_glb, read_glb_skinned
     from service.motion.ops import forward_kinematics
 
     skeleton = read_glb_skinned(data)

@@ -32,7 +32,7 @@ from service.assembly.animate import animate_body
 from service.errors import InputRejected
 from service.jobs.manager import JobManager
 from service.jobs.store import ERROR_KINDS, FAILED, Job, job_error
-from service.motion.clips import ClipLibrary
+from service.motion.library import ClipLibrary
 from service.settings import Settings
 
 PROBLEM = "application/problem+json"

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from service.motion import orientation, quat
+from service.geometry import quat
+from service.motion import orientation
 from service.motion.io.bvh_read import BvhError, BvhLimits, parse_bvh
 from service.motion.io.bvh_write import write_bvh
 from service.motion.ops import end_site_positions, forward_kinematics, reorient, rest_positions

@@ -7,7 +7,8 @@ import pytest
 from gltf_validator import assert_valid
 
 from service.assembly.body_glb import body_glb, body_mesh
-from service.gltf.writer import read_glb_skinned, write_glb
+from service.gltf.reader import read_glb_skinned
+from service.gltf.writer import write_glb
 
 
 @pytest.mark.parametrize("rig", ["game_engine", "cmu_mb"])

@@ -16,7 +16,7 @@ import pytest
 from service.errors import InputRejected
 from service.jobs.manager import ORPHAN_MARGIN_S, JobFinished, JobManager, JobNotFound, QueueFull
 from service.jobs.store import CANCELLED, DONE, FAILED, QUEUED, RUNNING, canonical_options, job_id
-from service.motion.bvh import BvhError, BvhLimits
+from service.motion.io.bvh_read import BvhError, BvhLimits
 
 VERTS = np.arange(12, dtype=float).reshape(4, 3)
 OPTS = {"fps": 30, "format": "glb"}

@@ -17,7 +17,7 @@ from gltf_validator import assert_valid
 from service.assembly.animate import MAX_NPZ_FRAMES, AnimationOptions, animate_body
 from service.assembly.targets import RigAnalysisError, target_from_body
 from service.errors import InputRejected
-from service.gltf.writer import forward_kinematics_glb, read_glb_skinned
+from service.gltf.reader import forward_kinematics_glb, read_glb_skinned
 from service.geometry import quat
 from service.motion.anatomy import MatchError
 from service.motion.io.bvh_read import BvhError, parse_bvh

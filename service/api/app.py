@@ -15,7 +15,7 @@ from service.api.middleware import RequestContext
 from service.api.openapi import install_openapi
 from service.api.problems import install_handlers
 from service.api.routers import animations, bodies as body_routes, clips, operations
-from service.motion.clips import ClipLibrary
+from service.motion.library import ClipLibrary
 from service.jobs import JobManager
 from service.settings import Settings
 

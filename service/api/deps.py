@@ -7,7 +7,7 @@ from fastapi import Request
 
 from service.api.body_service import BodyService
 from service.api.metrics import Metrics
-from service.motion.clips import ClipLibrary
+from service.motion.library import ClipLibrary
 from service.jobs import JobManager
 from service.settings import Settings
 

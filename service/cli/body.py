@@ -19,7 +19,7 @@ from service.body.definitions import define_measurements
 from service.body.measure import MeasurementSet
 from service.body.model import BodyModel, RequestError
 from service.body.template import load_template
-from service.gltf.writer import read_glb_skinned
+from service.gltf.reader import read_glb_skinned
 
 
 def cmd_assets(args) -> int:

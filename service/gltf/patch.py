@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.gltf.writer import _inverse_bind_matrices, _json_extras, _rest_offsets
+from service.gltf.writer import inverse_bind_matrices, json_extras, rest_offsets
 
 _MAGIC, _VERSION = 0x46546C67, 2
 _JSON, _BIN = 0x4E4F534A, 0x004E4942
@@ -98,9 +98,9 @@ class SkinnedGlbTemplate:
                extras: dict | None = None) -> bytes:
         """GLB of this template with another body: positions and unit normals [V, 3], joint heads [J, 3]."""
         positions = np.ascontiguousarray(positions, dtype="<f4")
-        offsets = _rest_offsets(joint_positions, self.parents)
+        offsets = rest_offsets(joint_positions, self.parents)
         arrays = {"POSITION": positions, "NORMAL": np.ascontiguousarray(normals, dtype="<f4"),
-                  "IBM": _inverse_bind_matrices(offsets, self.parents).astype("<f4")}
+                  "IBM": inverse_bind_matrices(offsets, self.parents).astype("<f4")}
         pieces, cursor = [], 0
         for name, slot in sorted(self.slots.items(), key=lambda kv: kv[1].start):
             raw = arrays[name].tobytes()
@@ -111,7 +111,7 @@ class SkinnedGlbTemplate:
         pieces.append(self._static(cursor, len(self.blob)))
         columns = np.ascontiguousarray(positions.T)  # 25x faster than reducing a [V, 3] array over axis 0
         values = {"min": _numbers(columns.min(axis=1).tolist()), "max": _numbers(columns.max(axis=1).tolist()),
-                  "extras": json.dumps(_json_extras(extras), separators=(",", ":"), sort_keys=True)}
+                  "extras": json.dumps(json_extras(extras), separators=(",", ":"), sort_keys=True)}
         values.update((f"t{j}", _numbers(row)) for j, row in enumerate(offsets.tolist()))
         parts = self._json_parts
         text = "".join(part if i % 2 == 0 else values[part] for i, part in enumerate(parts))

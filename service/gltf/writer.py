@@ -1,6 +1,6 @@
-"""glTF 2.0 binary (GLB) writer and reader for skinned, animated human bodies.
+"""glTF 2.0 binary (GLB) writer for skinned, animated human bodies (`service.gltf.reader` reads them back).
 
-Pure functions: numpy arrays in, GLB bytes out (and back). The JSON structure is built
+Pure functions: numpy arrays in, GLB bytes out. The JSON structure is built
 with pygltflib; the binary chunk is laid out by hand with numpy (see `_BinPacker`).
 
 Layout of what `write_glb` emits:
@@ -34,13 +34,13 @@ SKIN_ROUGHNESS = 0.6
 _OFFSET_DECIMALS = 6
 _WEIGHT_FULL = 255  # WEIGHTS_0 is normalized UNSIGNED_BYTE: rows sum to exactly this
 
-_DTYPES: dict[int, str] = {
+COMPONENT_DTYPES: dict[int, str] = {
     gl.FLOAT: "<f4",
     gl.UNSIGNED_BYTE: "u1",
     gl.UNSIGNED_SHORT: "<u2",
     gl.UNSIGNED_INT: "<u4",
 }
-_WIDTHS: dict[str, int] = {gl.SCALAR: 1, gl.VEC2: 2, gl.VEC3: 3, gl.VEC4: 4, gl.MAT4: 16}
+TYPE_WIDTHS: dict[str, int] = {gl.SCALAR: 1, gl.VEC2: 2, gl.VEC3: 3, gl.VEC4: 4, gl.MAT4: 16}
 
 
 @dataclass
@@ -112,9 +112,9 @@ class _BinPacker:
         Vertex views (target ARRAY_BUFFER) get an explicit byteStride; index, IBM and
         animation views must have none, and no target unless they hold vertex/index data.
         """
-        stored = np.ascontiguousarray(array, dtype=_DTYPES[component_type])
+        stored = np.ascontiguousarray(array, dtype=COMPONENT_DTYPES[component_type])
         count = stored.shape[0]
-        elements = stored.reshape(count, _WIDTHS[accessor_type])
+        elements = stored.reshape(count, TYPE_WIDTHS[accessor_type])
         padding = -self._length % 4
         self._chunks.append(b"\0" * padding)
         self._length += padding
@@ -242,14 +242,14 @@ def _check_animation(animation: Animation, joint_count: int) -> None:
         raise ValueError("animation contains non-finite values")
 
 
-def _rest_offsets(joint_positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
+def rest_offsets(joint_positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
     """Joint node translations: head minus parent head (root: its world position)."""
     positions = np.asarray(joint_positions, dtype=np.float64)
     parent_positions = np.where(parents[:, None] >= 0, positions[np.maximum(parents, 0)], 0.0)
     return np.round(positions - parent_positions, _OFFSET_DECIMALS)
 
 
-def _inverse_bind_matrices(offsets: np.ndarray, parents: np.ndarray) -> np.ndarray:
+def inverse_bind_matrices(offsets: np.ndarray, parents: np.ndarray) -> np.ndarray:
     """Column-major [J, 16] inverses of the world rest transforms (pure translations).
 
     World positions are re-accumulated from the written (rounded) offsets so that
@@ -272,7 +272,7 @@ def _continuous_quaternions(rotations: np.ndarray) -> np.ndarray:
     return quat.make_continuous(_unit_rows(np.asarray(rotations, dtype=np.float64), "rotations"))
 
 
-def _json_extras(extras: dict | None) -> dict:
+def json_extras(extras: dict | None) -> dict:
     """Extras as plain JSON values (numpy scalars/arrays converted).
 
     pygltflib's serializer drops None values and empty containers, also inside extras.
@@ -342,10 +342,10 @@ def write_glb(mesh: SkinnedMesh, animation: Animation | None = None, extras: dic
     parents = np.asarray(mesh.parents)
     if animation is not None:
         _check_animation(animation, len(parents))
-    offsets = _rest_offsets(mesh.joint_positions, parents)
+    offsets = rest_offsets(mesh.joint_positions, parents)
     packer = _BinPacker()
     body = _add_mesh(packer, mesh, material=0)
-    ibm = packer.add(_inverse_bind_matrices(offsets, parents), gl.FLOAT, gl.MAT4)
+    ibm = packer.add(inverse_bind_matrices(offsets, parents), gl.FLOAT, gl.MAT4)
 
     # Node order: joints 0..J-1, then the armature, then the mesh node.
     joint_nodes = list(range(len(parents)))
@@ -365,7 +365,7 @@ def write_glb(mesh: SkinnedMesh, animation: Animation | None = None, extras: dic
     gltf = gl.GLTF2(
         asset=gl.Asset(version="2.0", generator=GENERATOR),
         scene=0,
-        scenes=[gl.Scene(name=mesh.name, nodes=[armature, body_node], extras=_json_extras(extras))],
+        scenes=[gl.Scene(name=mesh.name, nodes=[armature, body_node], extras=json_extras(extras))],
         nodes=nodes,
         meshes=[body],
         skins=[gl.Skin(name="skin", joints=joint_nodes, skeleton=joint_nodes[0], inverseBindMatrices=ibm)],
@@ -377,197 +377,3 @@ def write_glb(mesh: SkinnedMesh, animation: Animation | None = None, extras: dic
     )
     gltf.set_binary_blob(blob)
     return b"".join(gltf.save_to_bytes())
-
-
-# ----------------------------------------------------------------------------- reading
-
-
-def _accessor_array(gltf: gl.GLTF2, blob: bytes, index: int) -> np.ndarray:
-    """Decode an accessor to a float64 [count, width] array (normalized ints scaled)."""
-    accessor = gltf.accessors[index]
-    view = gltf.bufferViews[accessor.bufferView]
-    dtype = np.dtype(_DTYPES[accessor.componentType])
-    width = _WIDTHS[accessor.type]
-    stride = view.byteStride or dtype.itemsize * width
-    start = (view.byteOffset or 0) + (accessor.byteOffset or 0)
-    rows = np.lib.stride_tricks.as_strided(
-        np.frombuffer(blob, dtype=dtype, count=(accessor.count - 1) * stride // dtype.itemsize + width, offset=start),
-        shape=(accessor.count, width),
-        strides=(stride, dtype.itemsize),
-    )
-    values = rows.astype(np.float64)
-    return values / np.iinfo(dtype).max if accessor.normalized else values
-
-
-def _joint_parents(gltf: gl.GLTF2, joints: list[int]) -> np.ndarray:
-    """Parent of each skin joint as an index into `joints` (-1 when not a joint)."""
-    position = {node: j for j, node in enumerate(joints)}
-    parents = np.full(len(joints), -1)
-    for node_index, node in enumerate(gltf.nodes):
-        for child in node.children:
-            if child in position and node_index in position:
-                parents[position[child]] = position[node_index]
-    return parents
-
-
-def _node_matrix(node: gl.Node) -> np.ndarray:
-    """Local 4x4 (row-major, column vectors) of a node from its TRS or matrix."""
-    if node.matrix:
-        return np.asarray(node.matrix, dtype=np.float64).reshape(4, 4).T
-    translation = np.asarray(node.translation or [0.0, 0.0, 0.0])
-    rotation = np.asarray(node.rotation or [0.0, 0.0, 0.0, 1.0])
-    scale = np.asarray(node.scale or [1.0, 1.0, 1.0])
-    return _trs_matrices(translation[None], rotation[None], scale[None])[0]
-
-
-def _ancestors_matrix(gltf: gl.GLTF2, node_index: int) -> np.ndarray:
-    """World transform of a node's parent chain (identity for a scene root)."""
-    parent_of = {child: i for i, node in enumerate(gltf.nodes) for child in node.children}
-    matrix = np.eye(4)
-    while node_index in parent_of:
-        node_index = parent_of[node_index]
-        matrix = _node_matrix(gltf.nodes[node_index]) @ matrix
-    return matrix
-
-
-def _sample_channel(times: np.ndarray, values: np.ndarray, at: np.ndarray, path: str) -> np.ndarray:
-    """LINEAR sampling (slerp for rotations), clamped outside the keyed range."""
-    if len(times) == 1:
-        return np.repeat(values, len(at), axis=0)
-    k = np.clip(np.searchsorted(times, at, side="right") - 1, 0, len(times) - 2)
-    u = np.clip((at - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)[:, None]
-    a, b = values[k], values[k + 1]
-    if path != gl.ROTATION:
-        return a + (b - a) * u
-    return quat.slerp(a, b, u[:, 0])
-
-
-def _read_animation(gltf: gl.GLTF2, blob: bytes, joints: list[int]) -> dict | None:
-    """The first animation's joint channels as raw keys plus per-frame local poses."""
-    if not gltf.animations:
-        return None
-    animation = gltf.animations[0]
-    position = {node: j for j, node in enumerate(joints)}
-    channels = []
-    for channel in animation.channels:
-        sampler = animation.samplers[channel.sampler]
-        if sampler.interpolation not in (None, gl.ANIM_LINEAR):
-            raise ValueError(f"unsupported interpolation {sampler.interpolation}")
-        if channel.target.node in position:
-            channels.append(
-                {
-                    "joint": position[channel.target.node],
-                    "path": channel.target.path,
-                    "times": _accessor_array(gltf, blob, sampler.input)[:, 0],
-                    "values": _accessor_array(gltf, blob, sampler.output),
-                }
-            )
-    return {"name": animation.name, "channels": channels}
-
-
-def read_glb_skinned(data: bytes) -> dict:
-    """Parse a GLB written by `write_glb` (first skinned mesh, skin and animation).
-
-    Returns arrays: positions, normals, uvs, indices [T, 3], skin_joints, skin_weights
-    (dequantised), joint_names, parents (indices into the skin's joints), local rest
-    translations / rotations (xyzw) / scales, inverse_bind_matrices [J, 4, 4]
-    (row-major, column vectors), skeleton_parent_matrix (world transform above the root
-    joint), extras (scene) and animation (None, or name, times, per-frame local
-    rotations [F, J, 4] / translations [F, J, 3] sampled at the union of key times,
-    and the raw channels).
-    """
-    gltf = gl.GLTF2.load_from_bytes(data)
-    blob = gltf.binary_blob()
-    node_index = next(i for i, node in enumerate(gltf.nodes) if node.skin is not None and node.mesh is not None)
-    skin = gltf.skins[gltf.nodes[node_index].skin]
-    primitive = gltf.meshes[gltf.nodes[node_index].mesh].primitives[0]
-    attributes = primitive.attributes
-    joints = list(skin.joints)
-    joint_nodes = [gltf.nodes[j] for j in joints]
-    parents = _joint_parents(gltf, joints)
-    skeleton = {
-        "positions": _accessor_array(gltf, blob, attributes.POSITION),
-        "normals": _accessor_array(gltf, blob, attributes.NORMAL),
-        "uvs": _accessor_array(gltf, blob, attributes.TEXCOORD_0),
-        "indices": _accessor_array(gltf, blob, primitive.indices).astype(np.int64).reshape(-1, 3),
-        "skin_joints": _accessor_array(gltf, blob, attributes.JOINTS_0).astype(np.int64),
-        "skin_weights": _accessor_array(gltf, blob, attributes.WEIGHTS_0),
-        "joint_names": [node.name for node in joint_nodes],
-        "parents": parents,
-        "translations": np.array([node.translation or [0.0, 0.0, 0.0] for node in joint_nodes], dtype=np.float64),
-        "rotations": np.array([node.rotation or [0.0, 0.0, 0.0, 1.0] for node in joint_nodes], dtype=np.float64),
-        "scales": np.array([node.scale or [1.0, 1.0, 1.0] for node in joint_nodes], dtype=np.float64),
-        "inverse_bind_matrices": _accessor_array(gltf, blob, skin.inverseBindMatrices)
-        .reshape(-1, 4, 4)
-        .transpose(0, 2, 1),
-        "skeleton_parent_matrix": _ancestors_matrix(gltf, joints[int(np.flatnonzero(parents < 0)[0])]),
-        "extras": gltf.scenes[gltf.scene or 0].extras or {},
-        "animation": _read_animation(gltf, blob, joints),
-    }
-    if skeleton["animation"] is not None:
-        channels = skeleton["animation"]["channels"]
-        times = np.unique(np.concatenate([c["times"] for c in channels])) if channels else np.zeros(1)
-        translations, rotations, _ = sample_local_pose(skeleton, times)
-        skeleton["animation"].update(times=times, translations=translations, rotations=rotations)
-    return skeleton
-
-
-def sample_local_pose(skeleton: dict, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Local joint translations [F, J, 3], rotations [F, J, 4], scales [F, J, 3] at `times`.
-
-    Un-animated properties keep their rest values.
-    """
-    times = np.asarray(times, dtype=np.float64)
-    rest = {"translation": skeleton["translations"], "rotation": skeleton["rotations"], "scale": skeleton["scales"]}
-    pose = {path: np.repeat(values[None], len(times), axis=0) for path, values in rest.items()}
-    for channel in (skeleton["animation"] or {}).get("channels", []):
-        pose[channel["path"]][:, channel["joint"]] = _sample_channel(
-            channel["times"], channel["values"], times, channel["path"]
-        )
-    return pose["translation"], pose["rotation"], pose["scale"]
-
-
-def _trs_matrices(translation: np.ndarray, rotation: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """[N, 4, 4] matrices T * R * S from [N, 3], [N, 4] xyzw, [N, 3]."""
-    x, y, z, w = np.moveaxis(rotation / np.linalg.norm(rotation, axis=-1, keepdims=True), -1, 0)
-    matrices = np.zeros(translation.shape[:-1] + (4, 4))
-    matrices[..., 0, :3] = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1)
-    matrices[..., 1, :3] = np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1)
-    matrices[..., 2, :3] = np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)
-    matrices[..., :3, :3] *= scale[..., None, :]
-    matrices[..., :3, 3] = translation
-    matrices[..., 3, 3] = 1.0
-    return matrices
-
-
-def _parents_first(parents: np.ndarray) -> list[int]:
-    """Joint indices ordered so every parent precedes its children (any skin order)."""
-    depth = np.zeros(len(parents), dtype=int)
-    for _ in range(len(parents)):
-        depth = np.where(parents >= 0, depth[np.maximum(parents, 0)] + 1, 0)
-    return list(np.argsort(depth, kind="stable"))
-
-
-def forward_kinematics_glb(
-    data: bytes, frames: int | np.ndarray | None = None, *, times: np.ndarray | None = None
-) -> np.ndarray:
-    """World joint head positions [F, J, 3] of the emitted skeleton and animation.
-
-    Pose at keyframe indices `frames`, or sampled at `times` (seconds); neither gives
-    every keyframe (the rest pose, F = 1, when there is no animation).
-    """
-    skeleton = read_glb_skinned(data)
-    animation = skeleton["animation"]
-    if frames is not None and times is not None:
-        raise ValueError("pass frames or times, not both")
-    if times is None:
-        keys = np.zeros(1) if animation is None else animation["times"]
-        times = keys if frames is None else keys[np.atleast_1d(frames)]
-    translation, rotation, scale = sample_local_pose(skeleton, np.atleast_1d(times))
-    local = _trs_matrices(translation, rotation, scale)
-    world = np.empty_like(local)
-    for joint in _parents_first(skeleton["parents"]):
-        parent = skeleton["parents"][joint]
-        above = world[:, parent] if parent >= 0 else skeleton["skeleton_parent_matrix"]
-        world[:, joint] = above @ local[:, joint]
-    return world[..., :3, 3]

@@ -35,7 +35,7 @@ from service.jobs.store import (ANIMATION_ERROR, CANCELLED, DONE, FAILED, FINISH
                                 TIMED_OUT, WORKER_CRASHED, Job, JobError, JobStore, canonical_options,
                                 is_job_id, job_error, job_id)
 from service.jobs.worker import CLIP_LIMITS, InitFailed, Task, WorkDone, WorkFailed
-from service.motion.bvh import BvhLimits
+from service.motion.io.bvh_read import BvhLimits
 from service.settings import DEFAULT_WORK
 
 log = logging.getLogger("service.jobs")

@@ -34,7 +34,7 @@ from threadpoolctl import threadpool_limits
 from service.assembly.animate import AnimationOptions
 from service.errors import InputRejected
 from service.jobs.store import ANIMATION_ERROR, FORMATS, INVALID_BVH, REFUSED, JobError, connect, job_error
-from service.motion.bvh import MIB, BvhError, BvhLimits
+from service.motion.io.bvh_read import MIB, BvhError, BvhLimits
 
 #: The BVH limits of an animation job: the API enforces them on uploads, the worker on every clip.
 CLIP_LIMITS = BvhLimits(max_bytes=16 * MIB)

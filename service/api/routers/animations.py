@@ -43,8 +43,8 @@ from service.jobs.manager import JobFinished, JobManager, JobNotFound, ManagerCl
 from service.jobs.store import (CANCELLED, DONE, FAILED, FORMATS, INVALID_BVH, QUEUED, REFUSED, RUNNING, TIMED_OUT,
                                 Job, canonical_options)
 from service.jobs.worker import CLIP_LIMITS, bvh_error
-from service.motion.bvh import BvhError, parse_bvh
-from service.motion.clips import CLIP_ID, ClipLibrary
+from service.motion.io.bvh_read import BvhError, parse_bvh
+from service.motion.library import CLIP_ID, ClipLibrary
 
 UPLOAD_PATH = re.compile(r"/bodies/[^/]+/animations")
 POLL_AFTER_S = "1"

@@ -13,7 +13,7 @@ from service.api.animation_schemas import DOCS, ClipList
 from service.api.deps import get_library
 from service.api.http import JSON, etag_matches
 from service.api.problems import ProblemError
-from service.motion.clips import ClipLibrary
+from service.motion.library import ClipLibrary
 
 Library = Annotated[ClipLibrary, Depends(get_library)]
 router = APIRouter(tags=["animations"])
