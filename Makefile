@@ -41,11 +41,13 @@ test: install
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
 
-# Skips the `slow` tests (training, live servers, whole clips): under a minute.
+# Skips the `slow` tests (training, live servers, subprocess CLIs): under a minute. The small test
+# model is kept between runs, keyed by the code that trains it, so a change there retrains it.
+TEST_MODEL = .cache/test-model-$(shell cat service/body/*.py service/training/*.py tests/conftest.py | sha256sum | cut -c1-12)
 test-fast: install
 	$(BODIES) assets
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -q -m "not slow"
+	BODIES_TEST_MODEL=$(TEST_MODEL) $(PY) -m pytest -q -m "not slow"
 
 bench: install model
 	$(PY) -m bench.run --model $(MODEL)

@@ -35,3 +35,13 @@ def mocap_dir() -> Path:
     if not MOCAP.is_dir():
         pytest.skip(f"mocap clips not present at {MOCAP} (CI provides ../shared)")
     return MOCAP
+
+
+LIVE_SERVER_FIXTURES = {"server", "live"}  # real uvicorn processes: seconds each to start and stop
+
+
+def pytest_collection_modifyitems(items):
+    """Tests on a live server are `slow` (skipped by `make test-fast`), wherever they live."""
+    for item in items:
+        if LIVE_SERVER_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

@@ -15,7 +15,7 @@ from service.motion.io.bvh_write import write_bvh
 from service.motion.ops import end_site_positions, forward_kinematics, reorient, rest_positions
 from service.motion.skeleton import Motion
 
-MOCAP = Path(__file__).resolve().parents[2] / "shared/data/mocap"
+MOCAP = Path(__file__).resolve().parents[3] / "shared/data/mocap"
 needs_mocap = pytest.mark.skipif(not MOCAP.is_dir(), reason=f"mocap test data not found at {MOCAP}")
 
 # Line numbers matter: the error tests below refer to them.

@@ -14,6 +14,7 @@ def _bodies(*args: str, cwd=None) -> subprocess.CompletedProcess:
                           timeout=300)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", ["glb", "ply", "obj"])
 def test_make_then_measure_round_trips(small_model_dir, tmp_path, suffix):
     out = tmp_path / f"body.{suffix}"
@@ -54,6 +55,7 @@ def test_measure_rejects_other_topology(small_model_dir, tmp_path):
     assert proc.returncode == 2 and "4 vertices" in proc.stderr
 
 
+@pytest.mark.slow
 def test_population_preview(tmp_path):
     png = tmp_path / "p.png"
     proc = _bodies("population", "--count", "4", "--seed", "1", "--preview", str(png))

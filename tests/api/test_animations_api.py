@@ -65,7 +65,7 @@ class Server(LiveServer):
     def __init__(self, model_dir: Path, data_dir: Path, log_path: Path):
         env = {"BODIES_DATA": str(data_dir), "BODIES_ANIMATION_WORKERS": "2", "BODIES_ANIMATION_QUEUE": "3",
                "BODIES_ANIMATION_WORK": "test_animations_api:api_work",
-               "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO), os.environ.get("PYTHONPATH", "")])}
+               "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), str(REPO / "tests"), str(REPO), os.environ.get("PYTHONPATH", "")])}
         os.environ.pop("BODIES_CLIPS", None)
         super().__init__(model_dir, log_path, env=env, stop_signal=signal.SIGINT)
 

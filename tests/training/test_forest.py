@@ -14,7 +14,7 @@ from service.body.forest_runtime import OnnxRegressor
 from service.training.forest import ForestParams, LinearLeafForest, LinearMap, fit_forest, fit_linear
 from service.training.onnx_export import forest_to_onnx, linear_to_onnx
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SMALL = ForestParams(n_trees=5, max_depth=8, min_leaf=30, n_jobs=1, seed=3)
 
 

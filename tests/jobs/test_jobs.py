@@ -122,6 +122,7 @@ def test_runs_in_a_worker_process_and_dedups(managers):
     assert m.counts()[DONE] == 2
 
 
+@pytest.mark.slow
 def test_progress_is_reported(managers):
     m = managers()
     job, _ = submit(m, "sleep=1.5")
@@ -174,6 +175,7 @@ def test_cancellation(managers):
     assert created and again.id == queued.id and m.wait(again.id).state == DONE
 
 
+@pytest.mark.slow
 def test_crash_fails_only_its_job(managers):
     m = managers(workers=2)
     slow, _ = submit(m, "sleep=1.5")
@@ -244,6 +246,7 @@ def test_timeout(managers):
     assert err["kind"] == "job-timed-out" and "0.5 s" in err["detail"]
 
 
+@pytest.mark.slow
 def test_restart_keeps_results_and_reruns_unfinished(managers):
     m1 = managers()
     done, _ = submit(m1, "sleep=0")

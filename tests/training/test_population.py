@@ -32,6 +32,7 @@ def test_population_shape_units_and_floor(pop):
     assert nose_forward.all()
 
 
+@pytest.mark.slow
 def test_population_is_deterministic_and_varied(pop):
     template = load_template()
     base = template.base_vertices.copy()

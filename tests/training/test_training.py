@@ -91,6 +91,7 @@ def test_serving_path_imports_no_trainer(small_model_dir):
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+@pytest.mark.slow
 def test_stages_are_cached(small_model_dir, tmp_path):
     from service.training.train import TrainConfig, train
 
@@ -103,6 +104,7 @@ def test_stages_are_cached(small_model_dir, tmp_path):
     assert timings["samples"] < 1.0 and timings["forest"] < 1.0
 
 
+@pytest.mark.slow
 def test_train_on_a_scan_folder(small_model, tmp_path):
     """`bodies train --scans DIR`: registered meshes (here, bodies of the small model, in mm) train a model."""
     import trimesh
