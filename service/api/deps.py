@@ -1,5 +1,8 @@
 """FastAPI dependencies: the per-app objects `create_app` puts on `app.state`, injected into routes
-with `Depends` (tests swap them through `app.dependency_overrides`)."""
+with `Depends` (tests swap them through `app.dependency_overrides`).
+
+They are `async def` although they never await: FastAPI runs a plain `def` dependency in its
+threadpool, a thread hop per dependency per request (the cached-GLB 304 path ran 30 % slower)."""
 
 from __future__ import annotations
 
@@ -12,23 +15,23 @@ from service.jobs import JobManager
 from service.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_bodies(request: Request) -> BodyService:
+async def get_bodies(request: Request) -> BodyService:
     return request.app.state.bodies
 
 
-def get_jobs(request: Request) -> JobManager:
+async def get_jobs(request: Request) -> JobManager:
     return request.app.state.jobs
 
 
-def get_library(request: Request) -> ClipLibrary:
+async def get_library(request: Request) -> ClipLibrary:
     return request.app.state.library
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 

@@ -350,7 +350,8 @@ class JobManager:
     def _finish(self, slot: _Slot, outcome: Outcome) -> None:
         jid, stopped = slot.job, slot.stopped
         slot.job = slot.stopped = None
-        assert jid is not None
+        if jid is None:
+            raise RuntimeError(f"slot {slot.index} finished with no job")
         try:
             self._settle(jid, outcome, stopped)
         finally:

@@ -65,7 +65,8 @@ class WorkerProcess:
         """Hand `task` to the process, starting one first when there is none alive."""
         if self._process is None or not self._process.is_alive():
             self._start()
-        assert self._conn is not None and self._process is not None
+        if self._conn is None or self._process is None:
+            raise RuntimeError("the worker process did not start")
         self._conn.send(task)
         threading.Thread(target=self._watch, args=(self._conn, self._process.sentinel), daemon=True,
                          name=f"{self._name}-watch").start()

@@ -293,7 +293,8 @@ class JobStore:
                     "attempts) VALUES (?, 'queued', 0, ?, ?, ?, ?, ?, ?, '{}', 0)",
                     (jid, body_id, rig, json.dumps(clip), json.dumps(options), now, now))
         job = self.get(jid, con)
-        assert job is not None
+        if job is None:
+            raise RuntimeError(f"job {jid} vanished right after its insert")
         return job
 
     def recent_run_s(self, con: sqlite3.Connection) -> float | None:

@@ -233,7 +233,8 @@ def _init_worker(xs: np.ndarray, Y: np.ndarray, params: ForestParams) -> None:
 
 
 def _build_tree_in_worker(seed: np.random.SeedSequence) -> _Tree:
-    assert _WORKER_DATA is not None
+    if _WORKER_DATA is None:
+        raise RuntimeError("the forest worker was started without its training data")
     return _build_tree(*_WORKER_DATA, seed)
 
 
