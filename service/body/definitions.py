@@ -4,20 +4,32 @@ Landmark heights are found from the reference geometry (bust points, narrowest w
 crotch, acromion), and rings are the intersections of a plane with the template's edges, stored as
 (edge, fraction) pairs so that the same ring follows every other body of the same topology.
 
-| name | unit | definition | ISO 8559-1 term |
+| name | unit | definition | ISO 8559-1 term / ANSUR II measurement |
 |---|---|---|---|
-| height | cm | top of head to sole, vertical | stature (5.1.1) |
-| chest_girth | cm | horizontal convex-hull girth of the torso at the height of the bust points (nipples) | chest girth / bust girth (5.3.4) |
-| waist_girth | cm | horizontal torso girth at the narrowest level between chest and hip | waist girth (5.3.10) |
-| hip_girth | cm | horizontal girth at the level of greatest buttock protrusion, arms excluded | hip girth (5.3.13) |
-| leg_length | cm | crotch point to sole, vertical | inside leg length (5.1.15) |
-| shoulder_girth | cm | horizontal girth around both shoulders and upper arms at the level of the shoulder joints | shoulder girth (5.3.1) |
-| weight | kg | enclosed volume of the body surface x 1010 kg/m^3 | body mass (5.7.1) |
-| arm_length | cm | acromion to elbow centre to wrist centre (left) | arm length (5.4.2) |
-| shoulder_width | cm | straight distance between the left and right acromion landmarks | biacromial breadth / shoulder width (5.2.6) |
-| neck_girth | cm | girth perpendicular to the neck axis, midway between neck base and head joint | neck girth (5.3.2) |
-| thigh_girth | cm | horizontal girth of the left thigh 3 cm below the crotch | thigh girth (5.3.20) |
+| height | cm | top of head to sole, vertical | stature (5.1.1) / stature |
+| chest_girth | cm | horizontal convex-hull girth of the torso at the height of the bust points (nipples) | chest girth / bust girth (5.3.4) / chestcircumference |
+| waist_girth | cm | horizontal torso girth at the narrowest level between chest and hip (natural waist) | waist girth (5.3.10); no ANSUR counterpart |
+| waist_girth_navel | cm | horizontal torso girth at the level of the navel (omphalion) | waist girth at omphalion / waistcircumference |
+| hip_girth | cm | horizontal girth at the level of greatest buttock protrusion, arms excluded | hip girth (5.3.13) / buttockcircumference |
+| leg_length | cm | crotch point to sole, vertical | inside leg length (5.1.15) / crotchheight |
+| shoulder_girth | cm | horizontal girth around both shoulders and upper arms at the level of greatest deltoid protrusion | shoulder girth (5.3.1) / shouldercircumference |
+| weight | kg | enclosed volume of the body surface x 1010 kg/m^3 | body mass (5.7.1) / weightkg |
+| arm_length | cm | acromion -> radiale -> stylion (left arm) | arm length (5.4.2) / acromionradialelength + radialestylionlength |
+| shoulder_width | cm | straight distance between the left and right acromion landmarks | biacromial breadth (5.2.6) / biacromialbreadth |
+| neck_girth | cm | girth perpendicular to the neck axis just below the laryngeal prominence | neck girth (5.3.2) / neckcircumference |
+| thigh_girth | cm | horizontal girth of the left thigh at the lowest point of the gluteal furrow | thigh girth (5.3.20) / thighcircumference |
 | upper_arm_girth | cm | girth of the left upper arm perpendicular to its axis, midway shoulder-elbow | upper arm girth (5.3.16) |
+
+Landmarks the MakeHuman mesh does not mark are found from its geometry, once, on the reference:
+- omphalion: the deepest dimple of the front midline profile between hip and natural waist;
+- laryngeal prominence: the mean mesh has no distinct Adam's apple, so the tape sits at the deepest
+  point of the front-neck midline profile (the throat, just below where the prominence lies);
+- greatest deltoid protrusion: the point of the left arm's lateral (frontal-plane) profile furthest
+  outside the chord from acromion to the elbow;
+- gluteal furrow: the sharpest bend (largest curvature) of the left buttock's back profile below its
+  most posterior point, at most 1 cm below the crotch (a horizontal plane above it would join both legs);
+- radiale / stylion: the lateral elbow surface (away from the upper arm's axis) and the thumb-side
+  wrist surface (towards the thumb's base), each the mean of a few extreme surface vertices.
 """
 
 from __future__ import annotations
@@ -30,12 +42,10 @@ from service.body.measure import Measurement, MeasurementSet, girth_value
 from service.body.template import Template
 
 UP = np.array([0.0, 1.0, 0.0])
-SURFACE_RING = 16  # body vertices whose centroid stands for a joint centre
 ARM_BONES = tuple(f"{b}_{s}" for s in "lr" for b in (
     "upperarm", "lowerarm", "hand", "thumb_01", "thumb_02", "thumb_03", "index_01", "index_02", "index_03",
     "middle_01", "middle_02", "middle_03", "ring_01", "ring_02", "ring_03", "pinky_01", "pinky_02", "pinky_03"))
 HAND_BONES = tuple(b for b in ARM_BONES if not b.startswith(("upperarm", "lowerarm")))
-TORSO_BONES = ("pelvis", "spine_01", "spine_02", "spine_03", "clavicle_l", "clavicle_r", "Root")
 
 
 def _edges(template: Template) -> tuple[np.ndarray, np.ndarray]:
@@ -120,6 +130,80 @@ def _scan_level(ref, edges, centre, lo, hi, pick, select="near", exclude=None) -
     return float(levels[int(pick(values))])
 
 
+def _profile(points: np.ndarray, along: int, across: int, pick, bin_m: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """A silhouette profile: per `bin_m` bin of coordinate `along`, the extreme (`pick`) of `across`."""
+    bins = np.round(points[:, along] / bin_m).astype(int)
+    levels = np.unique(bins)
+    return levels * bin_m, np.array([pick(points[bins == b, across]) for b in levels])
+
+
+def _navel_level(body: np.ndarray, lo: float, hi: float, front_of: float) -> float:
+    """Omphalion height: the front-midline vertex in [lo, hi] sunk deepest below its neighbours
+    2-4 cm above and below (the navel is a dimple in an otherwise smooth profile)."""
+    x, y, z = body.T
+    mid = np.flatnonzero((np.abs(x) < 0.002) & (z > front_of) & (y > lo - 0.05) & (y < hi + 0.05))
+    ys, zs = _profile(body[mid], 1, 2, np.max)
+    depth = np.full(len(ys), -np.inf)
+    for k, level in enumerate(ys):
+        ring_ = (np.abs(ys - level) > 0.02) & (np.abs(ys - level) < 0.04)
+        if lo <= level <= hi and ring_.any():
+            depth[k] = zs[ring_].mean() - zs[k]
+    return float(ys[np.argmax(depth)])
+
+
+def _throat(body: np.ndarray, neck: np.ndarray, front_of: float) -> np.ndarray:
+    """The deepest point of the front-neck midline profile (the neck segment's front)."""
+    cand = np.flatnonzero(neck & (np.abs(body[:, 0]) < 0.006) & (body[:, 2] > front_of))
+    return body[cand[np.argmin(body[cand, 2])]]
+
+
+def _section(body: np.ndarray, edges, y: float, near: np.ndarray, select: str = "near",
+             exclude: np.ndarray | None = None) -> np.ndarray:
+    """Points [P, 3] of the horizontal section at height y (a continuous outline, unlike vertices)."""
+    idx, w = ring(body, edges, np.array([near[0], y, near[2]]), UP, select, exclude)
+    return np.einsum("pkc,pk->pc", body[idx], w)
+
+
+def _deltoid_level(body: np.ndarray, edges, hands: np.ndarray, acromion: np.ndarray, elbow: np.ndarray) -> float:
+    """Height of greatest deltoid protrusion: on the left side's lateral profile (the outermost x of
+    each horizontal section), the level furthest outside the chord from the acromion to the elbow."""
+    ys = np.linspace(elbow[1], acromion[1] - 0.005, 40)
+    xs = np.array([_section(body, edges, h, acromion, "all", hands)[:, 0].max() for h in ys])
+    a, b = acromion[:2], np.array([xs[0], ys[0]])
+    chord = (b - a) / np.linalg.norm(b - a)
+    outside = (ys - a[1]) * chord[0] - (xs - a[0]) * chord[1]  # along the chord's outward normal
+    return float(ys[np.argmax(outside)])
+
+
+def _gluteal_furrow(body: np.ndarray, edges, hip_joint: np.ndarray, crotch_y: float) -> float:
+    """Height of the gluteal furrow: below the buttock's most posterior point, where the back
+    profile (the rearmost z of each section near the left hip joint's x) bends most sharply."""
+    ys = np.arange(crotch_y - 0.12, hip_joint[1] + 0.05, 0.005)
+    zs = []
+    for h in ys:
+        p = _section(body, edges, h, hip_joint, "all")
+        zs.append(p[np.abs(p[:, 0] - hip_joint[0]) < 0.03, 2].min())
+    zs = np.array(zs)
+    apex = ys[np.argmin(zs)]
+    bend = np.full(len(ys), -np.inf)
+    bend[2:-2] = zs[4:] - 2 * zs[2:-2] + zs[:-4]  # second difference over 1 cm: the fold is a peak
+    bend[(ys > apex - 0.03) | (ys < apex - 0.12)] = -np.inf
+    return float(min(ys[np.argmax(bend)], crotch_y - 0.01))
+
+
+def _extreme_surface(body: np.ndarray, joint: np.ndarray, direction: np.ndarray, near: int = 48, k: int = 3):
+    """The k of the `near` surface vertices around a joint furthest along `direction`."""
+    around = np.argsort(np.linalg.norm(body - joint, axis=1))[:near]
+    return around[np.argsort(-(body[around] - joint) @ direction)[:k]]
+
+
+def _across(direction: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """`direction` made perpendicular to a limb `axis`, unit length."""
+    a = axis / np.linalg.norm(axis)
+    d = direction - a * (direction @ a)
+    return d / np.linalg.norm(d)
+
+
 def define_measurements(template: Template, reference: np.ndarray) -> MeasurementSet:
     """All measurement definitions from a reference mesh [V, 3] (metres, Y up, facing +Z)."""
     body = reference[: template.body_vertex_count]
@@ -133,7 +217,6 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
 
     hands = template.segment_mask(*HAND_BONES)
     arms = template.segment_mask(*ARM_BONES)
-    torso = template.segment_mask(*TORSO_BONES)
     x, y, z = body.T
     spine = centre("joint-spine-2")
     axis = lambda h: np.array([0.0, h, spine[2]])  # noqa: E731  (torso axis point at height h)
@@ -147,6 +230,7 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
     crotch = np.flatnonzero(crotch_band)[np.argmin(y[crotch_band])]
     hip_y = _scan_level(body, edges, axis(0), y[crotch] + 0.02 * stature, waist_y - 0.02 * stature, np.argmax,
                         select="all", exclude=arms)
+    navel_y = _navel_level(body, hip_y + 0.02 * stature, waist_y + 0.01 * stature, spine[2])
 
     def acromion(side: str) -> int:
         c = centre(f"joint-{side}-shoulder")
@@ -154,14 +238,15 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
         return int(np.flatnonzero(near)[np.argmax(y[near])])
 
     acr_l, acr_r = acromion("l"), acromion("r")
-    def surface_centre(joint: str) -> np.ndarray:
-        """The body-surface vertices nearest a joint centre: their centroid stands for the joint, and
-        unlike the joint cube it can be re-measured on an exported mesh (which has no helpers)."""
-        return np.argsort(np.linalg.norm(body - centre(joint), axis=1))[:SURFACE_RING]
-
-    el_l, wr_l = surface_centre("joint-l-elbow"), surface_centre("joint-l-hand")
     neck_base, head = centre("joint-neck"), centre("joint-head")
-    shoulder, elbow = centre("joint-l-shoulder"), centre("joint-l-elbow")
+    shoulder, elbow, wrist = centre("joint-l-shoulder"), centre("joint-l-elbow"), centre("joint-l-hand")
+    # Radiale on the elbow's lateral side (away from the body, across the upper arm); stylion on
+    # the wrist's thumb side (towards the thumb's base, across the forearm).
+    radiale = _extreme_surface(body, elbow, _across(np.array([1.0, 0.0, 0.0]), elbow - shoulder))
+    stylion = _extreme_surface(body, wrist, _across(centre("joint-l-finger-1-1") - wrist, wrist - elbow))
+    deltoid_y = _deltoid_level(body, edges, hands, body[acr_l], elbow)
+    furrow_y = _gluteal_furrow(body, edges, centre("joint-l-upper-leg"), y[crotch])
+    throat = _throat(body, template.segment_mask("neck_01"), neck_base[2])
     body_tris = template.triangles
 
     ms = [
@@ -169,28 +254,31 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
                     np.stack([np.arange(nb), np.arange(nb)]).astype(np.int32), -np.ones((2, nb))),
         _girth("chest_girth", "horizontal convex-hull girth of the torso at the height of the bust points (nipples)",
                "chest girth / bust girth", body, edges, axis(bust_y), UP),
-        _girth("waist_girth", "horizontal torso girth at the narrowest level between chest and hip",
-               "waist girth", body, edges, axis(waist_y), UP),
+        _girth("waist_girth", "horizontal torso girth at the narrowest level between chest and hip (natural waist)",
+               "waist girth (natural waist)", body, edges, axis(waist_y), UP),
         _girth("hip_girth", "horizontal girth at the level of greatest buttock protrusion, arms excluded",
                "hip girth", body, edges, axis(hip_y), UP, select="all", exclude=arms),
         Measurement("leg_length", "vertical", "cm", "crotch point to sole, vertical", "inside leg length",
                     np.stack([np.full(nb, crotch), np.arange(nb)]).astype(np.int32),
                     np.stack([np.full(nb, 1.0 / nb), -np.ones(nb)])),
-        _girth("shoulder_girth", "horizontal girth around both shoulders and upper arms at shoulder-joint level",
-               "shoulder girth", body, edges, axis(shoulder[1]), UP, select="all", exclude=hands),
+        _girth("shoulder_girth", "horizontal girth around both shoulders and upper arms at the level of greatest "
+               "deltoid protrusion", "shoulder girth", body, edges, axis(deltoid_y), UP, select="all", exclude=hands),
         Measurement("weight", "mass", "kg", "enclosed volume of the body surface x 1010 kg/m^3", "body mass",
                     np.zeros((1, 1), dtype=np.int32), np.ones((1, 1)), triangles=body_tris),
-        Measurement("arm_length", "path", "cm", "left acromion to elbow centre to wrist centre (centres from "
-                    "the surface around each joint)", "arm length",
-                    *_stack_points([[acr_l], el_l, wr_l])),
+        Measurement("arm_length", "path", "cm", "left acromion to radiale (lateral elbow) to stylion (thumb-side "
+                    "wrist)", "arm length (acromion-radiale + radiale-stylion)",
+                    *_stack_points([[acr_l], radiale, stylion])),
         Measurement("shoulder_width", "path", "cm", "distance between left and right acromion landmarks",
                     "shoulder width (biacromial)", *_stack_points([[acr_l], [acr_r]])),
-        _girth("neck_girth", "girth perpendicular to the neck axis, midway between neck base and head joint",
-               "neck girth", body, edges, (neck_base + head) / 2, head - neck_base),
-        _girth("thigh_girth", "horizontal girth of the left thigh 3 cm below the crotch", "thigh girth",
-               body, edges, np.array([centre("joint-l-upper-leg")[0], y[crotch] - 0.03, spine[2]]), UP),
+        _girth("neck_girth", "girth perpendicular to the neck axis just below the laryngeal prominence (through "
+               "the throat, the deepest point of the front-neck profile)", "neck girth", body, edges,
+               throat + np.array([0.0, 0.0, -0.04]), head - neck_base),
+        _girth("thigh_girth", "horizontal girth of the left thigh at the lowest point of the gluteal furrow",
+               "thigh girth", body, edges, np.array([centre("joint-l-upper-leg")[0], furrow_y, spine[2]]), UP),
         _girth("upper_arm_girth", "girth of the left upper arm perpendicular to its axis, midway shoulder-elbow",
                "upper arm girth", body, edges, (shoulder + elbow) / 2, elbow - shoulder),
+        _girth("waist_girth_navel", "horizontal torso girth at the level of the navel (omphalion)",
+               "waist girth at omphalion", body, edges, axis(navel_y), UP),
     ]
     return MeasurementSet(tuple(ms), vertex_count=reference.shape[0])
 
