@@ -1,4 +1,5 @@
-"""Measurement definitions, chosen once, automatically, on a reference mesh (the model's mean body).
+"""Measurement definitions, chosen once, automatically, on a reference mesh (the trainer and the
+population use MakeHuman's base mesh, so calibration and product share one tape).
 
 Landmark heights are found from the reference geometry (bust points, narrowest waist, widest hip,
 crotch, acromion), and rings are the intersections of a plane with the template's edges, stored as

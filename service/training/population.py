@@ -1,15 +1,17 @@
-"""The default scan set: registered adult bodies blended from MakeHuman's CC0 targets.
+"""The default scan set: registered adult bodies blended from MakeHuman's CC0 targets, calibrated
+to the ANSUR II survey.
 
 Each body is the base mesh plus (1) macro targets blended multilinearly as `macro.json` defines
 (gender, age, muscle, weight, height, proportions, cup size, firmness, and the african/asian/
-caucasian mix) and (2) local targets (torso, hip, stomach, buttocks, breast, legs, arms, neck, pelvis)
-with random amounts, for local variation that the macro sliders alone do not give.
+caucasian mix) and (2) local targets (torso, hip, stomach, buttocks, breast, legs, arms, neck, pelvis).
 
-Stature and mass are calibrated per sex to the ANSUR II survey (Gordon et al. 2014, US Army
-Anthropometric Survey 2012, working-age adults): the sampler draws a (stature, mass) target per body
-from the survey's bivariate normal and solves the height and weight sliders for it with a few
-batched Newton steps (and a final uniform scale for what the sliders cannot reach), the other
-sliders and local targets held fixed.
+Calibration, per sex: every body gets a target vector of the survey's 11 measurements drawn from
+its joint distribution (`survey.sample_people`: a Gaussian copula, widened to BMI 16-50), and its
+height and weight sliders and local amounts are solved for it (`calibrate.solve`), starting from
+and pulled towards a random draw of the sliders. The population's measurements therefore follow the
+survey's marginals and correlations, and so does the PCA model trained on it: a refine from height
+and weight returns about E[girths | height, weight] of real people, not of MakeHuman's defaults.
+Ages are drawn over 18-90 years (the survey has none: the age slider only varies the shape).
 """
 
 from __future__ import annotations
@@ -22,22 +24,19 @@ from tqdm import tqdm
 
 from service.body.assets import BODY_VERTEX_COUNT, TOTAL_VERTEX_COUNT, Assets
 from service.body.measure import MeasurementSet
+from service.training.calibrate import LocalGradient, Unknowns, solve
+from service.training.survey import load_survey, sample_people
 
-# ANSUR II (2012) summary statistics: stature cm, mass kg, and their correlation.
-ANSUR_II = {
-    "male": {"stature_mean": 175.6, "stature_sd": 6.9, "mass_mean": 85.5, "mass_sd": 14.2, "corr": 0.50},
-    "female": {"stature_mean": 162.9, "stature_sd": 6.4, "mass_mean": 67.8, "mass_sd": 11.3, "corr": 0.48},
-}
-# MakeHuman age slider: 0.1875 = 11 years, 0.5 = 25 years, 1 = 90 years. Adults 18..65 years.
-AGE_RANGE = (0.1875 + 7 / 14 * 0.3125, 0.5 + 40 / 65 * 0.5)
+# MakeHuman age slider: 0.1875 = 11 years, 0.5 = 25 years, 1 = 90 years.
+AGE_YEARS = (18.0, 90.0)
 RACES = ("african", "asian", "caucasian")
 LOCAL_FAMILIES = ("torso", "hip", "stomach", "buttocks", "breast", "legs", "arms", "neck", "pelvis")
-LOCAL_SD = 0.3  # slider amount SD of local targets (clipped at +-0.8): visible but plausible variation
-CALIBRATION_STEPS = 5
-MASS_STEPS = 6
-# MakeHuman's weight slider alone spans only ~12 kg at a fixed stature, far less than the survey's
-# spread, so body mass is calibrated along a "build" direction: the weight slider plus these local
-# fat/volume targets, each moved by FAT_GAIN per unit of build.
+LOCAL_SD = 0.3  # slider amount SD of the local draw (clipped at +-0.8): visible but plausible variation
+LOCAL_BOX = 1.0  # the solved local amounts stay within MakeHuman's slider range
+# Heavier people carry fat on abdomen, hips, thighs and upper arms together, so the prior of a
+# body whose target BMI is high is shifted along this "build" direction (FAT_GAIN per unit of
+# build, BUILD_PER_BMI units per BMI point above BUILD_BMI): the solver then meets the targets
+# near a body fat in proportion instead of inflating whichever target is cheapest.
 FAT_TARGETS = (
     "torso/torso-scale-depth-incr", "torso/torso-scale-horiz-incr", "torso/measure-waist-circ-incr",
     "hip/hip-scale-depth-incr", "hip/hip-scale-horiz-incr",
@@ -45,7 +44,8 @@ FAT_TARGETS = (
     "arms/l-upperarm-fat-incr", "arms/measure-upperarm-circ-incr", "legs/l-lowerleg-fat-incr",
 )
 FAT_GAIN = 0.35
-BUILD_RANGE = (-3.0, 3.0)
+BUILD_BMI, BUILD_PER_BMI, BUILD_RANGE = 24.0, 0.12, (-1.0, 2.5)
+CHUNK = 125  # bodies per solve: bounds the vertex-gradient memory (~1 GB)
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,11 @@ class Population:
 
     vertices: np.ndarray
     sex: np.ndarray  # [N] "male" | "female"
+    age: np.ndarray  # [N] years
     sliders: dict[str, np.ndarray]  # macro slider values per body
+    local: np.ndarray  # [N, P] solved local amounts
+    targets: np.ndarray  # [N, M] the survey vector each body was solved for (survey.names order)
+    measured: np.ndarray  # [N, M] what the body measures on those names
     seed: int
 
 
@@ -120,11 +124,18 @@ def _mirrored(name: str) -> str | None:
     return name.replace("/l-", "/r-") if "/l-" in name else None
 
 
-def _sample_sliders(rng: np.random.Generator, n: int) -> tuple[np.ndarray, dict[str, np.ndarray], dict]:
-    male = rng.random(n) < 0.5
+def age_slider(years: np.ndarray) -> np.ndarray:
+    """MakeHuman's age slider for ages in years (piecewise linear: 11 -> 0.1875, 25 -> 0.5, 90 -> 1)."""
+    return np.interp(years, [11.0, 25.0, 90.0], [0.1875, 0.5, 1.0])
+
+
+def _sample_sliders(rng: np.random.Generator, male: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], dict]:
+    """(age in years, macro sliders, race mix) of a random draw; height and weight start mid-range."""
+    n = len(male)
+    years = rng.uniform(*AGE_YEARS, n)
     sliders = {
         "gender": np.where(male, rng.uniform(0.85, 1.0, n), rng.uniform(0.0, 0.15, n)),
-        "age": rng.uniform(*AGE_RANGE, n),
+        "age": age_slider(years),
         "muscle": np.clip(rng.normal(0.5, 0.15, n), 0, 1),
         "weight": np.full(n, 0.5),
         "height": np.full(n, 0.5),
@@ -133,8 +144,7 @@ def _sample_sliders(rng: np.random.Generator, n: int) -> tuple[np.ndarray, dict[
         "firmness": np.clip(rng.normal(0.5, 0.2, n), 0, 1),
     }
     mix = rng.dirichlet(np.ones(len(RACES)) * 0.7, n)
-    race = {r: mix[:, i] for i, r in enumerate(RACES)}
-    return male, sliders, race
+    return years, sliders, {r: mix[:, i] for i, r in enumerate(RACES)}
 
 
 class _Blender:
@@ -142,7 +152,7 @@ class _Blender:
 
     def __init__(self, assets: Assets, macro: dict, local_pairs: list[tuple[str, str]]):
         probe = {v: np.linspace(0, 1, 33) for v in macro["macrotargets"]}
-        probe["age"] = np.linspace(AGE_RANGE[0], AGE_RANGE[1], 33)
+        probe["age"] = np.linspace(*age_slider(np.array(AGE_YEARS)), 33)
         race = {r: np.full(33, 1 / 3) for r in RACES}
         available = set(assets.target_names)
         macro_names = sorted({name for name, w in _combination_files(macro, probe, race)
@@ -174,102 +184,80 @@ class _Blender:
         return v
 
 
-def _survey_targets(rng: np.random.Generator, male: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    stature, mass = np.zeros(len(male)), np.zeros(len(male))
-    for sex, sel in (("male", male), ("female", ~male)):
-        s = ANSUR_II[sex]
-        cov = [[s["stature_sd"] ** 2, s["corr"] * s["stature_sd"] * s["mass_sd"]],
-               [s["corr"] * s["stature_sd"] * s["mass_sd"], s["mass_sd"] ** 2]]
-        # Truncated at 2.5 SD: the MakeHuman sliders cannot reach the survey's far tails.
-        draw = rng.multivariate_normal([s["stature_mean"], s["mass_mean"]], cov, size=int(sel.sum()))
-        lo = np.array([s["stature_mean"], s["mass_mean"]]) - 2.5 * np.sqrt(np.diag(cov))
-        hi = np.array([s["stature_mean"], s["mass_mean"]]) + 2.5 * np.sqrt(np.diag(cov))
-        draw = np.clip(draw, lo, hi)
-        stature[sel], mass[sel] = draw[:, 0], draw[:, 1]
-    return stature, mass
+    def pair_deltas(self, pairs: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
+        """[P, V*3] dense deltas of one unit of each local amount above 0 (incr) and below 0 (decr)."""
+        def delta(name: str) -> np.ndarray:
+            rows = [self.index[n] for n in (name, _mirrored(name)) if n in self.index]
+            return self.dense[rows].sum(axis=0)
+
+        return np.stack([delta(i) for _, i in pairs]), np.stack([delta(d) for d, _ in pairs])
 
 
 def _build_direction(pairs: list[tuple[str, str]]) -> np.ndarray:
     """Local-amount direction [P] of one unit of build."""
-    incr = [p[1] for p in pairs]
-    return np.array([FAT_GAIN if name in FAT_TARGETS else 0.0 for name in incr])
+    return np.array([FAT_GAIN if incr in FAT_TARGETS else 0.0 for _, incr in pairs])
 
 
-def _apply_build(sliders: dict, local: np.ndarray, height: np.ndarray, build: np.ndarray, direction: np.ndarray):
-    s = dict(sliders)
-    s["height"] = np.clip(height, 0.0, 1.0)
-    s["weight"] = np.clip(0.5 + 0.5 * build, 0.0, 1.0)
-    return s, np.clip(local + build[:, None] * direction, -1.2, 1.2)
+def _unknowns(pairs: list[tuple[str, str]]) -> Unknowns:
+    """Height and weight sliders in [0, 1] with a weak prior (they are the survey's own axes), then
+    the local amounts, pulled towards their draw with its SD."""
+    p = len(pairs)
+    return Unknowns(lo=np.r_[0.0, 0.0, np.full(p, -LOCAL_BOX)], hi=np.r_[1.0, 1.0, np.full(p, LOCAL_BOX)],
+                    sd=np.r_[1.0, 1.0, np.full(p, LOCAL_SD)])
+
+
+def _targets(rng: np.random.Generator, male: np.ndarray) -> np.ndarray:
+    """[N, M] survey vectors drawn per sex (survey.names order)."""
+    survey = load_survey()
+    out = np.zeros((len(male), len(survey.names)))
+    for sex, sel in (("male", male), ("female", ~male)):
+        out[sel] = sample_people(survey.by_sex[sex], rng, int(sel.sum()))
+    return out
+
+
+def _prior(rng: np.random.Generator, targets: np.ndarray, pairs: list[tuple[str, str]]) -> np.ndarray:
+    """x0 [N, 2 + P]: mid sliders, local draw shifted along the build direction by target BMI."""
+    names = load_survey().names
+    h, w = targets[:, names.index("height")], targets[:, names.index("weight")]
+    build = np.clip((w / (h / 100) ** 2 - BUILD_BMI) * BUILD_PER_BMI, *BUILD_RANGE)
+    local = np.clip(rng.normal(0, LOCAL_SD, (len(targets), len(pairs))), -0.8, 0.8)
+    local = np.clip(local + build[:, None] * _build_direction(pairs), -LOCAL_BOX, LOCAL_BOX)
+    return np.concatenate([np.full((len(targets), 2), 0.5), local], axis=1)
 
 
 def sample_population(assets: Assets, measurements: MeasurementSet, count: int = 1000, seed: int = 0,
-                      chunk: int = 250) -> Population:
-    """`count` calibrated adult bodies, deterministic for a seed."""
+                      chunk: int = CHUNK) -> Population:
+    """`count` adult bodies calibrated to the survey, deterministic for a seed. `measurements`
+    (defined on a reference body) are the tape the targets are met with."""
     rng = np.random.default_rng(seed)
     macro = assets.macro()
     pairs = local_target_pairs(assets)
     blender = _Blender(assets, macro, pairs)
-    direction = _build_direction(pairs)
-    male, sliders, race = _sample_sliders(rng, count)
-    local = np.clip(rng.normal(0, LOCAL_SD, (count, len(pairs))), -0.8, 0.8)
-    stature, mass = _survey_targets(rng, male)
-    height, build, scale = np.full(count, 0.5), np.zeros(count), np.ones(count)
+    male = rng.random(count) < 0.5
+    years, sliders, race = _sample_sliders(rng, male)
+    targets = _targets(rng, male)
+    x0 = _prior(rng, targets, pairs)
+    names = list(load_survey().names)
+    gradient = LocalGradient(measurements, names, *blender.pair_deltas(pairs), blender.bodies(np.zeros((1, len(blender.names))))[0])
+    x, measured = np.zeros_like(x0), np.zeros_like(targets)
     out = np.zeros((count, TOTAL_VERTEX_COUNT, 3))
     for lo in tqdm(range(0, count, chunk), desc="population", unit="chunk"):
         sl = slice(lo, min(lo + chunk, count))
         part = {k: v[sl] for k, v in sliders.items()}
         part_race = {k: v[sl] for k, v in race.items()}
 
-        def bodies(h, b):
-            s, loc = _apply_build(part, local[sl], h, b, direction)
-            return blender.bodies(blender.weights(macro, s, part_race, loc, pairs))
+        def bodies(xs: np.ndarray) -> np.ndarray:
+            s = {**part, "height": xs[:, 0], "weight": xs[:, 1]}
+            return blender.bodies(blender.weights(macro, s, part_race, xs[:, 2:], pairs))
 
-        height[sl], build[sl], scale[sl] = _calibrate(bodies, measurements, stature[sl], mass[sl])
-        out[sl] = bodies(height[sl], build[sl]) * scale[sl, None, None]
-    final, _ = _apply_build(sliders, local, height, build, direction)
-    final["build"] = build
-    final["scale"] = scale
-    return Population(out, np.where(male, "male", "female"), final, seed)
-
-
-def _calibrate(bodies, ms: MeasurementSet, stature: np.ndarray, mass: np.ndarray):
-    """(height slider, build, scale) per body meeting its survey stature and mass.
-
-    Batched Newton steps with a finite-difference 2x2 Jacobian (probes step towards the interior,
-    so a clamped slider still has a slope) solve the height slider and build. What the sliders
-    cannot reach (the local length targets add up to +-15 cm, and the height slider is clamped) is
-    removed by a uniform scale about the floor point, under which the build is re-solved for mass."""
-    names = ["height", "weight"]
-    goal = np.stack([stature, mass], axis=1)
-    x = np.stack([np.full(len(stature), 0.5), np.zeros(len(stature))], axis=1)
-    lo, hi = np.array([0.0, BUILD_RANGE[0]]), np.array([1.0, BUILD_RANGE[1]])
-    base_step = np.array([0.01, 0.05])
-    for _ in range(CALIBRATION_STEPS):
-        f0 = ms.evaluate(bodies(x[:, 0], x[:, 1]), names)
-        jac = np.zeros((len(stature), 2, 2))
-        for j in range(2):
-            step = np.where(x[:, j] > (lo[j] + hi[j]) / 2, -base_step[j], base_step[j])
-            probe = x.copy()
-            probe[:, j] += step
-            jac[:, :, j] = (ms.evaluate(bodies(probe[:, 0], probe[:, 1]), names) - f0) / step[:, None]
-        delta = np.linalg.solve(jac + 1e-9 * np.eye(2), (goal - f0)[..., None])[..., 0]
-        x = np.clip(x + np.clip(delta, -0.5, 0.5), lo, hi)
-    scale = np.ones(len(stature))
-    for _ in range(MASS_STEPS):
-        f0 = ms.evaluate(bodies(x[:, 0], x[:, 1]), names)
-        scale = stature / f0[:, 0]
-        step = np.where(x[:, 1] > 0, -base_step[1], base_step[1])
-        mass0 = f0[:, 1] * scale**3
-        mass1 = ms.evaluate(bodies(x[:, 0], x[:, 1] + step), names)[:, 1] * scale**3
-        slope = (mass1 - mass0) / step
-        x[:, 1] = np.clip(x[:, 1] + np.clip((mass - mass0) / np.where(np.abs(slope) > 1e-6, slope, 1e-6), -0.5, 0.5),
-                          lo[1], hi[1])
-    f0 = ms.evaluate(bodies(x[:, 0], x[:, 1]), names)
-    return x[:, 0], x[:, 1], stature / f0[:, 0]
+        x[sl], measured[sl] = solve(bodies, gradient, targets[sl], x0[sl], _unknowns(pairs))
+        out[sl] = bodies(x[sl])
+    final = {**sliders, "height": x[:, 0], "weight": x[:, 1]}
+    return Population(out, np.where(male, "male", "female"), years, final, x[:, 2:], targets, measured, seed)
 
 
 def summary(pop: Population, measurements: MeasurementSet) -> dict:
-    """Per sex: count, and mean/SD of every measurement, with the ANSUR II comparison for stature/mass."""
+    """Per sex: count, and mean/SD of every measurement, with the ANSUR II mean/SD where it has one."""
     values = measurements.evaluate(pop.vertices)
     out = {}
     for sex in ("male", "female"):
@@ -280,9 +268,8 @@ def summary(pop: Population, measurements: MeasurementSet) -> dict:
         row = {"count": int(sel.sum())}
         for k, name in enumerate(measurements.names):
             row[name] = {"mean": float(v[:, k].mean()), "sd": float(v[:, k].std())}
-        s = ANSUR_II[sex]
-        row["survey"] = {"height": {"mean": s["stature_mean"], "sd": s["stature_sd"]},
-                         "weight": {"mean": s["mass_mean"], "sd": s["mass_sd"]}}
+        s = load_survey().by_sex[sex]
+        row["survey"] = {n: {"mean": float(m), "sd": float(d)} for n, m, d in zip(s.names, s.mean, s.sd)}
         out[sex] = row
     return out
 

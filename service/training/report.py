@@ -18,6 +18,13 @@ from service.body.refine import TOLERANCE  # noqa: E402
 from service.body.template import load_template  # noqa: E402
 from service.training.preview import contact_sheet  # noqa: E402
 from service.training.input_sets import FOREST_SET, INPUT_SETS, REFERENCE_SIX, REFINE_SET  # noqa: E402
+from service.training import realism  # noqa: E402
+
+# The nearest open peer (Anny: MakeHuman data, sliders fitted to height and weight, measured with
+# our tape) on ANSUR II people, from issue 9: RMSE (bias) in cm.
+PEER_RMSE = {"hip_girth": (6.8, 6.1), "shoulder_girth": (4.8, 2.9), "chest_girth": (3.9, -0.1),
+             "waist_girth_navel": (5.7, 0.1)}
+MEASURE_CHUNK = 200
 
 
 def _errors(model: BodyModel, targets: np.ndarray, solver: str, inputs: list[str]) -> np.ndarray:
@@ -86,7 +93,8 @@ def _figures(out: Path, model: BodyModel, errs: dict[str, np.ndarray], targets: 
     template = load_template()
     base = {n: v for n, v in model.mean_values().items() if n in REFERENCE_SIX}
     sweep, labels = [], []
-    for girth in range(100, 141, 10):
+    lo, hi = model.ranges["shoulder_girth"]
+    for girth in np.linspace(lo, hi, 7)[1:-1].round():
         sol = model.solve({**base, "shoulder_girth": float(girth)}, "refine")
         sweep.append(model.decode(sol.weights)[: template.body_vertex_count])
         labels.append(f"requested {girth} / measured {sol.achieved['shoulder_girth']:.1f} cm")
@@ -114,6 +122,7 @@ def _markdown(report: dict) -> str:
             s = m[name]
             cells.append(f"{s['mean']:.4g} | {s['variance']:.4g} | {100 * s['within_2mm']:.1f} %")
         lines.append(f"| {name} | {report['methods']['forest'][name]['unit']} | " + " | ".join(cells) + " |")
+    lines += _survey_markdown(report)
     lines += ["", "## Timings (s)", ""] + [f"- {k}: {v:.2f}" for k, v in report["timings_s"].items()]
     lines += ["", "## Latency (ms, median)", ""] + [f"- {k}: {v:.4f}" for k, v in report["latency_ms"].items()]
     lines += ["", "![errors](figures/error_distributions.png)", "", "![sweep](figures/shoulder_sweep.png)", "",
@@ -121,10 +130,73 @@ def _markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _survey_markdown(report: dict) -> list[str]:
+    """The ANSUR II sections: calibration, conditional realism, partial requests, reach, smoothness."""
+    lines: list[str] = []
+    for sex, cal in report.get("calibration", {}).items():
+        lines += ["", f"## Calibration: {sex} ({cal['count']} bodies vs ANSUR II)", "",
+                  f"Largest correlation error {cal['max_correlation_error']:.3f} "
+                  f"({' / '.join(cal['max_correlation_pair'])}); all survey targets reached within 1 cm "
+                  f"(1 kg) by {100 * cal['all_reached_within_1cm']:.1f} % of bodies.", "",
+                  "| measurement | mean | survey | SD | survey | SD ratio | p1 | survey | p50 | survey | p99 | survey "
+                  "| reached within 1 cm |", "|---|" + "---|" * 12]
+        for name, row in cal["measurements"].items():
+            p, q = row["population"], row["survey"]
+            lines.append(f"| {name} | {p['mean']:.1f} | {q['mean']:.1f} | {p['sd']:.2f} | {q['sd']:.2f} | "
+                         f"{p['sd'] / q['sd']:.2f} | {p['p1']:.1f} | {q['p1']:.1f} | {p['p50']:.1f} | {q['p50']:.1f} | "
+                         f"{p['p99']:.1f} | {q['p99']:.1f} | {100 * row['reached_within_1cm']:.1f} % |")
+    if "conditional_realism" in report:
+        lines += ["", "## Conditional realism (height + weight request; no sex input yet)", "",
+                  "Largest |girth - E[girth | height, weight, sex]| over a 3 x 3 grid inside the survey (cm).", "",
+                  "| sex | " + " | ".join(realism.GIRTHS) + " |", "|---|" + "---|" * len(realism.GIRTHS)]
+        for sex, row in report["conditional_realism"].items():
+            lines.append(f"| {sex} | " + " | ".join(f"{row[g]:.2f}" for g in realism.GIRTHS) + " |")
+    if "partial_rmse" in report:
+        lines += ["", "## Girths from height + weight, people drawn from ANSUR II: RMSE (bias), cm", "",
+                  "| girth | male | female | both | survey linear predictor m / f | Anny (peer) |", "|---|---|---|---|---|---|"]
+        pr = report["partial_rmse"]
+        for g in realism.GIRTHS:
+            cells = [f"{pr[s][g]['rmse']:.2f} ({pr[s][g]['bias']:+.2f})" for s in ("male", "female", "both")]
+            lines.append(f"| {g} | " + " | ".join(cells) + f" | {pr['male'][g]['survey_linear_rmse']:.2f} / "
+                         f"{pr['female'][g]['survey_linear_rmse']:.2f} | {PEER_RMSE[g][0]} ({PEER_RMSE[g][1]:+}) |")
+    if "reachability" in report:
+        lines += ["", "## Reachability (survey-drawn vectors, refine)", ""]
+        for label, row in report["reachability"].items():
+            lines.append(f"- {label} ({len(row['measurements'])} measurements): no warning "
+                         f"{100 * row['no_warning']:.1f} %, all within 5 mm {100 * row['within_5mm']:.1f} %")
+    if "smoothness" in report:
+        sm = report["smoothness"]
+        lines += ["", "## Smoothness of extreme requests", "",
+                  f"Share of vertices whose umbrella Laplacian (per metre of stature) exceeds the mean body's 99th "
+                  f"percentile ({sm['threshold']:.5f}); the mean body has 1 %. `*`: a request refine could not meet.", "",
+                  "| height | BMI | rough share | unmet |", "|---|---|---|---|"]
+        for row in sm["grid"]:
+            lines.append(f"| {row['height']:.0f} | {row['bmi']:.0f} | {100 * row['rough_share']:.2f} % | "
+                         f"{', '.join(row['unmet']) or '-'} |")
+        lines += ["", "![extremes](figures/extreme_requests.png)"]
+    return lines
+
+
+def _survey_figures(out: Path, model: BodyModel, population: dict | None) -> dict:
+    """The report's ANSUR II sections (calibration only for a sampled population, not scans)."""
+    template = load_template()
+    smooth, bodies, labels = realism.smoothness(model, template)
+    contact_sheet(bodies, template.triangles, labels, out / "figures" / "extreme_requests.png", columns=4)
+    report = {"conditional_realism": realism.conditional_realism(model), "partial_rmse": realism.partial_rmse(model),
+              "reachability": realism.reachability(model), "smoothness": smooth}
+    if population is not None and "targets" in population:
+        vertices = population["vertices"]
+        values = np.concatenate([model.measurements.evaluate(vertices[lo : lo + MEASURE_CHUNK].astype(np.float64))
+                                 for lo in range(0, len(vertices), MEASURE_CHUNK)])
+        report["calibration"] = realism.calibration(values, model.names, population["sex"], population["targets"])
+    return report
+
+
 def write_report(out: Path, m_test: np.ndarray, timings: dict[str, float],
-                 baselines: dict[str, np.ndarray] | None = None) -> dict:
+                 baselines: dict[str, np.ndarray] | None = None, population: dict | None = None) -> dict:
     """Evaluate the model in `out` on held-out measurements [n, M]; `baselines` are other methods'
-    predicted PCA weights [n, K] for the same targets (from the forest's inputs), compared alongside."""
+    predicted PCA weights [n, K] for the same targets (from the forest's inputs), compared alongside;
+    `population` (vertices, sex, targets) adds the calibration table."""
     model = BodyModel.load(out)
     errs = {
         "forest": _errors(model, m_test, "forest", INPUT_SETS[FOREST_SET]),
@@ -140,6 +212,7 @@ def write_report(out: Path, m_test: np.ndarray, timings: dict[str, float],
         "latency_ms": _latency(model, m_test),
     }
     _figures(out, model, errs, m_test)
+    report.update(_survey_figures(out, model, population))
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
     return report

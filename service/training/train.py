@@ -32,7 +32,7 @@ from service.training.population import sample_population
 from service.training.report import write_report
 from service.training.scans import load_scans
 SAMPLE_CHUNK = 500
-PIPELINE_VERSION = 1
+PIPELINE_VERSION = 2
 DEBIAS_STEPS = 2
 
 
@@ -94,7 +94,8 @@ def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
         assets = load_assets()
         reference = define_measurements(load_template(), assets.standing_base_vertices())
         pop = sample_population(assets, reference, cfg.population, cfg.seed)
-        return {"vertices": pop.vertices.astype(np.float32), "sex": pop.sex,
+        return {"vertices": pop.vertices.astype(np.float32), "sex": pop.sex, "age_years": pop.age,
+                "targets": pop.targets, "measured": pop.measured, "local": pop.local,
                 **{f"slider_{k}": v for k, v in pop.sliders.items()}}
 
     return stages.run("population", {"n": cfg.population, "seed": cfg.seed, "assets": ANNY_SHA256,
@@ -145,7 +146,9 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
     space = ShapeSpace.from_arrays(pca)
     k = min(cfg.components, len(space.sd))
     template = load_template()
-    ms = define_measurements(template, space.mean.reshape(-1, 3).astype(np.float64))
+    # One tape for the population's calibration and the model: defined on MakeHuman's base mesh,
+    # so the measurements the population was solved for are the ones the product reports.
+    ms = define_measurements(template, load_assets().standing_base_vertices())
 
     def samples():
         rng = np.random.default_rng(cfg.seed + 1)
@@ -188,7 +191,7 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
         cols = [ms.names.index(i) for i in INPUT_SETS[FOREST_SET]]
         m_test = m_all[cfg.samples :]
         baseline = constant_leaf_weights(m_train[:, cols], w_train, m_test[:, cols], params)
-        write_report(out, m_test, stages.timings, {"sklearn_forest": baseline})
+        write_report(out, m_test, stages.timings, {"sklearn_forest": baseline}, pop)
         stages.timings["report"] = time.perf_counter() - start_report
     stages.timings["total"] = time.perf_counter() - t0
     (out / "timings.json").write_text(json.dumps(stages.timings, indent=2))
