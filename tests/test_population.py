@@ -10,7 +10,8 @@ from service.body.assets import BODY_VERTEX_COUNT, TOTAL_VERTEX_COUNT, load_asse
 from service.body.definitions import define_measurements
 from service.body.template import load_template
 from service.training.pca import fit_pca
-from service.training.population import macro_weights, sample_population
+from service.training.population import AGE_YEARS, age_slider, macro_weights, sample_population
+from service.training.survey import load_survey
 from service.training.scans import ScanError, load_scans
 
 
@@ -30,6 +31,25 @@ def test_population_shape_units_and_floor(pop):
     assert set(pop.sex) == {"male", "female"}
     nose_forward = pop.vertices[:, :BODY_VERTEX_COUNT, 2].max(axis=1) > 0  # toes/face point to +Z
     assert nose_forward.all()
+
+
+def test_population_meets_its_survey_targets(pop):
+    """Each body was solved for a survey vector; most measurements land within 1 cm (1 kg)."""
+    names = load_survey().names
+    assert pop.targets.shape == pop.measured.shape == (24, len(names))
+    err = np.abs(pop.measured - pop.targets)
+    assert np.median(err) < 0.5
+    assert np.mean(err <= 1.0) > 0.8
+    assert np.all((pop.age >= AGE_YEARS[0]) & (pop.age <= AGE_YEARS[1]))
+    np.testing.assert_allclose(pop.sliders["age"], age_slider(pop.age))
+    female = pop.sex == "female"
+    hip, shoulder = names.index("hip_girth"), names.index("shoulder_girth")
+    ratio = pop.measured[:, hip] / pop.measured[:, shoulder]
+    assert ratio[female].mean() > ratio[~female].mean()  # women: hips wide relative to shoulders
+
+
+def test_age_slider_follows_makehuman():
+    np.testing.assert_allclose(age_slider(np.array([11.0, 25.0, 90.0, 57.5])), [0.1875, 0.5, 1.0, 0.75])
 
 
 def test_population_is_deterministic_and_varied(pop):
