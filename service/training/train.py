@@ -31,8 +31,9 @@ from service.training.pca import ShapeSpace, fit_pca
 from service.training.population import sample_population
 from service.training.report import write_report
 from service.training.scans import load_scans
+from service.training.survey import load_survey
 SAMPLE_CHUNK = 500
-PIPELINE_VERSION = 1
+PIPELINE_VERSION = 2
 DEBIAS_STEPS = 2
 
 
@@ -94,7 +95,8 @@ def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
         assets = load_assets()
         reference = define_measurements(load_template(), assets.standing_base_vertices())
         pop = sample_population(assets, reference, cfg.population, cfg.seed)
-        return {"vertices": pop.vertices.astype(np.float32), "sex": pop.sex,
+        return {"vertices": pop.vertices.astype(np.float32), "sex": pop.sex, "age_years": pop.age,
+                "targets": pop.targets, "measured": pop.measured, "local": pop.local,
                 **{f"slider_{k}": v for k, v in pop.sliders.items()}}
 
     return stages.run("population", {"n": cfg.population, "seed": cfg.seed, "assets": ANNY_SHA256,
@@ -145,7 +147,9 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
     space = ShapeSpace.from_arrays(pca)
     k = min(cfg.components, len(space.sd))
     template = load_template()
-    ms = define_measurements(template, space.mean.reshape(-1, 3).astype(np.float64))
+    # One tape for the population's calibration and the model: defined on MakeHuman's base mesh,
+    # so the measurements the population was solved for are the ones the product reports.
+    ms = define_measurements(template, load_assets().standing_base_vertices())
 
     def samples():
         rng = np.random.default_rng(cfg.seed + 1)
@@ -188,7 +192,7 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
         cols = [ms.names.index(i) for i in INPUT_SETS[FOREST_SET]]
         m_test = m_all[cfg.samples :]
         baseline = constant_leaf_weights(m_train[:, cols], w_train, m_test[:, cols], params)
-        write_report(out, m_test, stages.timings, {"sklearn_forest": baseline})
+        write_report(out, m_test, stages.timings, {"sklearn_forest": baseline}, pop)
         stages.timings["report"] = time.perf_counter() - start_report
     stages.timings["total"] = time.perf_counter() - t0
     (out / "timings.json").write_text(json.dumps(stages.timings, indent=2))
@@ -214,6 +218,22 @@ def debiased_targets(reduced: ReducedMeasurements, inputs: list[str], x: np.ndar
     return out
 
 
+def admitted_ranges(names: list[str], m: np.ndarray) -> dict[str, list[float]]:
+    """The valid range of each measurement: the samples' 0.5-99.5 percentiles, widened to the
+    survey's minimum and maximum over both sexes, so that every measured adult is admitted (values
+    beyond what the model's bodies reach get the closest plausible body and a warning)."""
+    survey = load_survey()
+    out = {}
+    for i, name in enumerate(names):
+        lo, hi = float(np.percentile(m[:, i], 0.5)), float(np.percentile(m[:, i], 99.5))
+        if name in survey.names:
+            j = survey.names.index(name)
+            lo = min(lo, *(float(s.minimum[j]) for s in survey.by_sex.values()))
+            hi = max(hi, *(float(s.maximum[j]) for s in survey.by_sex.values()))
+        out[name] = [round(lo, 2), round(hi, 2)]
+    return out
+
+
 def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: MeasurementSet,
                  w: np.ndarray, m: np.ndarray, maps: dict[str, np.ndarray], poly: dict[str, np.ndarray]) -> dict:
     np.save(out / "pca_mean.npy", space.mean)
@@ -229,8 +249,7 @@ def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: Mea
     cov = np.cov(full, rowvar=False)
     np.savez(out / "stats.npz", mean_w=w.mean(axis=0), mean_m=m.mean(axis=0), cov_wm=cov[:k, k:],
              cov_mm=cov[k:, k:], mean_body_m=mean_body)
-    ranges = {n: [round(float(np.percentile(m[:, i], 0.5)), 2), round(float(np.percentile(m[:, i], 99.5)), 2)]
-              for i, n in enumerate(ms.names)}
+    ranges = admitted_ranges(ms.names, m)
     manifest = {
         "measurements": [{"name": d["name"], "unit": d["unit"], "description": d["definition"],
                           "iso_8559_1": d["iso_8559_1"]} for d in ms.table()],

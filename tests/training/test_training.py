@@ -143,3 +143,21 @@ def test_report_compares_methods_with_the_sklearn_baseline(tmp_path):
     assert report["methods"]["sklearn_forest"]["height"]["within_2mm"] < 1.0
     assert "sklearn_forest" in (out / "report.md").read_text()
     assert (out / "figures" / "error_distributions.png").stat().st_size > 0
+
+
+def test_ranges_admit_every_surveyed_adult(small_model):
+    """Every value between the survey's minimum and maximum (either sex) is valid on every survey
+    measurement; beyond it, a 422 names the range."""
+    from service.training.survey import load_survey
+
+    survey = load_survey()
+    for j, name in enumerate(survey.names):
+        lo = min(s.minimum[j] for s in survey.by_sex.values())
+        hi = max(s.maximum[j] for s in survey.by_sex.values())
+        r_lo, r_hi = small_model.ranges[name]
+        assert r_lo <= lo + 1e-6 and r_hi >= hi - 1e-6, name
+        small_model.validate({name: float(lo)})
+        small_model.validate({name: float(hi)})
+    with pytest.raises(RequestError) as err:
+        small_model.validate({"height": 260.0})
+    assert err.value.errors[0]["max"] == small_model.ranges["height"][1]
