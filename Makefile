@@ -8,7 +8,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 WORKERS ?= 1
 
-.PHONY: venv install assets model run test test-fast bench readme openapi clean
+.PHONY: venv install assets model studio chromium run test test-fast bench readme openapi clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -33,10 +33,25 @@ $(MODEL)/manifest.json: | $(VENV)/.installed
 
 model: $(MODEL)/manifest.json
 
-run: venv model
+# The Studio's and the docs' vendored files (three.js, swagger-ui-dist), copied from node_modules.
+STUDIO_BUILT := service/api/studio/vendor/.built
+$(STUDIO_BUILT): node_modules/.installed tools/build_studio.py
+	$(PYTHON) tools/build_studio.py
+	touch $@
+
+studio: $(STUDIO_BUILT)
+
+# The browser tests (tests/studio) drive Debian's Chromium (Playwright cannot download browsers here).
+chromium:
+	@command -v chromium >/dev/null 2>&1 || [ "$$(id -u)" != 0 ] || \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
+	@command -v chromium >/dev/null 2>&1 || { echo "make test needs Chromium for the browser tests" \
+		"(tests/studio): install Debian's package as root (apt-get install -y chromium), then rerun"; exit 1; }
+
+run: venv model studio
 	$(BODIES) serve --host $(HOST) --port $(PORT) --workers $(WORKERS) --model $(MODEL)
 
-test: install
+test: install studio chromium
 	$(BODIES) assets
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
@@ -44,7 +59,7 @@ test: install
 # Skips the `slow` tests (training, live servers, subprocess CLIs): under a minute. The small test
 # model is kept between runs, keyed by the code that trains it, so a change there retrains it.
 TEST_MODEL = .cache/test-model-$(shell cat service/body/*.py service/training/*.py tests/conftest.py | sha256sum | cut -c1-12)
-test-fast: install
+test-fast: install studio
 	$(BODIES) assets
 	$(VENV)/bin/lint-imports
 	BODIES_TEST_MODEL=$(TEST_MODEL) $(PY) -m pytest -q -m "not slow"
@@ -60,4 +75,4 @@ openapi: venv
 	$(PY) tools/export_openapi.py
 
 clean:
-	rm -rf $(VENV) node_modules .pytest_cache
+	rm -rf $(VENV) node_modules .pytest_cache service/api/studio/vendor

@@ -14,7 +14,7 @@ from service.api.logs import configure_logging
 from service.api.middleware import RequestContext
 from service.api.openapi import install_openapi
 from service.api.problems import install_handlers
-from service.api.routers import animations, bodies as body_routes, clips, operations
+from service.api.routers import animations, bodies as body_routes, clips, operations, studio
 from service.motion.library import ClipLibrary
 from service.jobs import JobManager
 from service.settings import Settings
@@ -45,7 +45,8 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     configure_logging()
     settings = settings if settings is not None else Settings()
     app = FastAPI(title="Semantic Bodies", version=API_VERSION, description=DESCRIPTION, openapi_tags=TAGS,
-                  summary="Rigged glTF human bodies from semantic body measurements (cm, kg).", lifespan=lifespan)
+                  summary="Rigged glTF human bodies from semantic body measurements (cm, kg).", lifespan=lifespan,
+                  docs_url=None, redoc_url=None)  # the studio router serves /docs from local assets
     app.state.settings = settings
     app.state.bodies = bodies if bodies is not None else BodyService(settings.model)
     app.state.metrics = app.state.bodies.metrics
@@ -55,8 +56,9 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     install_handlers(app)
-    for module in (animations, clips, operations, body_routes):
+    for module in (studio, animations, clips, operations, body_routes):  # studio's `/` before operations'
         app.include_router(module.router)
+    app.mount(studio.ASSETS_URL, studio.studio_assets(), name="studio-assets")
     install_openapi(app)
     return app
 

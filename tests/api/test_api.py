@@ -79,7 +79,7 @@ def test_health_ready_root_docs(client, small_model):
     r = client.get("/readyz")
     assert r.status_code == 200 and r.json() == {"status": "ready", "model_version": small_model.version}
     r = client.get("/", follow_redirects=False)
-    assert r.status_code == 307 and r.headers["location"] == "/docs"
+    assert r.status_code == 307 and r.headers["location"] == "/studio"
     assert client.get("/docs").status_code == 200
     assert client.get("/openapi.json").json()["info"]["title"] == "Semantic Bodies"
     assert len(r.headers["x-request-id"]) == 32
