@@ -146,6 +146,18 @@ def test_a_clip_plays_pauses_and_downloads(guarded, live, tmp_path):
     g.assert_clean()
 
 
+def test_an_uploaded_bvh_animates_the_body(guarded, live, tmp_path):
+    bvh = tmp_path / "my-walk.bvh"
+    bvh.write_bytes(live.client.get("/clips/walk.bvh").content)
+    g = guarded(**DESKTOP)
+    g.open_studio()
+    g.page.set_input_files("#bvh", str(bvh))
+    g.page.wait_for_function("document.getElementById('view').dataset.animation", timeout=60_000)
+    assert "my-walk.bvh" in g.page.locator("#status").inner_text()
+    assert g.page.locator("#progress").get_attribute("value") == "1"
+    g.assert_clean()
+
+
 def test_downloads_are_valid_and_the_link_reopens_the_body(guarded, live):
     spec = {"measurements": {"height": 185.0, "weight": 90.0}, "rig": "mixamo", "solver": "refine"}
     body = live.client.post("/bodies", json=spec).json()

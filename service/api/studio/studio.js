@@ -374,13 +374,13 @@ async function animate(source) {
     if (job.status !== 'done') throw new Error(job.error?.detail ?? `the job was ${job.status}`);
     progress.value = 1;
     const gltf = await loader.parseAsync(await (await fetchOk(job.links.result)).arrayBuffer(), '');
-    showAnimation(gltf, job);
+    showAnimation(gltf, job, source.clip ?? source.file.name);
   } catch (error) {
     showStatus(error.message, true);
   }
 }
 
-function showAnimation(gltf, job) {
+function showAnimation(gltf, job, name) {
   stopAnimation();
   replaceBody(gltf.scene);
   state.mixer = new THREE.AnimationMixer(gltf.scene);
@@ -390,7 +390,7 @@ function showAnimation(gltf, job) {
   $('player').hidden = false;
   Object.assign($('anim-link'), { href: job.links.result, hidden: false, download: `animation-${job.job_id}.glb` });
   $('view').dataset.animation = job.job_id;
-  showStatus(`playing ${job.clip.id ?? job.clip.filename} (${gltf.animations[0].duration.toFixed(1)} s)`);
+  showStatus(`playing ${name} (${gltf.animations[0].duration.toFixed(1)} s)`);
   setPlaying(true);
 }
 
