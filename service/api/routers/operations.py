@@ -6,7 +6,6 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends
-from fastapi.responses import RedirectResponse
 from starlette.responses import PlainTextResponse
 
 from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER
@@ -27,11 +26,6 @@ METRICS_EXAMPLE = ("# HELP bodies_http_requests_total HTTP requests answered, by
                    "# TYPE bodies_http_requests_total counter\n"
                    'bodies_http_requests_total{method="POST",route="/bodies",status="201"} 3\n')
 DEFAULT_UNITS = {"length": "cm", "mass": "kg", "mesh": "m"}
-
-
-@router.get("/", include_in_schema=False)
-def root():
-    return RedirectResponse("/docs", status_code=307)
 
 
 @router.get("/problems/{slug}", include_in_schema=False)
