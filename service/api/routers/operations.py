@@ -1,5 +1,5 @@
 """Operations and model routes: `/healthz`, `/readyz`, `/metrics`, `/model`, and the undocumented
-`/` (redirect to the docs) and `/problems/{slug}` (the text of a problem type)."""
+`/problems/{slug}` (the text of a problem type). `/` belongs to the studio router."""
 
 from __future__ import annotations
 
