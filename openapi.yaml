@@ -714,7 +714,7 @@ paths:
       description: 'Model version; every measurement with unit, description, valid range and mean-body
         value;
 
-        input sets; rigs, solvers and output formats offered.'
+        input sets; the `sex` and `age` conditions; rigs, solvers and output formats offered.'
       operationId: model_info_model_get
       responses:
         '200':
@@ -771,6 +771,14 @@ paths:
                     shoulder_girth: 115.0
                   rig: mixamo
                   solver: forest
+              sex_age:
+                summary: Height, weight, sex and age
+                value:
+                  measurements:
+                    height: 165
+                    weight: 62
+                  sex: female
+                  age: 35
               strict:
                 summary: Refuse unmet measurements
                 value:
@@ -1128,6 +1136,26 @@ paths:
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
 components:
   schemas:
+    AgeInfo:
+      properties:
+        unit:
+          type: string
+          const: years
+          title: Unit
+        min:
+          type: number
+          title: Min
+          description: Lowest accepted age.
+        max:
+          type: number
+          title: Max
+          description: Highest accepted age.
+      type: object
+      required:
+      - unit
+      - min
+      - max
+      title: AgeInfo
     BodyRequest:
       properties:
         measurements:
@@ -1143,6 +1171,24 @@ components:
           examples:
           - height: 180.0
             weight: 80.0
+        sex:
+          anyOf:
+          - type: string
+            enum:
+            - female
+            - male
+          - type: 'null'
+          title: Sex
+          description: 'The body''s sex: its population''s plausibility prior, forest and start (omitted:
+            either, the pooled population).'
+        age:
+          anyOf:
+          - type: number
+            maximum: 90.0
+            minimum: 18.0
+          - type: 'null'
+          title: Age
+          description: 'Age in years: conditions the prior on it (omitted: any adult age).'
         rig:
           type: string
           enum:
@@ -1215,7 +1261,23 @@ components:
             type: string
           type: array
           title: Warnings
-          description: Measurements not met within tolerance (only when `strict` is false).
+          description: Measurements moved to keep the body plausible (only when `strict` is false), or
+            that the body is far out in its population.
+        sex:
+          anyOf:
+          - type: string
+            enum:
+            - female
+            - male
+          - type: 'null'
+          title: Sex
+          description: 'The requested sex (null: not given).'
+        age:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Age
+          description: 'The requested age in years (null: not given).'
         rig:
           type: string
           enum:
@@ -1245,6 +1307,8 @@ components:
       - residuals
       - plausibility
       - warnings
+      - sex
+      - age
       - rig
       - solver
       - strict
@@ -1272,6 +1336,7 @@ components:
         model_version: d84aa883f3df66d8
         plausibility:
           mahalanobis: 1.2345
+          prior: pooled
           radius: 7.2539
         requested:
           height: 180.0
@@ -1352,6 +1417,20 @@ components:
             bvh: /clips/walk.bvh
           loop: true
           name: walk
+    ConditionsInfo:
+      properties:
+        sex:
+          anyOf:
+          - $ref: '#/components/schemas/SexInfo'
+          - type: 'null'
+        age:
+          anyOf:
+          - $ref: '#/components/schemas/AgeInfo'
+          - type: 'null'
+      type: object
+      title: ConditionsInfo
+      description: 'The request fields beside `measurements` that condition the body (null: the model
+        has none).'
     FieldError:
       properties:
         field:
@@ -1379,7 +1458,7 @@ components:
           - type: string
           - type: 'null'
           title: Unit
-          description: 'Unit of the value and its range: `cm` or `kg`.'
+          description: 'Unit of the value and its range: `cm`, `kg` or `years`.'
         allowed:
           anyOf:
           - items:
@@ -1613,6 +1692,9 @@ components:
           title: Input Sets
           description: Measurement sets the `forest`/`linear` solvers need one of (and that give `refine`
             its best start).
+        conditions:
+          $ref: '#/components/schemas/ConditionsInfo'
+          description: '`sex` and `age`: their values and range.'
         rigs:
           items:
             type: string
@@ -1649,6 +1731,7 @@ components:
       - model_version
       - measurements
       - input_sets
+      - conditions
       - rigs
       - default_rig
       - solvers
@@ -1659,7 +1742,16 @@ components:
       title: ModelInfo
       description: What the loaded model can make.
       examples:
-      - default_rig: game_engine
+      - conditions:
+          age:
+            max: 90.0
+            min: 18.0
+            unit: years
+          sex:
+            values:
+            - female
+            - male
+        default_rig: game_engine
         default_solver: refine
         input_sets:
           reference6:
@@ -1707,7 +1799,17 @@ components:
         mahalanobis:
           type: number
           title: Mahalanobis
-          description: Distance of the body from the population mean, in standard deviations.
+          description: Distance of the body from the population mean, in standard deviations (of the prior
+            named by `prior`).
+        prior:
+          type: string
+          enum:
+          - pooled
+          - female
+          - male
+          title: Prior
+          description: 'The population the body was made plausible for: `female` or `male` (with `sex`;
+            conditioned on `age` when given), else `pooled`.'
         radius:
           type: number
           title: Radius
@@ -1715,6 +1817,7 @@ components:
       type: object
       required:
       - mahalanobis
+      - prior
       - radius
       title: Plausibility
     Problem:
@@ -1773,6 +1876,18 @@ components:
         status: 422
         title: Invalid body request
         type: /problems/invalid-request
+    SexInfo:
+      properties:
+        values:
+          items:
+            type: string
+          type: array
+          title: Values
+          description: The values `sex` accepts.
+      type: object
+      required:
+      - values
+      title: SexInfo
     Status:
       properties:
         status:

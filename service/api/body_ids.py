@@ -2,8 +2,9 @@
 
 An id is 12 hex characters of SHA-256 followed by the base64url (unpadded) of the compact,
 key-sorted JSON `{"m": {name: value rounded to 1e-4, ...}, "r": rig, "s": solver, "t": strict,
-"v": model_version}`. Decoding checks the checksum and that the payload is canonical, so one body
-has exactly one id.
+"v": model_version}`, plus `"sex"` and `"age"` (rounded to 1e-4 years) only when the request gives
+them, so the ids of requests without them are what they were before those inputs existed. Decoding
+checks the checksum and that the payload is canonical, so one body has exactly one id.
 """
 
 from __future__ import annotations
@@ -20,12 +21,20 @@ MAX_ID_CHARS = 4096
 DEFAULT_RIG = "game_engine"
 DEFAULT_SOLVER = "refine"
 CANON_KEYS = {"m", "r", "s", "t", "v"}
+OPTIONAL_KEYS = {"sex", "age"}
 
 
-def canonical_request(measurements: dict[str, float], rig: str, solver: str, strict: bool, version: str) -> dict:
-    """The request as an id encodes it: sorted measurements rounded to 1e-4, plus the model version."""
+def canonical_request(measurements: dict[str, float], rig: str, solver: str, strict: bool, version: str,
+                      sex: str | None = None, age: float | None = None) -> dict:
+    """The request as an id encodes it: sorted measurements rounded to 1e-4, plus the model version
+    (and sex and age when given)."""
     m = {k: float(round(float(v), ROUND_DIGITS)) for k, v in sorted(measurements.items())}
-    return {"m": m, "r": rig, "s": solver, "t": bool(strict), "v": version}
+    canon = {"m": m, "r": rig, "s": solver, "t": bool(strict), "v": version}
+    if sex is not None:
+        canon["sex"] = sex
+    if age is not None:
+        canon["age"] = float(round(float(age), ROUND_DIGITS))
+    return canon
 
 
 def _canonical_bytes(canon: dict) -> bytes:
@@ -59,9 +68,10 @@ def _payload(body_id: str) -> bytes:
 
 
 def _well_formed(canon) -> bool:
-    return (isinstance(canon, dict) and set(canon) == CANON_KEYS and isinstance(canon["m"], dict)
-            and all(isinstance(v, float) for v in canon["m"].values())
-            and isinstance(canon["t"], bool) and all(isinstance(canon[k], str) for k in "rsv"))
+    return (isinstance(canon, dict) and CANON_KEYS <= set(canon) <= CANON_KEYS | OPTIONAL_KEYS
+            and isinstance(canon["m"], dict) and all(isinstance(v, float) for v in canon["m"].values())
+            and isinstance(canon["t"], bool) and all(isinstance(canon[k], str) for k in "rsv")
+            and isinstance(canon.get("sex", ""), str) and isinstance(canon.get("age", 0.0), float))
 
 
 def decode_id(body_id: str) -> dict:
@@ -73,7 +83,9 @@ def decode_id(body_id: str) -> dict:
         raise ValueError("not a body id") from None
     if not _well_formed(canon):
         raise ValueError("not a body id")
-    if _canonical_bytes(canonical_request(canon["m"], canon["r"], canon["s"], canon["t"], canon["v"])) != payload:
+    again = canonical_request(canon["m"], canon["r"], canon["s"], canon["t"], canon["v"], canon.get("sex"),
+                              canon.get("age"))
+    if _canonical_bytes(again) != payload:
         raise ValueError("not canonical")
     return canon
 

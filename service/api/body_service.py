@@ -20,6 +20,7 @@ from service.api.metrics import Metrics
 from service.api.problems import ProblemError
 from service.assembly.body_glb import body_glb
 from service.body.model import SOLVERS, BodyModel, RequestError
+from service.body.prior import SEXES
 from service.rig.rig import RIG_NAMES
 
 SOLUTION_CACHE = 128
@@ -103,8 +104,9 @@ class BodyService:
             raise ProblemError(503, "not-ready", detail, headers={"Retry-After": RETRY_AFTER_S})
         return self.model
 
-    def canonical(self, measurements: dict[str, float], rig: str, solver: str, strict: bool) -> dict:
-        return canonical_request(measurements, rig, solver, strict, self.require_model().version)
+    def canonical(self, measurements: dict[str, float], rig: str, solver: str, strict: bool,
+                  sex: str | None = None, age: float | None = None) -> dict:
+        return canonical_request(measurements, rig, solver, strict, self.require_model().version, sex, age)
 
     def canon_of(self, body_id: str) -> dict:
         """The canonical request a body id encodes; ProblemError 404 for malformed or foreign ids."""
@@ -116,8 +118,8 @@ class BodyService:
         if canon["v"] != model.version:
             raise ProblemError(404, "body-not-found", f"body made by model {canon['v']}; this server runs model "
                                f"{model.version}")
-        if canon["r"] not in RIG_NAMES or canon["s"] not in SOLVERS:
-            raise ProblemError(404, "body-not-found", "body id names an unknown rig or solver")
+        if canon["r"] not in RIG_NAMES or canon["s"] not in SOLVERS or canon.get("sex", SEXES[0]) not in SEXES:
+            raise ProblemError(404, "body-not-found", "body id names an unknown rig, solver or sex")
         return canon
 
     def body(self, canon: dict) -> tuple[dict, np.ndarray]:
@@ -137,7 +139,7 @@ class BodyService:
         targets = canon["m"]
         with self.compute_lock:
             try:
-                sol = model.solve(targets, canon["s"])
+                sol = model.solve(targets, canon["s"], sex=canon.get("sex"), age=canon.get("age"))
             except RequestError as exc:
                 raise ProblemError(422, "invalid-request", str(exc), exc.errors) from None
         if canon["t"] and sol.unmet:
@@ -148,6 +150,7 @@ class BodyService:
         data["residuals"] = {k: v + 0.0 for k, v in data["residuals"].items()}  # no -0.0
         data["plausibility"]["radius"] = round(float(model.manifest["plausible_radius"]), 4)
         body = {"id": body_id, "model_version": model.version, **data,
+                "sex": canon.get("sex"), "age": canon.get("age"),
                 "rig": canon["r"], "solver": canon["s"], "strict": canon["t"],
                 "links": {"self": f"/bodies/{body_id}", "glb": f"/bodies/{body_id}.glb"}}
         return body, sol.weights.copy()

@@ -24,6 +24,7 @@ from starlette.responses import Response
 
 from service.api.http import PROBLEM_JSON
 from service.body.model import SOLVERS
+from service.body.prior import AGE_RANGE, SEXES
 from service.jobs.store import FORMATS
 from service.rig.rig import RIG_NAMES
 
@@ -84,7 +85,10 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
 }
 
 # request fields with a closed set of values: their validation errors list the allowed ones
-ALLOWED_BY_FIELD: dict[str, list[str]] = {"rig": list(RIG_NAMES), "solver": list(SOLVERS), "format": list(FORMATS)}
+ALLOWED_BY_FIELD: dict[str, list[str]] = {"rig": list(RIG_NAMES), "solver": list(SOLVERS), "format": list(FORMATS),
+                                          "sex": list(SEXES)}
+# request fields with a numeric range: their range errors give it (min, max, unit)
+RANGE_BY_FIELD: dict[str, tuple[float, float, str]] = {"age": (*AGE_RANGE, "years")}
 
 
 def problem_type(slug: str) -> str:
@@ -100,7 +104,7 @@ class FieldError(BaseModel):
     reason: str = Field(description="Why the value was refused.")
     min: float | None = Field(None, description="Lower bound of the valid range (in `unit`).")
     max: float | None = Field(None, description="Upper bound of the valid range (in `unit`).")
-    unit: str | None = Field(None, description="Unit of the value and its range: `cm` or `kg`.")
+    unit: str | None = Field(None, description="Unit of the value and its range: `cm`, `kg` or `years`.")
     allowed: list[str] | None = Field(None, description="The values accepted for this field.")
 
 
@@ -191,6 +195,8 @@ def validation_errors(exc: RequestValidationError) -> list[dict]:
         entry = {"field": field, "reason": reason}
         if kind in ("literal_error", "enum") and field in ALLOWED_BY_FIELD:
             entry["allowed"] = ALLOWED_BY_FIELD[field]
+        if kind in ("greater_than_equal", "less_than_equal") and field in RANGE_BY_FIELD:
+            entry.update(zip(("min", "max", "unit"), RANGE_BY_FIELD[field]))
         out.append(entry)
     return out
 

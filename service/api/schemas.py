@@ -11,12 +11,14 @@ from pydantic import BaseModel, ConfigDict, Field
 from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER, EXAMPLE_ID
 from service.api.http import MAX_BODY_BYTES, OUTPUT_FORMATS
 from service.body.model import SOLVERS
+from service.body.prior import AGE_RANGE, POOLED, SEXES
 from service.rig.rig import RIG_NAMES
 
 MAX_MEASUREMENTS = 64
 
 RigName = Literal[RIG_NAMES]  # type: ignore[valid-type]
 SolverName = Literal[SOLVERS]  # type: ignore[valid-type]
+SexName = Literal[SEXES]  # type: ignore[valid-type]
 Measurement = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
 EXAMPLE_REQUEST = {"measurements": {"height": 180.0, "weight": 80.0, "waist_girth": 90.0},
@@ -38,6 +40,10 @@ class BodyRequest(BaseModel):
                     "valid ranges and the mean body); unspecified ones take the most plausible values. Values "
                     "are finite JSON numbers (NaN and infinity are refused), rounded to 1e-4.",
         examples=[{"height": 180.0, "weight": 80.0}])
+    sex: SexName | None = Field(None, description="The body's sex: its population's plausibility prior, forest and "
+                                                  "start (omitted: either, the pooled population).")
+    age: float | None = Field(None, strict=True, allow_inf_nan=False, ge=AGE_RANGE[0], le=AGE_RANGE[1],
+                              description="Age in years: conditions the prior on it (omitted: any adult age).")
     rig: RigName = Field(DEFAULT_RIG, description="Skeleton of the GLB: joint names and hierarchy of a target ecosystem.")
     solver: SolverName = Field(
         DEFAULT_SOLVER, description="`refine`: exact (Gauss-Newton on the measurements, within 2 mm / 0.1 kg); "
@@ -52,7 +58,11 @@ class Links(BaseModel):
 
 
 class Plausibility(BaseModel):
-    mahalanobis: float = Field(description="Distance of the body from the population mean, in standard deviations.")
+    mahalanobis: float = Field(description="Distance of the body from the population mean, in standard deviations "
+                                           "(of the prior named by `prior`).")
+    prior: Literal[(POOLED, *SEXES)] = Field(  # type: ignore[valid-type]
+        description="The population the body was made plausible for: `female` or `male` (with `sex`; conditioned "
+                    "on `age` when given), else `pooled`.")
     radius: float = Field(description="The plausible radius: bodies farther out are projected back onto it.")
 
 
@@ -63,8 +73,8 @@ class BodyResponse(BaseModel):
         "id": EXAMPLE_ID, "model_version": "d84aa883f3df66d8",
         "requested": {"height": 180.0},
         "achieved": EXAMPLE_ACHIEVED, "residuals": {"height": 0.0},
-        "plausibility": {"mahalanobis": 1.2345, "radius": 7.2539}, "warnings": [],
-        "rig": "game_engine", "solver": "refine", "strict": False,
+        "plausibility": {"mahalanobis": 1.2345, "prior": "pooled", "radius": 7.2539}, "warnings": [],
+        "sex": None, "age": None, "rig": "game_engine", "solver": "refine", "strict": False,
         "links": {"self": f"/bodies/{EXAMPLE_ID}", "glb": f"/bodies/{EXAMPLE_ID}.glb"},
     }]})
     id: str = Field(description="Deterministic id of the canonical request (valid on any replica, after restarts).")
@@ -73,7 +83,10 @@ class BodyResponse(BaseModel):
     achieved: dict[str, float] = Field(description="Every measurement of the resulting mesh (cm, kg).")
     residuals: dict[str, float] = Field(description="achieved - requested, for the requested measurements (cm, kg).")
     plausibility: Plausibility
-    warnings: list[str] = Field(description="Measurements not met within tolerance (only when `strict` is false).")
+    warnings: list[str] = Field(description="Measurements moved to keep the body plausible (only when `strict` is "
+                                            "false), or that the body is far out in its population.")
+    sex: SexName | None = Field(description="The requested sex (null: not given).")
+    age: float | None = Field(description="The requested age in years (null: not given).")
     rig: RigName
     solver: SolverName
     strict: bool
@@ -90,6 +103,23 @@ class MeasurementInfo(BaseModel):
     mean: float = Field(description="The value on the mean body (in `unit`).")
 
 
+class SexInfo(BaseModel):
+    values: list[str] = Field(description="The values `sex` accepts.")
+
+
+class AgeInfo(BaseModel):
+    unit: Literal["years"]
+    min: float = Field(description="Lowest accepted age.")
+    max: float = Field(description="Highest accepted age.")
+
+
+class ConditionsInfo(BaseModel):
+    """The request fields beside `measurements` that condition the body (null: the model has none)."""
+
+    sex: SexInfo | None = None
+    age: AgeInfo | None = None
+
+
 class ModelInfo(BaseModel):
     """What the loaded model can make."""
 
@@ -101,6 +131,8 @@ class ModelInfo(BaseModel):
                           "x 1010 kg/m^3", "iso_8559_1": "body mass", "min": 42.0, "max": 119.52, "mean": 71.3}],
         "input_sets": {"reference6": ["height", "chest_girth", "waist_girth", "hip_girth", "leg_length",
                                       "shoulder_girth"]},
+        "conditions": {"sex": {"values": list(SEXES)}, "age": {"unit": "years", "min": AGE_RANGE[0],
+                                                                "max": AGE_RANGE[1]}},
         "rigs": list(RIG_NAMES), "default_rig": DEFAULT_RIG, "solvers": list(SOLVERS),
         "default_solver": DEFAULT_SOLVER, "output_formats": list(OUTPUT_FORMATS),
         "units": {"length": "cm", "mass": "kg", "mesh": "m"}, "max_request_bytes": MAX_BODY_BYTES,
@@ -109,6 +141,7 @@ class ModelInfo(BaseModel):
     measurements: list[MeasurementInfo]
     input_sets: dict[str, list[str]] = Field(description="Measurement sets the `forest`/`linear` solvers need one of "
                                                          "(and that give `refine` its best start).")
+    conditions: ConditionsInfo = Field(description="`sex` and `age`: their values and range.")
     rigs: list[str]
     default_rig: str
     solvers: list[str]
@@ -124,5 +157,5 @@ class Status(BaseModel):
     model_version: str | None = None
 
 
-__all__ = ["BodyRequest", "BodyResponse", "Links", "Plausibility", "MeasurementInfo", "ModelInfo", "Status",
-           "RigName", "SolverName", "MAX_MEASUREMENTS"]
+__all__ = ["BodyRequest", "BodyResponse", "Links", "Plausibility", "MeasurementInfo", "ModelInfo", "ConditionsInfo",
+           "SexInfo", "AgeInfo", "Status", "RigName", "SolverName", "SexName", "MAX_MEASUREMENTS"]

@@ -15,11 +15,13 @@ import numpy as np
 from service.errors import InputRejected
 from service.body.forest_runtime import OnnxRegressor
 from service.body.measure import MeasurementSet
+from service.body.prior import SEXES, JointGaussian, Prior, load_gaussians, pooled_prior
 from service.body.reduced import ReducedMeasurements
-from service.body.refine import Solution, refine
+from service.body.refine import Plausible, Solution, refine
 from service.body.shape import decode_bodies
 
 SOLVERS = ("refine", "forest", "linear")
+CONDITIONED = "sex_age"  # suffix of the regressors that take sex (1 male, 0 female) and age as extra columns
 
 
 class RequestError(InputRejected):
@@ -39,6 +41,7 @@ class BodyModel:
     basis: np.ndarray  # [K, V, 3] components scaled by SD
     stats: dict[str, np.ndarray]
     reduced: ReducedMeasurements
+    gaussians: dict[str, JointGaussian]  # pooled and per sex, over (weights, age); empty without labels
 
     @classmethod
     def load(cls, path: str | Path) -> "BodyModel":
@@ -54,7 +57,8 @@ class BodyModel:
         ms = MeasurementSet.load(path / "measurements.npz")
         with np.load(path / "mass_poly.npz") as z:
             poly = [z[f"c{i}"] for i in range(4)]
-        return cls(path, manifest, ms, mean, basis, stats, ReducedMeasurements(ms, mean, basis, poly))
+        return cls(path, manifest, ms, mean, basis, stats, ReducedMeasurements(ms, mean, basis, poly),
+                   load_gaussians(path / "prior.npz"))
 
     @property
     def version(self) -> str:
@@ -89,31 +93,60 @@ class BodyModel:
     def _f32(self) -> tuple[np.ndarray, np.ndarray]:
         return self.mean.astype(np.float32), self.basis.reshape(self.k, -1).astype(np.float32)
 
+    @property
+    def conditions(self) -> dict:
+        """The request conditions this model takes: `{"sex": [...], "age": [min, max]}`, or {}."""
+        return self.manifest["conditions"]
+
     @cached_property
     def _regressors(self) -> dict[str, OnnxRegressor]:
-        return {f"{kind}:{name}": OnnxRegressor(self.path / f"{kind}_{name}.onnx")
-                for kind in ("forest", "linear") for name in self.input_sets}
+        kinds = [(kind, suffix) for kind in ("forest", "linear") for suffix in ("", f"_{CONDITIONED}")
+                 if suffix == "" or self.conditions]
+        return {f"{kind}:{name}{suffix}": OnnxRegressor(self.path / f"{kind}_{name}{suffix}.onnx")
+                for kind, suffix in kinds for name in self.input_sets}
 
-    def regress(self, kind: str, targets: dict[str, float]) -> np.ndarray | None:
+    def regress(self, kind: str, targets: dict[str, float], sex: str | None = None,
+                age: float | None = None) -> np.ndarray | None:
         """Weights from the forest or linear map of the largest input set whose measurements are
-        all given; None when no input set is fully given."""
+        all given (with sex, the map that also takes sex and age: a missing age is the sex's mean);
+        None when no input set is fully given."""
         for name, inputs in sorted(self.input_sets.items(), key=lambda kv: -len(kv[1])):
             if all(i in targets for i in inputs):
-                x = np.array([[targets[i] for i in inputs]])
-                return self._regressors[f"{kind}:{name}"].predict(x)[0]
+                row = [targets[i] for i in inputs]
+                if sex is None:
+                    return self._regressors[f"{kind}:{name}"].predict(np.array([row]))[0]
+                row += [float(sex == "male"), self.gaussians[sex].mean_age if age is None else age]
+                return self._regressors[f"{kind}:{name}_{CONDITIONED}"].predict(np.array([row]))[0]
         return None
 
-    def conditional_start(self, targets: dict[str, float]) -> np.ndarray:
-        """E[w | the specified measurements] under the training samples' joint Gaussian."""
+    def conditional_start(self, targets: dict[str, float], sex: str | None = None,
+                          age: float | None = None) -> np.ndarray:
+        """E[w | the specified measurements (and age)] under the training samples' joint Gaussian:
+        the sex's labelled samples when `sex` is given (age is their last measurement column)."""
+        prefix = f"{sex}_" if sex else ""
         idx = [self.names.index(n) for n in targets]
-        t = np.array(list(targets.values()))
-        cov_mm = self.stats["cov_mm"][np.ix_(idx, idx)]
-        cov_wm = self.stats["cov_wm"][:, idx]
-        delta = t - self.stats["mean_m"][idx]
-        return self.stats["mean_w"] + cov_wm @ np.linalg.solve(cov_mm + 1e-9 * np.eye(len(idx)), delta)
+        t = list(targets.values())
+        if sex and age is not None:
+            idx.append(len(self.names))
+            t.append(age)
+        cov_mm = self.stats[f"{prefix}cov_mm"][np.ix_(idx, idx)]
+        cov_wm = self.stats[f"{prefix}cov_wm"][:, idx]
+        delta = np.array(t) - self.stats[f"{prefix}mean_m"][idx]
+        return self.stats[f"{prefix}mean_w"] + cov_wm @ np.linalg.solve(cov_mm + 1e-9 * np.eye(len(idx)), delta)
 
-    def validate(self, targets: dict[str, float]) -> None:
-        errors = []
+    def prior(self, sex: str | None = None, age: float | None = None) -> Prior:
+        """The plausibility prior of a request: the sex's Gaussian (else the pooled one)
+        conditioned on `age`; N(0, I) when neither is given."""
+        if sex is None and age is None:
+            return pooled_prior(self.k)
+        return self.gaussians[sex or "pooled"].prior(sex or "pooled", age)
+
+    def plausible(self, sex: str | None = None, age: float | None = None) -> Plausible:
+        return Plausible(self.prior(sex, age), float(self.manifest["plausible_radius"]),
+                         float(self.manifest["far_radius"]))
+
+    def validate(self, targets: dict[str, float], sex: str | None = None, age: float | None = None) -> None:
+        errors = self._condition_errors(sex, age)
         for name, value in targets.items():
             if name not in self.ranges:
                 errors.append({"field": f"measurements.{name}", "reason": "unknown measurement",
@@ -127,22 +160,37 @@ class BodyModel:
         if errors:
             raise RequestError(errors)
 
-    def solve(self, targets: dict[str, float], solver: str = "refine", validate: bool = True) -> Solution:
+    def _condition_errors(self, sex: str | None, age: float | None) -> list[dict]:
+        errors = []
+        if (sex is not None or age is not None) and not self.conditions:
+            field = "sex" if sex is not None else "age"
+            return [{"field": field, "reason": "this model was trained without sex and age labels"}]
+        if sex is not None and sex not in SEXES:
+            errors.append({"field": "sex", "reason": f"unknown sex {sex!r}", "allowed": list(SEXES)})
+        if age is not None:
+            lo, hi = self.conditions["age"]
+            if not np.isfinite(age) or not lo <= age <= hi:
+                errors.append({"field": "age", "reason": f"{age} years is outside the valid range",
+                               "min": lo, "max": hi, "unit": "years"})
+        return errors
+
+    def solve(self, targets: dict[str, float], solver: str = "refine", validate: bool = True,
+              sex: str | None = None, age: float | None = None) -> Solution:
         """Weights and the measured result for a request (validated against the ranges first,
         unless the caller evaluates held-out bodies that may lie in the outer percentiles)."""
         if validate:
-            self.validate(targets)
-        radius = float(self.manifest["plausible_radius"])
+            self.validate(targets, sex, age)
+        plausible = self.plausible(sex, age)
         if solver == "refine":
-            start = self.regress("forest", targets) if targets else None
+            start = self.regress("forest", targets, sex, age) if targets else None
             if start is None:
-                start = self.conditional_start(targets) if targets else np.zeros(self.k)
-            return refine(self.reduced, targets, start, radius, max_iter=12 if targets else 0)
-        weights = self.regress(solver, targets)
+                start = self.conditional_start(targets, sex, age) if targets else plausible.prior.mean
+            return refine(self.reduced, targets, start, plausible, max_iter=12 if targets else 0)
+        weights = self.regress(solver, targets, sex, age)
         if weights is None:
             needed = " or ".join(str(v) for v in self.input_sets.values())
             raise RequestError([{"field": "measurements", "reason": f"solver '{solver}' needs all of {needed}"}])
-        return refine(self.reduced, targets, weights, radius, max_iter=0)
+        return refine(self.reduced, targets, weights, plausible, max_iter=0)
 
     def mean_values(self) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, self.stats["mean_body_m"])}

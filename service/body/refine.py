@@ -1,12 +1,14 @@
 """Exact bodies from any subset of measurements: damped Gauss-Newton in PCA weight space.
 
-Each step takes the minimum-Mahalanobis-norm update that meets the linearised targets:
-    w' = J^T (J J^T + mu I)^-1 (t - m(w) + J w)
-i.e. the most plausible body (weights are in SD units, so the prior is ||w||) among those meeting
-the targets to first order. Unspecified dimensions therefore stay near the mean, and the prior never
-trades accuracy on the specified measurements: it only picks among exact solutions. When the
-solution would leave the plausible ball (||w|| <= radius), the step is projected back onto it and
-the request is reported as not met.
+The weights are taken in the whitened coordinates of the request's prior, w = mu + L u (the pooled
+prior is mu = 0, L = I: weights are in SD units). Each step takes the minimum-norm update in u
+that meets the linearised targets:
+    u' = (J L)^T (J L (J L)^T + mu I)^-1 (t - m(w) + J L u)
+i.e. the most plausible body under that prior among those meeting the targets to first order.
+Unspecified dimensions therefore stay near the prior's mean, and the prior never trades accuracy
+on the specified measurements: it only picks among exact solutions. When the solution would leave
+the plausible ball (||u|| <= radius), the step is projected back onto it and the measurements it
+could not meet are reported as moved, by how much, under which prior.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.body.prior import Prior
 from service.body.reduced import ReducedMeasurements
 
 TOLERANCE = {"cm": 0.2, "kg": 0.1}  # a target is "met" within 2 mm (0.1 kg for weight)
@@ -25,9 +28,11 @@ class Solution:
     weights: np.ndarray  # [K] SD units
     achieved: dict[str, float]
     residuals: dict[str, float]  # achieved - requested
-    mahalanobis: float
+    mahalanobis: float  # ||u|| under `prior`
     unmet: dict[str, float]  # measurement -> residual beyond tolerance
     iterations: int
+    prior: str
+    warnings: list[str]
 
     def report(self, requested: dict[str, float]) -> dict:
         """The solution as the API and `bodies make` print it (rounded to what a tape resolves)."""
@@ -35,36 +40,65 @@ class Solution:
             "requested": requested,
             "achieved": {k: round(v, 4) for k, v in self.achieved.items()},
             "residuals": {k: round(v, 5) for k, v in self.residuals.items()},
-            "plausibility": {"mahalanobis": round(self.mahalanobis, 4)},
-            "warnings": [f"{k} not met by {v:+.2f}" for k, v in self.unmet.items()],
+            "plausibility": {"mahalanobis": round(self.mahalanobis, 4), "prior": self.prior},
+            "warnings": list(self.warnings),
         }
 
 
-def refine(reduced: ReducedMeasurements, targets: dict[str, float], start: np.ndarray, radius: float,
+@dataclass(frozen=True)
+class Plausible:
+    """The prior of a request and its two radii (Mahalanobis norms): bodies are projected onto
+    `radius`; beyond `far` (the population's 99th percentile) a met body is still flagged."""
+
+    prior: Prior
+    radius: float
+    far: float
+
+
+def refine(reduced: ReducedMeasurements, targets: dict[str, float], start: np.ndarray, plausible: Plausible,
            max_iter: int = 12) -> Solution:
     """Weights meeting `targets` (names -> cm/kg) from `start`, in the reduced (weight-space) form."""
     names = list(targets)
+    prior = plausible.prior
     t = np.array([targets[n] for n in names])
     tol = np.array([TOLERANCE[reduced.ms[n].unit] for n in names])
-    w = start.astype(np.float64).copy()
+    u = prior.whiten(start.astype(np.float64))
     it = 0
     for it in range(1, max_iter + 1):
-        m, jac = reduced.evaluate(w, names)
+        m, jac = reduced.evaluate(prior.colour(u), names)
         r = t - m
         if np.all(np.abs(r) < tol * 1e-3):
             break
-        js, rs = jac / tol[:, None], r / tol  # equalise cm and kg rows
+        js, rs = (jac @ prior.chol) / tol[:, None], r / tol  # equalise cm and kg rows
         gram = js @ js.T
         mu = 1e-9 * np.trace(gram) / len(gram)
-        w_new = js.T @ np.linalg.solve(gram + mu * np.eye(len(gram)), rs + js @ w)
-        norm = np.linalg.norm(w_new)
-        if norm > radius:
-            w_new *= radius / norm
-        done = np.max(np.abs(w_new - w)) < 1e-9
-        w = w_new
+        u_new = js.T @ np.linalg.solve(gram + mu * np.eye(len(gram)), rs + js @ u)
+        norm = np.linalg.norm(u_new)
+        if norm > plausible.radius:
+            u_new *= plausible.radius / norm
+        done = np.max(np.abs(u_new - u)) < 1e-9
+        u = u_new
         if done:
             break
+    w = prior.colour(u)
     achieved = reduced.values(w)
     residuals = {n: achieved[n] - targets[n] for n in names}
     unmet = {n: r for (n, r), tl in zip(residuals.items(), tol) if abs(r) > tl}
-    return Solution(w, achieved, residuals, float(np.linalg.norm(w)), unmet, it)
+    norm = float(np.linalg.norm(u))
+    return Solution(w, achieved, residuals, norm, unmet, it, prior.name,
+                    _warnings(reduced, unmet, norm, plausible))
+
+
+def _warnings(reduced: ReducedMeasurements, unmet: dict[str, float], norm: float, plausible: Plausible) -> list[str]:
+    """What was moved and why; each unmet warning starts with the measurement's name."""
+    where = f"Mahalanobis {norm:.2f} of radius {plausible.radius:.2f} under the {plausible.prior.name} prior"
+    if unmet:
+        why = "to stay a plausible body" if norm >= plausible.radius * (1 - 1e-6) else "(not reached)"
+        return [f"{n} moved by {r:+.2f} {reduced.ms[n].unit} {why} ({where})" for n, r in unmet.items()]
+    if norm > plausible.far:
+        return [f"far from the population: {where}, beyond its 99th percentile {plausible.far:.2f}; "
+                "the body may look exaggerated"]
+    return []
+
+
+__all__ = ["Solution", "Plausible", "refine", "TOLERANCE"]

@@ -120,12 +120,12 @@ def cmd_make(args) -> int:
         targets = json.loads(args.measurements)
         if not isinstance(targets, dict):
             raise TypeError("measurements must be a JSON object of name: value")
-        sol = model.solve({k: float(v) for k, v in targets.items()}, args.solver)
+        sol = model.solve({k: float(v) for k, v in targets.items()}, args.solver, sex=args.sex, age=args.age)
     except (json.JSONDecodeError, TypeError, ValueError) as exc:
         errors = exc.errors if isinstance(exc, RequestError) else [{"field": "measurements", "reason": str(exc)}]
         print(json.dumps({"errors": errors}, indent=2), file=sys.stderr)
         return 2
-    report = sol.report(targets)
+    report = {**sol.report(targets), "sex": args.sex, "age": args.age}
     if args.strict and sol.unmet:
         errors = [{"field": f"measurements.{name}", "reason": f"not met by {r:+.2f}"} for name, r in sol.unmet.items()]
         print(json.dumps({"errors": errors, **report}, indent=2), file=sys.stderr)

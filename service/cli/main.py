@@ -10,6 +10,7 @@ from pydantic import ValidationError
 
 from service.body.assets import RIG_NAMES
 from service.body.model import SOLVERS
+from service.body.prior import AGE_RANGE, SEXES
 from service.cli import body, motion
 from service.settings import Settings
 
@@ -31,6 +32,8 @@ def _add_body_commands(sub) -> None:
     me.set_defaults(fn=body.cmd_measure)
     mk = sub.add_parser("make", help="make one body from measurements")
     mk.add_argument("--measurements", required=True, help='JSON, e.g. \'{"height": 180}\' (cm, kg)')
+    mk.add_argument("--sex", choices=SEXES, help="the body's sex (default: either, the pooled population)")
+    mk.add_argument("--age", type=float, help=f"age in years ({AGE_RANGE[0]:g}-{AGE_RANGE[1]:g}; default: any adult age)")
     mk.add_argument("--solver", choices=SOLVERS, default=SOLVERS[0])
     mk.add_argument("--model", help="model folder (default $BODIES_MODEL or model_store/default)")
     mk.add_argument("--rig", choices=RIG_NAMES, default=DEFAULT_RIG)

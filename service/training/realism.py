@@ -10,8 +10,8 @@
 - `smoothness`: the share of a body's vertices whose umbrella Laplacian exceeds the mean body's
   99th percentile (lumps and dents raise it), on a grid of extreme requests.
 
-The model has no sex input yet, so requests are height + weight only; per-sex figures compare
-that one answer with each sex's survey statistics.
+Each request-based figure is computed twice: sex-blind (height + weight only: the per-sex figures
+compare that one answer with each sex's survey statistics) and with the request's `sex` (`sexed`).
 """
 
 from __future__ import annotations
@@ -63,9 +63,10 @@ def calibration(values: np.ndarray, names: list[str], sex: np.ndarray, targets: 
     return out
 
 
-def conditional_realism(model: BodyModel) -> dict:
+def conditional_realism(model: BodyModel, sexed: bool = False) -> dict:
     """Per sex, on a 3 x 3 grid (stature mean +-1 SD; mass at its conditional mean +-1 conditional
-    SD): the largest |girth - E[girth | height, weight, sex]| over the grid, per girth (cm)."""
+    SD): the largest |girth - E[girth | height, weight, sex]| over the grid, per girth (cm); with
+    `sexed`, the requests give the sex."""
     out = {}
     for s in SEXES:
         stats = load_survey().by_sex[s]
@@ -78,16 +79,17 @@ def conditional_realism(model: BodyModel) -> dict:
             for dm in (-1, 0, 1):
                 given = {"height": float(height), "weight": float(mass_mean + dm * mass_sd)}
                 expected = stats.conditional_mean(given)
-                achieved = model.solve(given, "refine", validate=False).achieved
+                achieved = model.solve(given, "refine", validate=False, sex=s if sexed else None).achieved
                 for g in GIRTHS:
                     worst[g] = max(worst[g], abs(achieved[g] - expected[g]))
         out[s] = worst
     return out
 
 
-def partial_rmse(model: BodyModel, people: int = 300, seed: int = 7) -> dict:
-    """RMSE (and bias) of each girth predicted from height + weight, per sex and pooled, for people
-    drawn from the survey (not widened), next to the survey's own linear predictor's RMSE."""
+def partial_rmse(model: BodyModel, people: int = 300, seed: int = 7, sexed: bool = False) -> dict:
+    """RMSE (and bias) of each girth predicted from height + weight (+ sex with `sexed`), per sex
+    and pooled, for people drawn from the survey (not widened), next to the survey's own linear
+    predictor's RMSE."""
     rng = np.random.default_rng(seed)
     survey = load_survey()
     errors: dict[str, list] = {}
@@ -98,7 +100,7 @@ def partial_rmse(model: BodyModel, people: int = 300, seed: int = 7) -> dict:
         err = np.zeros((people, len(GIRTHS)))
         for i, row in enumerate(drawn):
             given = {"height": float(row[stats.index(["height"])[0]]), "weight": float(row[stats.index(["weight"])[0]])}
-            achieved = model.solve(given, "refine", validate=False).achieved
+            achieved = model.solve(given, "refine", validate=False, sex=s if sexed else None).achieved
             err[i] = [achieved[g] - row[stats.index([g])[0]] for g in GIRTHS]
         errors[s] = err
         predictor = stats.conditional_sd(["height", "weight"])
@@ -110,22 +112,26 @@ def partial_rmse(model: BodyModel, people: int = 300, seed: int = 7) -> dict:
     return out
 
 
-def reachability(model: BodyModel, people: int = 200, seed: int = 11) -> dict:
-    """Share of survey-drawn vectors refine meets with no warning: the seven (six reference, the
-    survey's waist at the navel, + weight) and all the survey's measurements."""
+def reachability(model: BodyModel, people: int = 200, seed: int = 11, sexed: bool = False) -> dict:
+    """Shares of survey-drawn vectors refine meets (every target within tolerance), meets with no
+    warning at all (not even "far out"), and meets within 5 mm: the seven (six reference, the
+    survey's waist at the navel, + weight) and all the survey's measurements; with `sexed`, the
+    requests give the sex they were drawn for."""
     rng = np.random.default_rng(seed)
     survey = load_survey()
     out = {}
     for label, names in (("seven", REACH_SEVEN), ("all_survey", survey.names)):
-        met, within_5mm = 0, 0
+        met, quiet, within_5mm = 0, 0, 0
         for s in SEXES:
             stats = survey.by_sex[s]
             for row in sample_people(stats, rng, people // 2, NO_WIDENING):
                 request = {n: float(row[stats.index([n])[0]]) for n in names}
-                sol = model.solve(request, "refine", validate=False)
+                sol = model.solve(request, "refine", validate=False, sex=s if sexed else None)
                 met += not sol.unmet
+                quiet += not sol.warnings
                 within_5mm += all(abs(r) <= 0.5 for r in sol.residuals.values())  # 5 mm (0.5 kg)
-        out[label] = {"measurements": list(names), "no_warning": met / people, "within_5mm": within_5mm / people}
+        out[label] = {"measurements": list(names), "met": met / people, "no_warning": quiet / people,
+                      "within_5mm": within_5mm / people}
     return out
 
 

@@ -145,25 +145,32 @@ def _survey_markdown(report: dict) -> list[str]:
             lines.append(f"| {name} | {p['mean']:.1f} | {q['mean']:.1f} | {p['sd']:.2f} | {q['sd']:.2f} | "
                          f"{p['sd'] / q['sd']:.2f} | {p['p1']:.1f} | {q['p1']:.1f} | {p['p50']:.1f} | {q['p50']:.1f} | "
                          f"{p['p99']:.1f} | {q['p99']:.1f} | {100 * row['reached_within_1cm']:.1f} % |")
-    if "conditional_realism" in report:
-        lines += ["", "## Conditional realism (height + weight request; no sex input yet)", "",
+    for key, given in (("conditional_realism", "height + weight request"),
+                       ("conditional_realism_sex", "height + weight + sex request")):
+        if key not in report:
+            continue
+        lines += ["", f"## Conditional realism ({given})", "",
                   "Largest |girth - E[girth | height, weight, sex]| over a 3 x 3 grid inside the survey (cm).", "",
                   "| sex | " + " | ".join(realism.GIRTHS) + " |", "|---|" + "---|" * len(realism.GIRTHS)]
-        for sex, row in report["conditional_realism"].items():
+        for sex, row in report[key].items():
             lines.append(f"| {sex} | " + " | ".join(f"{row[g]:.2f}" for g in realism.GIRTHS) + " |")
-    if "partial_rmse" in report:
-        lines += ["", "## Girths from height + weight, people drawn from ANSUR II: RMSE (bias), cm", "",
+    for key, given in (("partial_rmse", "height + weight"), ("partial_rmse_sex", "height + weight + sex")):
+        if key not in report:
+            continue
+        lines += ["", f"## Girths from {given}, people drawn from ANSUR II: RMSE (bias), cm", "",
                   "| girth | male | female | both | survey linear predictor m / f | Anny (peer) |", "|---|---|---|---|---|---|"]
-        pr = report["partial_rmse"]
+        pr = report[key]
         for g in realism.GIRTHS:
             cells = [f"{pr[s][g]['rmse']:.2f} ({pr[s][g]['bias']:+.2f})" for s in ("male", "female", "both")]
             lines.append(f"| {g} | " + " | ".join(cells) + f" | {pr['male'][g]['survey_linear_rmse']:.2f} / "
                          f"{pr['female'][g]['survey_linear_rmse']:.2f} | {PEER_RMSE[g][0]} ({PEER_RMSE[g][1]:+}) |")
-    if "reachability" in report:
-        lines += ["", "## Reachability (survey-drawn vectors, refine)", ""]
-        for label, row in report["reachability"].items():
-            lines.append(f"- {label} ({len(row['measurements'])} measurements): no warning "
-                         f"{100 * row['no_warning']:.1f} %, all within 5 mm {100 * row['within_5mm']:.1f} %")
+    for key, given in (("reachability", "sex-blind"), ("reachability_sex", "with the sex")):
+        if key not in report:
+            continue
+        lines += ["", f"## Reachability (survey-drawn vectors, refine, {given})", ""]
+        for label, row in report[key].items():
+            lines.append(f"- {label} ({len(row['measurements'])} measurements): met {100 * row['met']:.1f} %, "
+                         f"no warning {100 * row['no_warning']:.1f} %, all within 5 mm {100 * row['within_5mm']:.1f} %")
     if "smoothness" in report:
         sm = report["smoothness"]
         lines += ["", "## Smoothness of extreme requests", "",
@@ -184,6 +191,10 @@ def _survey_figures(out: Path, model: BodyModel, population: dict | None) -> dic
     contact_sheet(bodies, template.triangles, labels, out / "figures" / "extreme_requests.png", columns=4)
     report = {"conditional_realism": realism.conditional_realism(model), "partial_rmse": realism.partial_rmse(model),
               "reachability": realism.reachability(model), "smoothness": smooth}
+    if model.conditions:
+        report.update({"conditional_realism_sex": realism.conditional_realism(model, sexed=True),
+                       "partial_rmse_sex": realism.partial_rmse(model, sexed=True),
+                       "reachability_sex": realism.reachability(model, sexed=True)})
     if population is not None and "targets" in population:
         vertices = population["vertices"]
         values = np.concatenate([model.measurements.evaluate(vertices[lo : lo + MEASURE_CHUNK].astype(np.float64))

@@ -21,6 +21,8 @@ from tqdm import tqdm
 from service.body.assets import ANNY_SHA256, load_assets
 from service.body.definitions import define_measurements
 from service.body.measure import HULL_DIRECTIONS, MeasurementSet
+from service.body.model import CONDITIONED
+from service.body.prior import SEXES, JointGaussian, fit_gaussians, save_gaussians
 from service.body.reduced import ReducedMeasurements, volume_polynomial
 from service.body.template import load_template
 from service.training.baseline import constant_leaf_weights
@@ -28,12 +30,14 @@ from service.training.forest import ForestParams, fit_forest, fit_linear
 from service.training.input_sets import FOREST_SET, INPUT_SETS
 from service.training.onnx_export import forest_to_onnx, linear_to_onnx
 from service.training.pca import ShapeSpace, fit_pca
-from service.training.population import sample_population
+from service.training.population import AGE_YEARS, sample_population
 from service.training.report import write_report
 from service.training.scans import load_scans
 from service.training.survey import load_survey
+
 SAMPLE_CHUNK = 500
 PIPELINE_VERSION = 2
+FAR_QUANTILE = 0.99  # Mahalanobis beyond this quantile of the prior: met, but flagged as far out
 DEBIAS_STEPS = 2
 
 
@@ -169,23 +173,24 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
                       lambda: {f"c{i}": c for i, c in enumerate(volume_polynomial(mean, basis, ms["weight"].triangles))})
     reduced = ReducedMeasurements(ms, mean, basis, [poly[f"c{i}"] for i in range(4)])
 
+    gaussians = _gaussians(pop, space, k, stages)
+    labelled = _labelled_samples(cfg, space, ms, gaussians, stages) if gaussians else None
+
     def forests():
         arrays = {}
         for name, inputs in tqdm(INPUT_SETS.items(), desc="forests", unit="forest"):
             cols = [ms.names.index(i) for i in inputs]
-            x = m_train[:, cols]
-            first = fit_forest(x, w_train, params)
-            targets = debiased_targets(reduced, inputs, x, first.predict(x))
-            forest = fit_forest(x, targets, params)
-            linear = fit_linear(x, w_train)
-            arrays[f"forest_{name}"] = np.frombuffer(forest_to_onnx(forest), dtype=np.uint8)
-            arrays[f"linear_{name}"] = np.frombuffer(linear_to_onnx(linear), dtype=np.uint8)
+            arrays.update(_maps(name, reduced, inputs, m_train[:, cols], w_train, params))
+            if labelled is not None:
+                x = np.concatenate([labelled["values"][:, cols], labelled["conditions"]], axis=1)
+                arrays.update(_maps(f"{name}_{CONDITIONED}", reduced, inputs, x, labelled["weights"], params))
         return arrays
 
     maps = stages.run("forest", {"samples": stages.keys["samples"], "params": asdict(params),
-                                 "sets": INPUT_SETS, "debias": DEBIAS_STEPS}, forests)
+                                 "labelled": stages.keys.get("labelled"), "sets": INPUT_SETS,
+                                 "debias": DEBIAS_STEPS}, forests)
     start_export = time.perf_counter()
-    manifest = _write_model(out, cfg, space, k, ms, w_train, m_train, maps, poly)
+    manifest = _write_model(out, cfg, space, k, ms, (w_train, m_train), maps, poly, gaussians, labelled)
     stages.timings["export"] = time.perf_counter() - start_export
     if cfg.report:
         start_report = time.perf_counter()
@@ -197,6 +202,55 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
     stages.timings["total"] = time.perf_counter() - t0
     (out / "timings.json").write_text(json.dumps(stages.timings, indent=2))
     return manifest
+
+
+def _maps(name: str, reduced: ReducedMeasurements, inputs: list[str], x: np.ndarray, w: np.ndarray,
+          params: ForestParams) -> dict[str, np.ndarray]:
+    """The ONNX forest and linear map of one input set; the forest is refitted on debiased targets.
+    Columns of `x` beyond `inputs` (sex, age) are conditions: inputs of the maps, not measurements."""
+    first = fit_forest(x, w, params)
+    targets = debiased_targets(reduced, inputs, x[:, : len(inputs)], first.predict(x))
+    forest = fit_forest(x, targets, params)
+    return {f"forest_{name}": np.frombuffer(forest_to_onnx(forest), dtype=np.uint8),
+            f"linear_{name}": np.frombuffer(linear_to_onnx(fit_linear(x, w)), dtype=np.uint8)}
+
+
+def _gaussians(pop: dict[str, np.ndarray], space: ShapeSpace, k: int, stages: Stages) -> dict[str, JointGaussian]:
+    """The population's Gaussians over (weights, age), pooled and per sex; {} for unlabelled scans."""
+    if "sex" not in pop:
+        return {}
+
+    def fit():
+        weights = np.concatenate([space.encode(pop["vertices"][lo : lo + SAMPLE_CHUNK], k)
+                                  for lo in range(0, len(pop["vertices"]), SAMPLE_CHUNK)])
+        gaussians = fit_gaussians(weights, pop["sex"], pop["age_years"].astype(np.float64))
+        return {f"{n}_{f}": getattr(g, f) for n, g in gaussians.items() for f in ("mean", "cov")}
+
+    arrays = stages.run("prior", {"pca": stages.keys["pca"], "k": k}, fit)
+    names = {key.rsplit("_", 1)[0] for key in arrays}
+    return {n: JointGaussian(arrays[f"{n}_mean"], arrays[f"{n}_cov"]) for n in names}
+
+
+def _labelled_samples(cfg: TrainConfig, space: ShapeSpace, ms: MeasurementSet,
+                      gaussians: dict[str, JointGaussian], stages: Stages) -> dict[str, np.ndarray]:
+    """Training samples labelled with sex and age: half per sex, (weights, age) drawn from the sex's
+    Gaussian truncated at 3 SD in its whitened coordinates, so the conditioned maps learn each
+    sex's bodies (the sex-blind samples are drawn from the pooled N(0, I))."""
+
+    def draw():
+        rng = np.random.default_rng(cfg.seed + 2)
+        weights, conditions = [], []
+        for s in SEXES:
+            g = gaussians[s]
+            x = g.mean + sample_weights(rng, cfg.samples // 2, g.k + 1) @ np.linalg.cholesky(g.cov).T
+            weights.append(x[:, : g.k])
+            conditions.append(np.stack([np.full(len(x), float(s == "male")), np.clip(x[:, g.k], *AGE_YEARS)], 1))
+        w = np.concatenate(weights)
+        return {"weights": w, "conditions": np.concatenate(conditions),
+                "values": measure_weights(space, ms, w, "measure labelled samples")}
+
+    return stages.run("labelled", {"prior": stages.keys["prior"], "n": cfg.samples, "seed": cfg.seed,
+                                   "measurements": _digest(ms), "v": PIPELINE_VERSION}, draw)
 
 
 def debiased_targets(reduced: ReducedMeasurements, inputs: list[str], x: np.ndarray, w0: np.ndarray) -> np.ndarray:
@@ -234,8 +288,18 @@ def admitted_ranges(names: list[str], m: np.ndarray) -> dict[str, list[float]]:
     return out
 
 
+def _joint_stats(w: np.ndarray, m: np.ndarray, prefix: str = "") -> dict[str, np.ndarray]:
+    """Means and covariances of the samples' weights [n, K] and measurements [n, M]."""
+    k = w.shape[1]
+    cov = np.cov(np.concatenate([w, m], axis=1), rowvar=False)
+    return {f"{prefix}mean_w": w.mean(axis=0), f"{prefix}mean_m": m.mean(axis=0), f"{prefix}cov_wm": cov[:k, k:],
+            f"{prefix}cov_mm": cov[k:, k:]}
+
+
 def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: MeasurementSet,
-                 w: np.ndarray, m: np.ndarray, maps: dict[str, np.ndarray], poly: dict[str, np.ndarray]) -> dict:
+                 samples: tuple[np.ndarray, np.ndarray], maps: dict[str, np.ndarray], poly: dict[str, np.ndarray],
+                 gaussians: dict[str, JointGaussian], labelled: dict[str, np.ndarray] | None) -> dict:
+    w, m = samples
     np.save(out / "pca_mean.npy", space.mean)
     np.save(out / "pca_components.npy", space.components)
     np.save(out / "pca_sd.npy", space.sd)
@@ -244,11 +308,14 @@ def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: Mea
     np.savez(out / "mass_poly.npz", **poly)
     for name, blob in maps.items():
         (out / f"{name}.onnx").write_bytes(blob.tobytes())
-    mean_body = ms.evaluate(space.mean.reshape(-1, 3).astype(np.float64))
-    full = np.concatenate([w, m], axis=1)
-    cov = np.cov(full, rowvar=False)
-    np.savez(out / "stats.npz", mean_w=w.mean(axis=0), mean_m=m.mean(axis=0), cov_wm=cov[:k, k:],
-             cov_mm=cov[k:, k:], mean_body_m=mean_body)
+    stats = _joint_stats(w, m)
+    if gaussians:
+        save_gaussians(out / "prior.npz", gaussians)
+        for s in SEXES:  # age is the last measurement column of the per-sex statistics
+            sel = labelled["conditions"][:, 0] == float(s == "male")
+            values = np.concatenate([labelled["values"][sel], labelled["conditions"][sel, 1:]], axis=1)
+            stats.update(_joint_stats(labelled["weights"][sel], values, f"{s}_"))
+    np.savez(out / "stats.npz", **stats, mean_body_m=ms.evaluate(space.mean.reshape(-1, 3).astype(np.float64)))
     ranges = admitted_ranges(ms.names, m)
     manifest = {
         "measurements": [{"name": d["name"], "unit": d["unit"], "description": d["definition"],
@@ -261,6 +328,8 @@ def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: Mea
         "explained_variance_ratio": [float(x) for x in space.explained_variance_ratio[:k]],
         "template_vertex_count": space.vertex_count,
         "plausible_radius": float(np.sqrt(chi2.ppf(0.999, k))),
+        "far_radius": float(np.sqrt(chi2.ppf(FAR_QUANTILE, k))),
+        "conditions": {"sex": list(SEXES), "age": list(AGE_YEARS)} if gaussians else {},
         "training": {**asdict(cfg), "sample_distribution": "normal truncated at 3 SD"},
         "libraries": {"numpy": np.__version__, "onnxruntime": onnxruntime.__version__,
                       "python": platform.python_version()},

@@ -22,6 +22,7 @@ from service.api.body_ids import canonical_request, decode_id, encode_id
 from service.api.body_service import BodyService
 from service.api.deps import get_bodies
 from service.api.http import MAX_BODY_BYTES
+from service.body.refine import TOLERANCE
 from service.rig.rig import RIG_NAMES
 from service.settings import Settings
 from gltf_validator import assert_valid
@@ -105,6 +106,7 @@ def test_model(client, small_model):
         assert x["description"] and lo <= x["mean"] <= hi
         assert x["mean"] == pytest.approx(means[x["name"]], abs=1e-4)
     assert m["input_sets"] == small_model.input_sets
+    assert m["conditions"] == {"sex": {"values": ["female", "male"]}, "age": {"unit": "years", "min": 18.0, "max": 90.0}}
     assert m["rigs"] == list(RIG_NAMES) and m["solvers"] == ["refine", "forest", "linear"]
     assert m["output_formats"] == ["application/json", GLB]
     assert m["max_request_bytes"] == MAX_BODY_BYTES
@@ -332,6 +334,7 @@ def test_422_strict_unmet(client, small_model):
     p = assert_problem(post(client, {"measurements": targets, "strict": True}), 422)
     assert p["type"] == "/problems/unmet-measurements"
     unmet = {w.split()[0] for w in loose.json()["warnings"]}
+    assert all(" moved by " in w and "pooled prior" in w for w in loose.json()["warnings"])
     assert {e["field"] for e in p["errors"]} == {f"measurements.{n}" for n in unmet}
     assert all("residual" in e and e["unit"] in ("cm", "kg") for e in p["errors"])
 
@@ -397,6 +400,47 @@ def test_body_id_round_trip_and_canonical():
     for bad in ("", "x" * 13, body_id[:-1], body_id[:12] + "!" + body_id[13:], "0" * 12 + body_id[12:]):
         with pytest.raises(ValueError):
             decode_id(bad)
+
+
+def test_ids_without_sex_and_age_are_unchanged():
+    """Ids minted before sex and age existed keep decoding to the same canonical request."""
+    old = {"m": {"height": 180.0}, "r": "game_engine", "s": "refine", "t": False, "v": "v1"}
+    assert canonical_request({"height": 180}, "game_engine", "refine", False, "v1") == old
+    sexed = canonical_request({"height": 180}, "game_engine", "refine", False, "v1", "female", 35.00001)
+    assert sexed == {**old, "sex": "female", "age": 35.0}
+    assert decode_id(encode_id(sexed)) == sexed and encode_id(sexed) != encode_id(old)
+
+
+def test_sex_and_age(client, small_model):
+    """`sex` and `age` condition the body, are echoed, and travel in the id."""
+    measurements = {"height": 170.0, "weight": 70.0}
+    pooled = post(client, {"measurements": measurements}).json()
+    assert pooled["sex"] is None and pooled["age"] is None and pooled["plausibility"]["prior"] == "pooled"
+    bodies = {}
+    for sex in ("female", "male"):
+        r = post(client, {"measurements": measurements, "sex": sex, "age": 30})
+        assert r.status_code == 201, r.text
+        body = r.json()
+        assert body["sex"] == sex and body["age"] == 30.0 and body["plausibility"]["prior"] == sex
+        assert all(abs(body["residuals"][n]) < TOLERANCE[small_model.measurements[n].unit] for n in measurements)
+        assert decode_id(body["id"])["sex"] == sex and client.get(body["links"]["self"]).json() == body
+        bodies[sex] = body
+    assert len({pooled["id"], bodies["female"]["id"], bodies["male"]["id"]}) == 3
+    assert bodies["female"]["achieved"]["hip_girth"] != bodies["male"]["achieved"]["hip_girth"]
+    sex_only = post(client, {"measurements": measurements, "sex": "male"}).json()
+    assert sex_only["age"] is None and sex_only["achieved"] != bodies["male"]["achieved"]
+
+
+@pytest.mark.parametrize("payload,field,keys", [
+    ({"age": 12}, "age", {"min": 18.0, "max": 90.0, "unit": "years"}),
+    ({"age": 95.5}, "age", {"min": 18.0, "max": 90.0, "unit": "years"}),
+    ({"sex": "other"}, "sex", {"allowed": ["female", "male"]}),
+    ({"age": "old"}, "age", {}),
+])
+def test_422_sex_and_age(client, payload, field, keys):
+    p = assert_problem(post(client, {"measurements": {"height": 170.0}, **payload}), 422)
+    (error,) = [e for e in p["errors"] if e["field"] == field]
+    assert keys.items() <= error.items()
 
 
 def _asgi_get(app, path: str) -> httpx.Response:

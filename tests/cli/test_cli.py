@@ -30,6 +30,17 @@ def test_make_then_measure_round_trips(small_model_dir, tmp_path, suffix):
         assert values[name] == pytest.approx(report["achieved"][name], abs=0.05), name
 
 
+def test_make_with_sex_and_age(small_model_dir, tmp_path):
+    out = tmp_path / "b.ply"
+    made = _bodies("make", "--model", str(small_model_dir), "--measurements", '{"height": 165, "weight": 60}',
+                   "--sex", "female", "--age", "35", "-o", str(out))
+    assert made.returncode == 0, made.stderr
+    report = json.loads(made.stdout)
+    assert (report["sex"], report["age"], report["plausibility"]["prior"]) == ("female", 35.0, "female") and out.exists()
+    bad = _bodies("make", "--model", str(small_model_dir), "--measurements", "{}", "--age", "10", "-o", str(out))
+    assert bad.returncode == 2 and "years is outside the valid range" in bad.stderr
+
+
 def test_make_rejects_bad_measurements(small_model_dir, tmp_path):
     bad = _bodies("make", "--model", str(small_model_dir), "--measurements", '{"height": 999}', "-o",
                   str(tmp_path / "b.ply"))

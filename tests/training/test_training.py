@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from service.body.model import BodyModel, RequestError
-from service.body.refine import TOLERANCE
+from service.body.prior import AGE_RANGE, fit_gaussians
+from service.body.refine import TOLERANCE, Plausible, refine
 
 
 def test_manifest_describes_the_model(small_model_dir):
@@ -161,3 +162,68 @@ def test_ranges_admit_every_surveyed_adult(small_model):
     with pytest.raises(RequestError) as err:
         small_model.validate({"height": 260.0})
     assert err.value.errors[0]["max"] == small_model.ranges["height"][1]
+
+
+def test_requests_without_sex_or_age_keep_the_pooled_prior(small_model):
+    prior = small_model.prior()
+    assert prior.name == "pooled" and np.array_equal(prior.mean, np.zeros(small_model.k))
+    assert np.array_equal(prior.chol, np.eye(small_model.k))
+
+
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_sex_and_age_condition_the_body(small_model, sex):
+    """Per-sex prior (conditioned on age): the targets are met, and the unspecified measurements
+    follow the sex (and age) instead of the pooled population."""
+    targets = {"height": 170.0, "weight": 70.0}
+    pooled = small_model.solve(targets)
+    for age in (None, 25.0, 80.0):
+        sol = small_model.solve(targets, sex=sex, age=age)
+        assert sol.prior == sex and not sol.unmet and not sol.warnings
+        assert sol.mahalanobis == pytest.approx(small_model.prior(sex, age).mahalanobis(sol.weights))
+        assert sol.achieved["hip_girth"] != pytest.approx(pooled.achieved["hip_girth"], abs=1e-3)
+    young, old = (small_model.prior(sex, a) for a in (20.0, 85.0))
+    assert not np.allclose(young.mean, old.mean)
+    full = {n: small_model.mean_values()[n] for n in small_model.input_sets["reference6_weight"]}
+    for solver in ("forest", "linear", "refine"):
+        assert small_model.solve(full, solver, sex=sex, age=40.0).prior == sex
+    assert small_model.solve({}, sex=sex).weights == pytest.approx(small_model.prior(sex).mean)
+
+
+def test_sex_and_age_are_validated(small_model):
+    with pytest.raises(RequestError) as exc:
+        small_model.solve({"height": 170.0}, sex="other", age=10.0)
+    fields = {e["field"]: e for e in exc.value.errors}
+    assert fields["sex"]["allowed"] == ["female", "male"]
+    assert (fields["age"]["min"], fields["age"]["max"], fields["age"]["unit"]) == (18.0, 90.0, "years")
+
+
+def test_age_range_is_the_populations():
+    from service.training.population import AGE_YEARS
+
+    assert AGE_RANGE == AGE_YEARS
+
+
+def test_far_out_bodies_are_flagged(small_model):
+    """A met body beyond the far radius gets one warning naming the prior; an unmet one names what
+    moved, by how much and under which prior."""
+    targets = {"height": 170.0, "weight": 70.0}
+    plausible = small_model.plausible("female", 30.0)
+    start = small_model.prior("female", 30.0).mean
+    near = refine(small_model.reduced, targets, start, plausible)
+    far = refine(small_model.reduced, targets, start, Plausible(plausible.prior, plausible.radius, 0.0))
+    assert not near.warnings and np.array_equal(near.weights, far.weights)
+    assert len(far.warnings) == 1 and "far from the population" in far.warnings[0] and "female prior" in far.warnings[0]
+    tight = refine(small_model.reduced, {"height": 195.0, "weight": 45.0}, start, Plausible(plausible.prior, 1.0, 0.5))
+    assert tight.unmet and tight.mahalanobis == pytest.approx(1.0)
+    assert [w.split()[0] for w in tight.warnings] == list(tight.unmet)
+    assert all("to stay a plausible body" in w and "female prior" in w for w in tight.warnings)
+
+
+def test_gaussians_of_a_tiny_population_are_positive_definite():
+    rng = np.random.default_rng(0)
+    weights, sex, age = rng.standard_normal((9, 6)), np.array(["female"] * 4 + ["male"] * 5), rng.uniform(18, 90, 9)
+    gaussians = fit_gaussians(weights, sex, age)
+    assert set(gaussians) == {"pooled", "female", "male"}
+    for name, g in gaussians.items():
+        assert np.all(np.linalg.eigvalsh(g.cov) > 0)
+        assert g.prior(name, 50.0).chol.shape == (6, 6)

@@ -50,6 +50,8 @@ POST_EXAMPLES = {
     "reference6": {"summary": "Six reference measurements, Mixamo rig", "value": {
         "measurements": {"height": 172.0, "chest_girth": 95.0, "waist_girth": 82.0, "hip_girth": 100.0,
                          "leg_length": 80.0, "shoulder_girth": 115.0}, "rig": "mixamo", "solver": "forest"}},
+    "sex_age": {"summary": "Height, weight, sex and age", "value": {
+        "measurements": {"height": 165, "weight": 62}, "sex": "female", "age": 35}},
     "strict": {"summary": "Refuse unmet measurements", "value": {
         "measurements": {"height": 160.0, "weight": 110.0}, "strict": True}},
     "mean": {"summary": "The mean body", "value": {}},
@@ -107,7 +109,7 @@ def create_body(request: Request, bodies: Bodies,
     """Make a body from any subset of measurements (cm, kg). Answers `201` with the body JSON and a
     `Location`, or with `Accept: model/gltf-binary`, `200` with the GLB itself."""
     media = _media(request, OUTPUT_FORMATS)
-    canon = bodies.canonical(spec.measurements, spec.rig, spec.solver, spec.strict)
+    canon = bodies.canonical(spec.measurements, spec.rig, spec.solver, spec.strict, spec.sex, spec.age)
     if media == GLB:
         data, etag, body = bodies.glb(canon, spec.rig)
         return _glb_response(data, etag, body, 200, {"Content-Location": body["links"]["glb"],

@@ -74,13 +74,21 @@ def _measurement_infos(model: BodyModel) -> list[dict]:
              "min": model.ranges[n][0], "max": model.ranges[n][1], "mean": round(means[n], 4)} for n in model.names]
 
 
+def _conditions(model: BodyModel) -> dict:
+    """`sex` and `age` as the model takes them ({} for a model trained without their labels)."""
+    if not model.conditions:
+        return {}
+    lo, hi = model.conditions["age"]
+    return {"sex": {"values": model.conditions["sex"]}, "age": {"unit": "years", "min": lo, "max": hi}}
+
+
 @router.get("/model", tags=["model"], response_model=ModelInfo, summary="The loaded model",
             responses=problem_responses(503))
 def model_info(bodies: Bodies):
     """Model version; every measurement with unit, description, valid range and mean-body value;
-    input sets; rigs, solvers and output formats offered."""
+    input sets; the `sex` and `age` conditions; rigs, solvers and output formats offered."""
     model = bodies.require_model()
     return {"model_version": model.version, "measurements": _measurement_infos(model),
-            "input_sets": model.input_sets, "rigs": list(RIG_NAMES), "default_rig": DEFAULT_RIG,
+            "input_sets": model.input_sets, "conditions": _conditions(model), "rigs": list(RIG_NAMES), "default_rig": DEFAULT_RIG,
             "solvers": list(SOLVERS), "default_solver": DEFAULT_SOLVER, "output_formats": list(OUTPUT_FORMATS),
             "units": model.manifest.get("units", DEFAULT_UNITS), "max_request_bytes": MAX_BODY_BYTES}
