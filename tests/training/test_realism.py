@@ -38,3 +38,14 @@ def test_calibration_table_compares_with_the_survey():
     assert table["male"]["measurements"]["height"]["reached_within_1cm"] == 1.0
     assert table["female"]["max_correlation_error"] < 0.35
     assert set(table["male"]["measurements"]) == set(survey.names)
+
+
+def test_request_figures_with_the_sex_input(small_model):
+    """The sexed variants answer each sex's requests with that sex's prior and report the same keys."""
+    blind, sexed = (realism.conditional_realism(small_model, sexed=s) for s in (False, True))
+    assert set(blind) == set(sexed) == {"male", "female"} and blind != sexed
+    assert all(np.isfinite(v) and v >= 0 for row in sexed.values() for v in row.values())
+    reach = realism.reachability(small_model, people=4, sexed=True)
+    for row in reach.values():
+        assert set(row) == {"measurements", "met", "no_warning", "within_5mm"}
+        assert 0 <= row["no_warning"] <= row["met"] <= 1
