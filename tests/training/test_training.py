@@ -144,6 +144,9 @@ def test_report_compares_methods_with_the_sklearn_baseline(tmp_path):
     assert report["methods"]["sklearn_forest"]["height"]["within_2mm"] < 1.0
     assert "sklearn_forest" in (out / "report.md").read_text()
     assert (out / "figures" / "error_distributions.png").stat().st_size > 0
+    for key in ("conditional_realism", "partial_rmse", "reachability"):  # sex-blind and with the sex input
+        assert set(report[f"{key}_sex"]) == set(report[key])
+    assert "height + weight + sex request" in (out / "report.md").read_text()
 
 
 def test_ranges_admit_every_surveyed_adult(small_model):
