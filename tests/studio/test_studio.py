@@ -181,10 +181,9 @@ def test_downloads_are_valid_and_the_link_reopens_the_body(guarded, live):
 
 
 def test_sex_and_age_controls_appear_when_the_model_lists_them(guarded, live):
-    model = live.client.get("/model").json()
-    extended = {**model, "sex": ["female", "male"], "age": {"min": 18, "max": 65, "mean": 35, "unit": "years"}}
+    conditions = live.client.get("/model").json()["conditions"]
+    assert conditions["sex"]["values"] == ["female", "male"]
     g = guarded(**DESKTOP)
-    g.page.route(live.url + "/model", lambda route: route.fulfill(json=extended))
     g.page.goto(live.url + "/studio")
     g.page.wait_for_selector("select[name=sex]")
     g.page.select_option("select[name=sex]", "female")
@@ -192,7 +191,7 @@ def test_sex_and_age_controls_appear_when_the_model_lists_them(guarded, live):
     g.page.locator("input[type=number][name=age-value]").dispatch_event("change")
     spec = g.page.evaluate("window.studio.requestSpec()")
     assert spec["sex"] == "female" and spec["age"] == 42
-    assert g.page.locator("input[type=range][name=age]").get_attribute("max") == "65"
+    assert float(g.page.locator("input[type=range][name=age]").get_attribute("max")) == conditions["age"]["max"]
 
 
 def test_docs_render_their_operations_with_the_network_blocked(guarded, live):

@@ -144,16 +144,15 @@ function addRow(parent, { name, unit, min, max, mean, description }, send) {
   return entry;
 }
 
-// The model may list `sex` (choices) and `age` (a range): as a list, or {values|choices|enum} / {min, max}.
+// `GET /model` lists the request's conditions: {"sex": {"values": [...]}, "age": {"unit", "min", "max"}}
+// (empty for a model trained on scans, which has neither).
 function sexChoices(model) {
-  const s = model.sex ?? model.sexes;
-  if (Array.isArray(s)) return s;
-  return s && typeof s === 'object' ? (s.values ?? s.choices ?? s.enum ?? s.options ?? null) : null;
+  return model.conditions?.sex?.values ?? null;
 }
 
 function ageRange(model) {
-  const a = model.age ?? model.ages;
-  return a && typeof a === 'object' && 'min' in a && 'max' in a ? a : null;
+  const a = model.conditions?.age;
+  return a && 'min' in a && 'max' in a ? a : null;
 }
 
 function addExtras(model) {
