@@ -1,4 +1,4 @@
-"""Automatic body measurements, defined once on a reference (mean) mesh and evaluated on any body.
+"""Automatic body measurements, defined once on a reference mesh (MakeHuman's base mesh) and evaluated on any body.
 
 Every measurement reads fixed "points" that are linear combinations of vertices (ring points on mesh
 edges, landmark vertices, joint-cube centres). Because registered bodies keep vertex order, the same
