@@ -25,6 +25,8 @@ Landmarks the MakeHuman mesh does not mark are found from its geometry, once, on
 - omphalion: the deepest dimple of the front midline profile between hip and natural waist;
 - laryngeal prominence: the mean mesh has no distinct Adam's apple, so the tape sits at the deepest
   point of the front-neck midline profile (the throat, just below where the prominence lies);
+- acromion: the corner of the shoulder's top outline (frontal view) where it turns down over the
+  deltoid (not the highest point above the shoulder joint, which lies on the trapezius slope);
 - greatest deltoid protrusion: the point of the left arm's lateral (frontal-plane) profile furthest
   outside the chord from acromion to the elbow;
 - gluteal furrow: the sharpest bend (largest curvature) of the left buttock's back profile below its
@@ -165,6 +167,23 @@ def _section(body: np.ndarray, edges, y: float, near: np.ndarray, select: str = 
     return np.einsum("pkc,pk->pc", body[idx], w)
 
 
+def _acromion(body: np.ndarray, joint: np.ndarray) -> int:
+    """Acromion vertex: the corner of the shoulder's top outline (frontal view, in a slab through the
+    shoulder joint) where the flat top turns down over the deltoid, i.e. the outline point furthest
+    above the chord from 6 cm medial to 9 cm lateral of the joint. (The highest vertex above the
+    joint sits on the outline's medial end, some 3 cm inside the acromion on each side.)"""
+    side = np.sign(joint[0])
+    u, y = side * body[:, 0], body[:, 1]
+    cand = np.flatnonzero((np.abs(body[:, 2] - joint[2]) < 0.03) & (u > side * joint[0] - 0.06)
+                          & (u < side * joint[0] + 0.09) & (y > joint[1] - 0.05) & (y < joint[1] + 0.1))
+    bins = np.round(u[cand] / 0.005).astype(int)
+    top = np.array([cand[bins == b][np.argmax(y[cand[bins == b]])] for b in np.unique(bins)])
+    chord = np.array([u[top[-1]] - u[top[0]], y[top[-1]] - y[top[0]]])
+    chord /= np.linalg.norm(chord)
+    above = (y[top] - y[top[0]]) * chord[0] - (u[top] - u[top[0]]) * chord[1]
+    return int(top[np.argmax(above)])
+
+
 def _deltoid_level(body: np.ndarray, edges, hands: np.ndarray, acromion: np.ndarray, elbow: np.ndarray) -> float:
     """Height of greatest deltoid protrusion: on the left side's lateral profile (the outermost x of
     each horizontal section), the level furthest outside the chord from the acromion to the elbow."""
@@ -233,12 +252,7 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
                         select="all", exclude=arms)
     navel_y = _navel_level(body, hip_y + 0.02 * stature, waist_y + 0.01 * stature, spine[2])
 
-    def acromion(side: str) -> int:
-        c = centre(f"joint-{side}-shoulder")
-        near = (np.abs(x - c[0]) < 0.015) & (np.abs(z - c[2]) < 0.025) & (y > c[1])
-        return int(np.flatnonzero(near)[np.argmax(y[near])])
-
-    acr_l, acr_r = acromion("l"), acromion("r")
+    acr_l, acr_r = (_acromion(body, centre(f"joint-{side}-shoulder")) for side in "lr")
     neck_base, head = centre("joint-neck"), centre("joint-head")
     shoulder, elbow, wrist = centre("joint-l-shoulder"), centre("joint-l-elbow"), centre("joint-l-hand")
     # Radiale on the elbow's lateral side (away from the body, across the upper arm); stylion on
