@@ -37,6 +37,15 @@ def test_mean_body_is_plausible(ms, reference):
     assert 40 < v["arm_length"] < 70 and 28 < v["shoulder_width"] < 50
 
 
+def test_acromion_sits_outside_the_shoulder_joints(ms, template, reference):
+    """Biacromial breadth spans the shoulder's lateral corners, beyond the glenohumeral joints; the
+    highest vertex above each joint (the old landmark) lay on the trapezius slope, 3 cm inside."""
+    joints = [reference[template.joint_groups[f"joint-{s}-shoulder"]].mean(axis=0) for s in "lr"]
+    acromia = ms["shoulder_width"].points(reference)
+    assert np.all(np.abs(acromia[:, 0]) > np.abs([j[0] for j in joints]))
+    assert ms.evaluate_dict(reference)["shoulder_width"] > 100 * abs(joints[0][0] - joints[1][0])
+
+
 @pytest.mark.parametrize("name", ["chest_girth", "waist_girth", "hip_girth", "thigh_girth", "shoulder_girth"])
 def test_girth_matches_independent_plane_slice(ms, template, reference, name):
     """trimesh's plane section at the ring's height, the contours nearest the ring, convex hull."""
