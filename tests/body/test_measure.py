@@ -7,6 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
+from service.body.assets import load_assets
 from service.body.definitions import define_measurements
 from service.body.template import load_template
 
@@ -37,13 +38,15 @@ def test_mean_body_is_plausible(ms, reference):
     assert 40 < v["arm_length"] < 70 and 28 < v["shoulder_width"] < 50
 
 
-def test_acromion_sits_outside_the_shoulder_joints(ms, template, reference):
+def test_acromion_sits_outside_the_shoulder_joints(template):
     """Biacromial breadth spans the shoulder's lateral corners, beyond the glenohumeral joints; the
-    highest vertex above each joint (the old landmark) lay on the trapezius slope, 3 cm inside."""
-    joints = [reference[template.joint_groups[f"joint-{s}-shoulder"]].mean(axis=0) for s in "lr"]
-    acromia = ms["shoulder_width"].points(reference)
-    assert np.all(np.abs(acromia[:, 0]) > np.abs([j[0] for j in joints]))
-    assert ms.evaluate_dict(reference)["shoulder_width"] > 100 * abs(joints[0][0] - joints[1][0])
+    highest vertex above each joint (the old landmark) lay on the trapezius slope, 1-3 cm inside.
+    On MakeHuman's base mesh, where the trainer defines the tape."""
+    base = load_assets().standing_base_vertices()
+    ms = define_measurements(template, base)
+    joints = np.array([base[template.joint_groups[f"joint-{s}-shoulder"]].mean(axis=0) for s in "lr"])
+    assert np.all(np.abs(ms["shoulder_width"].points(base)[:, 0]) > np.abs(joints[:, 0]))
+    assert ms.evaluate_dict(base)["shoulder_width"] > 100 * (joints[0, 0] - joints[1, 0])
 
 
 @pytest.mark.parametrize("name", ["chest_girth", "waist_girth", "hip_girth", "thigh_girth", "shoulder_girth"])
