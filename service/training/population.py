@@ -87,22 +87,37 @@ def macro_weights(macro: dict, variable: str, values: np.ndarray) -> dict[str, n
     return out
 
 
-def _combination_files(macro: dict, sliders: dict[str, np.ndarray], race: dict[str, np.ndarray]):
+LAYOUTS = {
+    "racegenderage": "macrodetails/{race}-{gender}-{age}",
+    "genderagemuscleweight": "macrodetails/universal-{gender}-{age}-{muscle}-{weight}",
+    "genderagemuscleweightproportions": "macrodetails/proportions/{gender}-{age}-{muscle}-{weight}-{proportions}",
+    "genderagemuscleweightheight": "macrodetails/height/{gender}-{age}-{muscle}-{weight}-{height}",
+    "genderagemuscleweightcupsizefirmness": "breast/{gender}-{age}-{muscle}-{weight}-{cupsize}-{firmness}",
+}
+
+
+def combination_files(macro: dict, sliders: dict[str, np.ndarray], race: dict[str, np.ndarray]):
     """(target name, weight [N]) for every macro combination target, multilinear in its variables."""
     per_var = {v: macro_weights(macro, v, sliders[v]) for v in macro["macrotargets"]}
     per_var["race"] = race
-    layouts = {
-        "racegenderage": "macrodetails/{race}-{gender}-{age}",
-        "genderagemuscleweight": "macrodetails/universal-{gender}-{age}-{muscle}-{weight}",
-        "genderagemuscleweightproportions": "macrodetails/proportions/{gender}-{age}-{muscle}-{weight}-{proportions}",
-        "genderagemuscleweightheight": "macrodetails/height/{gender}-{age}-{muscle}-{weight}-{height}",
-        "genderagemuscleweightcupsizefirmness": "breast/{gender}-{age}-{muscle}-{weight}-{cupsize}-{firmness}",
-    }
     for combo, variables in macro["combinations"].items():
         for labels in itertools.product(*(per_var[v].items() for v in variables)):
-            name = layouts[combo].format(**{v: lab for v, (lab, _) in zip(variables, labels)})
+            name = LAYOUTS[combo].format(**{v: lab for v, (lab, _) in zip(variables, labels)})
             weight = np.prod([w for _, w in labels], axis=0)
             yield name, weight
+
+
+def reachable_combinations(macro: dict) -> set[str]:
+    """Every combination target some slider setting of the population weights: the product of each
+    variable's labels over its own range (a joint sweep of all variables would miss the off-diagonal
+    corners, e.g. max weight at min height, and so blend those bodies without them)."""
+    probe = {v: np.linspace(0, 1, 33) for v in macro["macrotargets"]}
+    probe["age"] = np.linspace(*age_slider(np.array(AGE_YEARS)), 33)
+    labels = {v: [lab for lab, w in macro_weights(macro, v, probe[v]).items() if np.any(w > 0)] for v in probe}
+    labels["race"] = list(RACES)
+    return {LAYOUTS[combo].format(**dict(zip(variables, chosen)))
+            for combo, variables in macro["combinations"].items()
+            for chosen in itertools.product(*(labels[v] for v in variables))}
 
 
 def local_target_pairs(assets: Assets) -> list[tuple[str, str]]:
@@ -151,12 +166,8 @@ class _Blender:
     """Dense target matrix over the targets a population can touch, so N bodies are one matmul."""
 
     def __init__(self, assets: Assets, macro: dict, local_pairs: list[tuple[str, str]]):
-        probe = {v: np.linspace(0, 1, 33) for v in macro["macrotargets"]}
-        probe["age"] = np.linspace(*age_slider(np.array(AGE_YEARS)), 33)
-        race = {r: np.full(33, 1 / 3) for r in RACES}
         available = set(assets.target_names)
-        macro_names = sorted({name for name, w in _combination_files(macro, probe, race)
-                              if name in available and np.any(w > 0)})
+        macro_names = sorted(reachable_combinations(macro) & available)
         local_names = sorted({n for pair in local_pairs for m in pair for n in (m, _mirrored(m)) if n in available})
         self.names = macro_names + local_names
         self.index = {n: i for i, n in enumerate(self.names)}
@@ -167,7 +178,7 @@ class _Blender:
         """[N, T] blend weights: macro combinations plus signed local amounts (decr below 0)."""
         n = len(sliders["gender"])
         w = np.zeros((n, len(self.names)), dtype=np.float32)
-        for name, weight in _combination_files(macro, sliders, race):
+        for name, weight in combination_files(macro, sliders, race):
             if name in self.index:
                 w[:, self.index[name]] += weight
         for k, (decr, incr) in enumerate(local_pairs):

@@ -10,7 +10,8 @@ from service.body.assets import BODY_VERTEX_COUNT, TOTAL_VERTEX_COUNT, load_asse
 from service.body.definitions import define_measurements
 from service.body.template import load_template
 from service.training.pca import fit_pca
-from service.training.population import AGE_YEARS, age_slider, macro_weights, sample_population
+from service.training.population import (AGE_YEARS, age_slider, combination_files, macro_weights,
+                                         reachable_combinations, sample_population)
 from service.training.survey import load_survey
 from service.training.scans import ScanError, load_scans
 
@@ -68,6 +69,21 @@ def test_macro_weights_interpolate():
     h = macro_weights(macro, "height", np.array([0.0, 0.5, 1.0]))
     np.testing.assert_allclose(h["minheight"], [1, 0, 0])
     np.testing.assert_allclose(h["maxheight"], [0, 0, 1])
+
+
+def test_blend_holds_every_combination_a_body_weights():
+    """Off-diagonal corners too (max muscle at min weight, max weight at min height): a joint sweep
+    of all sliders once missed 310 of the 504 combination targets."""
+    assets = load_assets()
+    macro = assets.macro()
+    rng = np.random.default_rng(0)
+    n = 200
+    sliders = {v: rng.choice([0.0, 0.25, 0.5, 0.75, 1.0], n) for v in macro["macrotargets"]}
+    sliders["age"] = age_slider(rng.uniform(*AGE_YEARS, n))
+    race = {r: np.full(n, 1 / 3) for r in ("african", "asian", "caucasian")}
+    weighted = {name for name, w in combination_files(macro, sliders, race) if np.any(w > 0)}
+    assert weighted & set(assets.target_names) <= reachable_combinations(macro)
+    assert "macrodetails/universal-male-young-maxmuscle-minweight" in reachable_combinations(macro)
 
 
 def test_pca_reconstructs_exactly(pop):
