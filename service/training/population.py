@@ -7,7 +7,7 @@ caucasian mix) and (2) local targets (torso, hip, stomach, buttocks, breast, leg
 
 Calibration, per sex: every body gets a target vector of the survey's 11 measurements drawn from
 its joint distribution (`survey.sample_people`: a Gaussian copula, widened to BMI 16-50), and its
-height and weight sliders and local amounts are solved for it (`calibrate.solve`), starting from
+height, weight and muscle sliders and local amounts are solved for it (`calibrate.solve`), starting from
 and pulled towards a random draw of the sliders. The population's measurements therefore follow the
 survey's marginals and correlations, and so does the PCA model trained on it: a refine from height
 and weight returns about E[girths | height, weight] of real people, not of MakeHuman's defaults.
@@ -45,6 +45,11 @@ FAT_TARGETS = (
 )
 FAT_GAIN = 0.35
 BUILD_BMI, BUILD_PER_BMI, BUILD_RANGE = 24.0, 0.12, (-1.0, 2.5)
+# The macro sliders solved per body: the survey's own axes, and muscle, without which MakeHuman
+# has no fat body (at average muscle its max-weight targets add ~6 kg; min muscle and max weight
+# make its designed obese shape, fat on belly, hips, thighs and arms together).
+SOLVED_MACRO = ("height", "weight", "muscle")
+MUSCLE_SD = 0.15  # of the draw, and the solve's prior SD on muscle
 CHUNK = 125  # bodies per solve: bounds the vertex-gradient memory (~1 GB)
 
 
@@ -145,13 +150,14 @@ def age_slider(years: np.ndarray) -> np.ndarray:
 
 
 def _sample_sliders(rng: np.random.Generator, male: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], dict]:
-    """(age in years, macro sliders, race mix) of a random draw; height and weight start mid-range."""
+    """(age in years, macro sliders, race mix) of a random draw; height and weight start mid-range,
+    muscle at its draw."""
     n = len(male)
     years = rng.uniform(*AGE_YEARS, n)
     sliders = {
         "gender": np.where(male, rng.uniform(0.85, 1.0, n), rng.uniform(0.0, 0.15, n)),
         "age": age_slider(years),
-        "muscle": np.clip(rng.normal(0.5, 0.15, n), 0, 1),
+        "muscle": np.clip(rng.normal(0.5, MUSCLE_SD, n), 0, 1),
         "weight": np.full(n, 0.5),
         "height": np.full(n, 0.5),
         "proportions": rng.uniform(0.3, 1.0, n),
@@ -210,11 +216,11 @@ def _build_direction(pairs: list[tuple[str, str]]) -> np.ndarray:
 
 
 def _unknowns(pairs: list[tuple[str, str]]) -> Unknowns:
-    """Height and weight sliders in [0, 1] with a weak prior (they are the survey's own axes), then
-    the local amounts, pulled towards their draw with its SD."""
+    """Height and weight sliders in [0, 1] with a weak prior (they are the survey's own axes), muscle
+    pulled towards its draw, then the local amounts, pulled towards their draw with its SD."""
     p = len(pairs)
-    return Unknowns(lo=np.r_[0.0, 0.0, np.full(p, -LOCAL_BOX)], hi=np.r_[1.0, 1.0, np.full(p, LOCAL_BOX)],
-                    sd=np.r_[1.0, 1.0, np.full(p, LOCAL_SD)])
+    return Unknowns(macro=len(SOLVED_MACRO), lo=np.r_[0.0, 0.0, 0.0, np.full(p, -LOCAL_BOX)],
+                    hi=np.r_[1.0, 1.0, 1.0, np.full(p, LOCAL_BOX)], sd=np.r_[1.0, 1.0, MUSCLE_SD, np.full(p, LOCAL_SD)])
 
 
 def _targets(rng: np.random.Generator, male: np.ndarray) -> np.ndarray:
@@ -226,14 +232,15 @@ def _targets(rng: np.random.Generator, male: np.ndarray) -> np.ndarray:
     return out
 
 
-def _prior(rng: np.random.Generator, targets: np.ndarray, pairs: list[tuple[str, str]]) -> np.ndarray:
-    """x0 [N, 2 + P]: mid sliders, local draw shifted along the build direction by target BMI."""
+def _prior(rng: np.random.Generator, targets: np.ndarray, muscle: np.ndarray, pairs: list[tuple[str, str]]) -> np.ndarray:
+    """x0 [N, 3 + P]: mid height and weight, the drawn muscle, local draw shifted along the build
+    direction by target BMI."""
     names = load_survey().names
     h, w = targets[:, names.index("height")], targets[:, names.index("weight")]
     build = np.clip((w / (h / 100) ** 2 - BUILD_BMI) * BUILD_PER_BMI, *BUILD_RANGE)
     local = np.clip(rng.normal(0, LOCAL_SD, (len(targets), len(pairs))), -0.8, 0.8)
     local = np.clip(local + build[:, None] * _build_direction(pairs), -LOCAL_BOX, LOCAL_BOX)
-    return np.concatenate([np.full((len(targets), 2), 0.5), local], axis=1)
+    return np.concatenate([np.full((len(targets), 2), 0.5), muscle[:, None], local], axis=1)
 
 
 def sample_population(assets: Assets, measurements: MeasurementSet, count: int = 1000, seed: int = 0,
@@ -247,7 +254,7 @@ def sample_population(assets: Assets, measurements: MeasurementSet, count: int =
     male = rng.random(count) < 0.5
     years, sliders, race = _sample_sliders(rng, male)
     targets = _targets(rng, male)
-    x0 = _prior(rng, targets, pairs)
+    x0 = _prior(rng, targets, sliders["muscle"], pairs)
     names = list(load_survey().names)
     gradient = LocalGradient(measurements, names, *blender.pair_deltas(pairs), blender.bodies(np.zeros((1, len(blender.names))))[0])
     x, measured = np.zeros_like(x0), np.zeros_like(targets)
@@ -257,14 +264,16 @@ def sample_population(assets: Assets, measurements: MeasurementSet, count: int =
         part = {k: v[sl] for k, v in sliders.items()}
         part_race = {k: v[sl] for k, v in race.items()}
 
-        def bodies(xs: np.ndarray) -> np.ndarray:
-            s = {**part, "height": xs[:, 0], "weight": xs[:, 1]}
-            return blender.bodies(blender.weights(macro, s, part_race, xs[:, 2:], pairs))
+        def bodies(xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            s = {**{k: v[rows] for k, v in part.items()}, **dict(zip(SOLVED_MACRO, xs.T))}
+            mix = {k: v[rows] for k, v in part_race.items()}
+            return blender.bodies(blender.weights(macro, s, mix, xs[:, len(SOLVED_MACRO):], pairs))
 
         x[sl], measured[sl] = solve(bodies, gradient, targets[sl], x0[sl], _unknowns(pairs))
-        out[sl] = bodies(x[sl])
-    final = {**sliders, "height": x[:, 0], "weight": x[:, 1]}
-    return Population(out, np.where(male, "male", "female"), years, final, x[:, 2:], targets, measured, seed)
+        out[sl] = bodies(x[sl], np.arange(sl.stop - sl.start))
+    final = {**sliders, **dict(zip(SOLVED_MACRO, x.T))}
+    return Population(out, np.where(male, "male", "female"), years, final, x[:, len(SOLVED_MACRO):], targets,
+                      measured, seed)
 
 
 def summary(pop: Population, measurements: MeasurementSet) -> dict:
