@@ -8,7 +8,8 @@ NATICK/TR-15/007, public), mapped to our measurement names (the survey's waist, 
 - `SexStats.quantile`: each marginal's quantile function as a cubic Hermite expansion in the normal
   score, fitted to the percentiles with the survey's mean held exactly, so skewed marginals (mass,
   waist) keep their long upper tail. Beyond the 0.1/99.9 percentiles it continues linearly.
-- `sample_people`: a Gaussian copula (normal scores correlated as the survey's measurements are)
+- `sample_people`: a Gaussian copula (normal scores correlated as the survey's measurements are,
+  moment-matched so a sample of a few hundred has the survey's correlations, not ones 0.1 off)
   pushed through those marginals, optionally widened beyond the Army's screening (see `Widening`).
 - `SexStats.conditional_mean`: E[others | given] under the survey's mean and covariance: the
   survey's own linear predictor, the yardstick for partial requests.
@@ -26,6 +27,7 @@ from scipy.stats import norm
 
 SURVEY_FILE = Path(__file__).resolve().parent / "surveys" / "ansur_ii.json"
 SEXES = ("male", "female")
+MATCHED_MIN = 50  # fewer draws than this are left independent (their sample covariance is too rough to whiten)
 
 
 @dataclass(frozen=True)
@@ -149,11 +151,23 @@ def sample_people(stats: SexStats, rng: np.random.Generator, n: int, widening: W
     h, w = stats.index(["height", "weight"])
     out = np.zeros((0, len(stats.names)))
     while len(out) < n:
-        z = rng.standard_normal((2 * n, len(stats.names))) @ chol.T
-        z[rng.random(2 * n) < widening.tail_share] *= widening.tail_scale
+        z = _normal_scores(rng, n, len(stats.names)) @ chol.T
+        z[rng.random(n) < widening.tail_share] *= widening.tail_scale
         x = stats.quantile(z)
         bmi = x[:, w] / (x[:, h] / 100) ** 2
         ok = ((bmi >= widening.bmi[0]) & (bmi <= widening.bmi[1])
               & (x[:, h] >= widening.stature[0]) & (x[:, h] <= widening.stature[1]))
         out = np.concatenate([out, x[ok]])
     return out[:n]
+
+
+def _normal_scores(rng: np.random.Generator, n: int, m: int) -> np.ndarray:
+    """[n, m] standard normal scores, moment-matched (sample mean 0, sample covariance exactly the
+    identity) when n >= MATCHED_MIN: a few hundred independent draws miss the survey's correlations
+    by up to 0.1 by chance alone (the largest of 55 errors), matched ones only where the screening
+    drops people."""
+    z = rng.standard_normal((n, m))
+    if n < MATCHED_MIN:
+        return z
+    z -= z.mean(axis=0)
+    return z @ np.linalg.inv(np.linalg.cholesky(np.cov(z.T, bias=True))).T

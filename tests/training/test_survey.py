@@ -40,6 +40,18 @@ def test_copula_draws_follow_the_survey(sex):
     assert np.abs(np.corrcoef(people.T) - stats.corr).max() < 0.03
 
 
+@pytest.mark.parametrize("sex", ["male", "female"])
+def test_a_population_sized_draw_keeps_the_survey_correlations(sex):
+    """Moment-matched normal scores: 500 independent draws would miss some of the 55 correlations
+    by 0.08-0.13 by chance alone."""
+    stats = load_survey().by_sex[sex]
+    for seed in range(3):
+        people = sample_people(stats, np.random.default_rng(seed), 500)
+        assert np.abs(np.corrcoef(people.T) - stats.corr).max() < 0.07
+        plain = sample_people(stats, np.random.default_rng(seed), 500, NO_WIDENING)
+        assert np.abs(np.corrcoef(plain.T) - stats.corr).max() < 0.03
+
+
 def test_widening_reaches_the_general_adult_bmi_range():
     stats = load_survey().by_sex["female"]
     wide = Widening()
