@@ -33,15 +33,17 @@ RACES = ("african", "asian", "caucasian")
 LOCAL_FAMILIES = ("torso", "hip", "stomach", "buttocks", "breast", "legs", "arms", "neck", "pelvis")
 LOCAL_SD = 0.3  # slider amount SD of the local draw (clipped at +-0.8): visible but plausible variation
 LOCAL_BOX = 1.0  # the solved local amounts stay within MakeHuman's slider range
-# Heavier people carry fat on abdomen, hips, thighs and upper arms together, so the prior of a
-# body whose target BMI is high is shifted along this "build" direction (FAT_GAIN per unit of
-# build, BUILD_PER_BMI units per BMI point above BUILD_BMI): the solver then meets the targets
-# near a body fat in proportion instead of inflating whichever target is cheapest.
+# Heavier people carry fat on abdomen, hips and thighs together, so the prior of a body whose
+# target BMI is high is shifted along this "build" direction (FAT_GAIN per unit of build,
+# BUILD_PER_BMI units per BMI point above BUILD_BMI): the solver then meets the targets near a body
+# fat in proportion instead of inflating whichever target is cheapest. The upper arm is left to the
+# macro sliders (no survey target holds it): with the arm in the build too, arms ran 3-5 cm above
+# the NHANES arm circumference at BMI 30-40 and 3 cm below it at BMI 20.
 FAT_TARGETS = (
     "torso/torso-scale-depth-incr", "torso/torso-scale-horiz-incr", "torso/measure-waist-circ-incr",
     "hip/hip-scale-depth-incr", "hip/hip-scale-horiz-incr",
     "buttocks/buttocks-volume-incr", "legs/l-upperleg-fat-incr", "legs/measure-thigh-circ-incr",
-    "arms/l-upperarm-fat-incr", "arms/measure-upperarm-circ-incr", "legs/l-lowerleg-fat-incr",
+    "legs/l-lowerleg-fat-incr",
 )
 FAT_GAIN = 0.35
 BUILD_BMI, BUILD_PER_BMI, BUILD_RANGE = 24.0, 0.12, (-1.0, 2.5)
