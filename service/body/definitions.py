@@ -237,7 +237,7 @@ def define_measurements(template: Template, reference: np.ndarray) -> Measuremen
 
     hands = template.segment_mask(*HAND_BONES)
     arms = template.segment_mask(*ARM_BONES)
-    x, y, z = body.T
+    x, y, _ = body.T
     spine = centre("joint-spine-2")
     axis = lambda h: np.array([0.0, h, spine[2]])  # noqa: E731  (torso axis point at height h)
 
