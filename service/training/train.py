@@ -36,7 +36,7 @@ from service.training.scans import load_scans
 from service.training.survey import load_survey
 
 SAMPLE_CHUNK = 500
-PIPELINE_VERSION = 2
+PIPELINE_VERSION = 3
 FAR_QUANTILE = 0.99  # Mahalanobis beyond this quantile of the prior: met, but flagged as far out
 DEBIAS_STEPS = 2
 
