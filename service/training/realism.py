@@ -157,19 +157,23 @@ def rough_share(laplacian: csr_matrix, bodies: np.ndarray, threshold: float) -> 
 
 
 def smoothness(model: BodyModel, template: Template) -> tuple[dict, np.ndarray, list[str]]:
-    """Rough-vertex shares over the BMI x height grid (and the mean body's, 1 % by construction);
-    also returns the grid's bodies [G, V, 3] and labels for the contact sheet."""
+    """Rough-vertex shares over the sex x height x BMI grid (sex only when the model takes it; the
+    mean body's share is 1 % by construction); also returns the grid's bodies [G, V, 3] and labels
+    for the contact sheet."""
     lap = umbrella(template)
     mean = model.decode(np.zeros(model.k))[: template.body_vertex_count]
     threshold = float(np.percentile(np.linalg.norm(lap @ mean, axis=1) / np.ptp(mean[:, 1]), 99))
+    sexes = tuple(model.conditions.get("sex", ())) or (None,)
     bodies, labels, rows = [], [], []
-    for height in SMOOTH_HEIGHTS:
-        for bmi in SMOOTH_BMI:
-            request = {"height": height, "weight": round(bmi * (height / 100) ** 2, 1)}
-            sol = model.solve(request, "refine", validate=False)
-            bodies.append(model.decode(sol.weights)[: template.body_vertex_count])
-            labels.append(f"{height:.0f} cm {request['weight']:.0f} kg (BMI {bmi:.0f}){' *' if sol.unmet else ''}")
-            rows.append({"height": height, "bmi": bmi, "unmet": sorted(sol.unmet)})
+    for sex in sexes:
+        for height in SMOOTH_HEIGHTS:
+            for bmi in SMOOTH_BMI:
+                request = {"height": height, "weight": round(bmi * (height / 100) ** 2, 1)}
+                sol = model.solve(request, "refine", validate=False, sex=sex)
+                bodies.append(model.decode(sol.weights)[: template.body_vertex_count])
+                labels.append(f"{sex or 'either'} {height:.0f} cm {request['weight']:.0f} kg (BMI {bmi:.0f})"
+                              f"{' *' if sol.unmet else ''}")
+                rows.append({"sex": sex, "height": height, "bmi": bmi, "unmet": sorted(sol.unmet)})
     shares = rough_share(lap, np.stack(bodies), threshold)
     for row, share in zip(rows, shares):
         row["rough_share"] = float(share)

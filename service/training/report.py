@@ -176,10 +176,10 @@ def _survey_markdown(report: dict) -> list[str]:
         lines += ["", "## Smoothness of extreme requests", "",
                   f"Share of vertices whose umbrella Laplacian (per metre of stature) exceeds the mean body's 99th "
                   f"percentile ({sm['threshold']:.5f}); the mean body has 1 %. `*`: a request refine could not meet.", "",
-                  "| height | BMI | rough share | unmet |", "|---|---|---|---|"]
+                  "| sex | height | BMI | rough share | unmet |", "|---|---|---|---|---|"]
         for row in sm["grid"]:
-            lines.append(f"| {row['height']:.0f} | {row['bmi']:.0f} | {100 * row['rough_share']:.2f} % | "
-                         f"{', '.join(row['unmet']) or '-'} |")
+            lines.append(f"| {row.get('sex') or 'either'} | {row['height']:.0f} | {row['bmi']:.0f} | "
+                         f"{100 * row['rough_share']:.2f} % | {', '.join(row['unmet']) or '-'} |")
         lines += ["", "![extremes](figures/extreme_requests.png)"]
     return lines
 
@@ -188,7 +188,8 @@ def _survey_figures(out: Path, model: BodyModel, population: dict | None) -> dic
     """The report's ANSUR II sections (calibration only for a sampled population, not scans)."""
     template = load_template()
     smooth, bodies, labels = realism.smoothness(model, template)
-    contact_sheet(bodies, template.triangles, labels, out / "figures" / "extreme_requests.png", columns=4)
+    contact_sheet(bodies, template.triangles, labels, out / "figures" / "extreme_requests.png",
+                  columns=len(realism.SMOOTH_BMI))
     report = {"conditional_realism": realism.conditional_realism(model), "partial_rmse": realism.partial_rmse(model),
               "reachability": realism.reachability(model), "smoothness": smooth}
     if model.conditions:

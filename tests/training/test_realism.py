@@ -22,9 +22,10 @@ def test_mean_body_defines_the_roughness_threshold(small_model):
 
 
 def test_extreme_requests_stay_smooth(small_model):
-    """BMI 16, 25, 35, 45 at 150 and 190 cm (height + weight: the model has no sex input yet)."""
+    """BMI 16, 25, 35, 45 x both sexes x 150 and 190 cm."""
     stats, bodies, labels = realism.smoothness(small_model, load_template())
-    assert len(stats["grid"]) == len(realism.SMOOTH_BMI) * len(realism.SMOOTH_HEIGHTS) == len(bodies) == len(labels)
+    assert {row["sex"] for row in stats["grid"]} == {"female", "male"}
+    assert len(stats["grid"]) == 2 * len(realism.SMOOTH_BMI) * len(realism.SMOOTH_HEIGHTS) == len(bodies) == len(labels)
     assert stats["max_rough_share"] < MAX_ROUGH_SHARE, stats["grid"]
 
 
