@@ -6,7 +6,9 @@ threadpool, a thread hop per dependency per request (the cached-GLB 304 path ran
 
 from __future__ import annotations
 
-from fastapi import Request
+from typing import Annotated
+
+from fastapi import Depends, Request
 
 from service.api.body_service import BodyService
 from service.api.metrics import Metrics
@@ -35,4 +37,8 @@ async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
-__all__ = ["get_settings", "get_bodies", "get_jobs", "get_library", "get_metrics"]
+# The parameter types routes declare: `bodies: Bodies` injects the app's body service.
+Bodies = Annotated[BodyService, Depends(get_bodies)]
+Library = Annotated[ClipLibrary, Depends(get_library)]
+
+__all__ = ["get_settings", "get_bodies", "get_jobs", "get_library", "get_metrics", "Bodies", "Library"]

@@ -35,7 +35,7 @@ from service.api.animation_requests import invalid, parse_request
 from service.api.animation_schemas import (DOCS, MAX_UPLOAD_BYTES, AnimationRequest, JobResponse, form_fields,
                                            id_param)
 from service.api.body_service import BodyService
-from service.api.deps import get_bodies, get_jobs, get_library
+from service.api.deps import Bodies, Library, get_jobs
 from service.api.http import IMMUTABLE, JSON, MULTIPART, etag_matches
 from service.api.problems import PROBLEM_TYPES, ProblemError, problem_type
 from service.assembly.animate import MAX_NPZ_FRAMES
@@ -61,17 +61,16 @@ def request_body_limit(method: str, path: str, default: int) -> int:
     return MAX_UPLOAD_BYTES if is_upload(method, path) else default
 
 
-def started_jobs(jobs: Annotated[JobManager, Depends(get_jobs)]) -> JobManager:
-    """The job manager, started: the app's lifespan normally starts it; this is the fallback."""
+async def started_jobs(jobs: Annotated[JobManager, Depends(get_jobs)]) -> JobManager:
+    """The job manager, started: the app's lifespan normally starts it; this is the fallback (async
+    like every dependency: `start` returns at once once started, and a plain `def` costs a thread hop)."""
     try:
         return jobs.start()
     except ManagerClosed:
         raise ProblemError(503, "not-ready", "the server is shutting down", headers={"Retry-After": "2"}) from None
 
 
-Bodies = Annotated[BodyService, Depends(get_bodies)]
 Jobs = Annotated[JobManager, Depends(started_jobs)]
-Library = Annotated[ClipLibrary, Depends(get_library)]
 router = APIRouter(tags=["animations"])
 
 

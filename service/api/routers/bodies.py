@@ -8,12 +8,12 @@ import hashlib
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Depends, Path as PathParam, Query, Request
+from fastapi import APIRouter, Body, Path as PathParam, Query, Request
 from starlette.responses import Response
 
 from service.api.body_ids import EXAMPLE_ID, HASH_CHARS, encode_id
 from service.api.body_service import BodyService, glb_etag
-from service.api.deps import get_bodies
+from service.api.deps import Bodies
 from service.api.http import GLB, IMMUTABLE, JSON, OUTPUT_FORMATS, etag_matches, negotiate
 from service.api.openapi import problem_responses
 from service.api.problems import ProblemError
@@ -21,7 +21,6 @@ from service.api.schemas import BodyRequest, BodyResponse, RigName
 
 router = APIRouter(tags=["bodies"])
 
-Bodies = Annotated[BodyService, Depends(get_bodies)]
 ID_PARAM = PathParam(description="A body id as returned by `POST /bodies`.", examples=[EXAMPLE_ID])
 GLB_CONTENT = {GLB: {"schema": {"type": "string", "format": "binary"}}}
 NOT_MODIFIED = {304: {"description": "Not modified (`If-None-Match` matched the ETag)."}}

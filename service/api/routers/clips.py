@@ -4,18 +4,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path as PathParam, Request
+from fastapi import APIRouter, Path as PathParam, Request
 from starlette.responses import Response
 
 from service.api.animation_schemas import DOCS, ClipList
-from service.api.deps import get_library
+from service.api.deps import Library
 from service.api.http import JSON, etag_matches
 from service.api.problems import ProblemError
-from service.motion.library import ClipLibrary
 
-Library = Annotated[ClipLibrary, Depends(get_library)]
 router = APIRouter(tags=["animations"])
 
 

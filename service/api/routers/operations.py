@@ -9,8 +9,7 @@ from fastapi import APIRouter, Depends
 from starlette.responses import PlainTextResponse
 
 from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER
-from service.api.body_service import BodyService
-from service.api.deps import get_bodies, get_metrics
+from service.api.deps import Bodies, get_metrics
 from service.api.http import JSON, MAX_BODY_BYTES, OUTPUT_FORMATS
 from service.api.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE, Metrics
 from service.api.openapi import problem_responses
@@ -21,7 +20,6 @@ from service.rig.rig import RIG_NAMES
 
 router = APIRouter()
 
-Bodies = Annotated[BodyService, Depends(get_bodies)]
 METRICS_EXAMPLE = ("# HELP bodies_http_requests_total HTTP requests answered, by method, route and status.\n"
                    "# TYPE bodies_http_requests_total counter\n"
                    'bodies_http_requests_total{method="POST",route="/bodies",status="201"} 3\n')
