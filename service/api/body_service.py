@@ -18,7 +18,7 @@ from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER, canonical_request,
 from service.api.logs import log
 from service.api.metrics import Metrics
 from service.api.problems import ProblemError
-from service.assembly.body_glb import body_glb
+from service.assembly.shape_glb import ShapeGlb
 from service.body.model import SOLVERS, BodyModel, RequestError
 from service.body.prior import SEXES
 from service.rig.rig import RIG_NAMES
@@ -75,6 +75,7 @@ class BodyService:
         self.solutions = LRU(SOLUTION_CACHE)  # body id -> (body json dict, PCA weights [K])
         self.glbs = LRU(GLB_CACHE)  # (body id, rig) -> (bytes, etag)
         self.compute_lock = threading.Lock()
+        self.exporters: dict[str, ShapeGlb] = {}  # rig -> GLB writer of the loaded model
 
     def start_loading(self) -> None:
         """Load the model in a background thread (the app answers /healthz meanwhile; /readyz waits)."""
@@ -87,7 +88,8 @@ class BodyService:
         try:
             model = BodyModel.load(self.model_path)
             sol = model.solve({}, DEFAULT_SOLVER)  # warm up: template, measurements, rig, writer
-            body_glb(model.decode(sol.weights), DEFAULT_RIG)
+            self.exporters[DEFAULT_RIG] = ShapeGlb(model.mean, model.basis.reshape(model.k, -1), DEFAULT_RIG)
+            self.exporters[DEFAULT_RIG].glb(sol.weights)
         except Exception as exc:  # noqa: BLE001 - reported by /readyz and logged
             self.load_error = f"model at {self.model_path} failed to load: {exc}"
             log.exception("model load failed", extra={"fields": {"event": "model_load_failed"}})
@@ -164,11 +166,19 @@ class BodyService:
             extras = {"semantic_bodies": {"id": body["id"], "model_version": body["model_version"],
                                           "requested": body["requested"], "achieved": body["achieved"],
                                           "rig": rig, "units": {"measurements": "cm, kg", "mesh": "m"}}}
-            data = body_glb(self.require_model().decode_f32(weights), rig, extras=extras)
+            data = self._exporter(rig).glb(weights, extras)
             cached = (data, glb_etag(body["id"], rig))
             self.glbs.put(key, cached)
             self.metrics.body_generated(canon["s"], "glb")
         return cached[0], cached[1], body
+
+    def _exporter(self, rig: str) -> ShapeGlb:
+        """The rig's GLB writer for the loaded model, built on first use (4.4 MB each)."""
+        exporter = self.exporters.get(rig)
+        if exporter is None:
+            model = self.require_model()
+            exporter = self.exporters[rig] = ShapeGlb(model.mean, model.basis.reshape(model.k, -1), rig)
+        return exporter
 
 
 __all__ = ["BodyService", "LRU", "glb_etag", "SOLUTION_CACHE", "GLB_CACHE"]

@@ -43,21 +43,23 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_ma
     faces = np.asarray(faces)
     # float32 gathers: normals are written as float32 anyway, and this halves the memory traffic.
     columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).T)  # [3, V]: per-axis gathers
-    corners = columns.take(faces.T, axis=1).transpose(1, 0, 2)  # [corner, axis, face]: one gather
+    corners = columns.take(np.ascontiguousarray(faces.T), axis=1)  # [axis, corner, face]: one gather
     if faces.shape[1] == 4:
-        u, v = corners[2] - corners[0], corners[3] - corners[1]
+        u, v = corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 1]
     else:
-        u, v = corners[1] - corners[0], corners[2] - corners[0]
-    face = np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]], axis=1)
+        u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
     if incidence is None:
         incidence = incidence_matrix(faces, columns.shape[1])
-    normals = incidence @ face
-    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))  # einsum: no strided axis-1 reduction
+    # Per axis: contiguous rows, and three sparse mat-vecs take half the time of one product with
+    # a [F, 3] block (measured).
+    normals = np.stack([incidence @ (u[1] * v[2] - u[2] * v[1]), incidence @ (u[2] * v[0] - u[0] * v[2]),
+                        incidence @ (u[0] * v[1] - u[1] * v[0])])  # [3, V]
+    length = np.sqrt(normals[0] * normals[0] + normals[1] * normals[1] + normals[2] * normals[2])
     degenerate = length <= 1e-12
-    normals /= np.maximum(length, 1e-30)[:, None]
+    normals /= np.maximum(length, 1e-30)
     if degenerate.any():
-        normals[degenerate] = (0.0, 1.0, 0.0)
-    return normals
+        normals[:, degenerate] = np.array([[0.0], [1.0], [0.0]], dtype=normals.dtype)
+    return normals.T
 
 
 @lru_cache(maxsize=None)

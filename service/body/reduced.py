@@ -38,6 +38,12 @@ def volume_polynomial(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray
     return [x * scale for x in c]
 
 
+def _symmetric(c3: np.ndarray) -> np.ndarray:
+    """The fully symmetric tensor with the same cubic form as c3 (the mean of its 6 transposes)."""
+    perms = [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]
+    return sum(c3.transpose(p) for p in perms) / 6.0
+
+
 class ReducedMeasurements:
     """Values [M] and Jacobians [M, K] of a MeasurementSet at PCA weights w."""
 
@@ -49,8 +55,9 @@ class ReducedMeasurements:
         for m in ms.measurements:
             if m.kind == "mass":
                 self._mass = mass_poly if mass_poly is not None else volume_polynomial(mean, basis, m.triangles)
+                self._cubic = _symmetric(self._mass[3])
             elif m.kind == "vertical":
-                self._affine[m.name] = [self._vertical_row(mean, basis, m.idx[r], m.w[r]) for r in range(2)]
+                self._affine[m.name] = [self._vertical_row(mean, basis, m.idx[r], m.w[r], top=r == 0) for r in range(2)]
             else:
                 p0 = np.einsum("pkc,pk->pc", mean[m.idx], m.w)
                 b = np.einsum("spkc,pk->pcs", basis[:, m.idx], m.w)  # [P, 3, K]
@@ -75,19 +82,26 @@ class ReducedMeasurements:
         return [m.name for m in girths], p0, b.reshape(len(girths), size * 2, self.k)
 
     @staticmethod
-    def _vertical_row(mean: np.ndarray, basis: np.ndarray, idx: np.ndarray, w: np.ndarray):
+    def _vertical_row(mean: np.ndarray, basis: np.ndarray, idx: np.ndarray, w: np.ndarray, top: bool):
         """(y0 [n], dy/dw [n, K], weights or None): a landmark collapses to one affine height; an
-        extreme keeps only candidates within EXTREME_BAND of the mean body's extreme (a vertex
-        lower than that cannot become the top of the head within the plausible shape range;
-        tests check the reduced and full forms agree on random bodies)."""
+        extreme (the top row's max, the bottom row's min) keeps only candidates within EXTREME_BAND
+        of the mean body's extreme (a vertex lower than that cannot become the top of the head
+        within the plausible shape range; tests check the reduced and full forms agree on random
+        bodies)."""
         if not M._is_extreme(w):
             y0 = mean[idx, 1] @ w
             return np.array([y0]), (w @ basis[:, idx, 1].T)[None], None
         y = mean[idx, 1]
-        top = y.max() - y < EXTREME_BAND
-        bottom = y - y.min() < EXTREME_BAND
-        keep = idx[top | bottom]
-        return mean[keep, 1], basis[:, keep, 1].T, True
+        keep = idx[y.max() - y < EXTREME_BAND] if top else idx[y - y.min() < EXTREME_BAND]
+        return mean[keep, 1], np.ascontiguousarray(basis[:, keep, 1].T), True
+
+    def _mass_value_and_grad(self, w: np.ndarray) -> tuple[float, np.ndarray]:
+        """Mass and its gradient from the symmetrised cubic term: one contraction S w instead of
+        three einsums over c3 (the cubic part of the gradient is 3 S[w, w])."""
+        c0, c1, c2, _ = self._mass
+        sww = (self._cubic @ w) @ w  # [K]
+        value = c0 + c1 @ w + w @ c2 @ w + w @ sww
+        return float(value), c1 + (c2 + c2.T) @ w + 3.0 * sww
 
     def _points(self, m: Measurement, w: np.ndarray) -> np.ndarray:
         p0, b, _ = self._affine[m.name]
@@ -96,11 +110,7 @@ class ReducedMeasurements:
     def value_and_grad(self, name: str, w: np.ndarray) -> tuple[float, np.ndarray]:
         m = self.ms[name]
         if m.kind == "mass":
-            c0, c1, c2, c3 = self._mass
-            c3w = np.einsum("pqr,r->pq", c3, w)
-            value = c0 + c1 @ w + w @ c2 @ w + w @ c3w @ w
-            grad = c1 + (c2 + c2.T) @ w + c3w @ w + np.einsum("pqr,p,r->q", c3, w, w) + np.einsum("pqr,p,q->r", c3, w, w)
-            return float(value), grad
+            return self._mass_value_and_grad(w)
         if m.kind == "vertical":
             ends, grads = [], []
             for row, pick in enumerate((np.argmax, np.argmin)):
@@ -122,6 +132,10 @@ class ReducedMeasurements:
         out = [self.value_and_grad(n, w) for n in names]
         return np.array([v for v, _ in out]), np.stack([g for _, g in out]) if out else np.zeros((0, self.k))
 
+    def evaluate_values(self, w: np.ndarray, names: list[str]) -> np.ndarray:
+        """Values [M] of `names` at w, without their Jacobian (a girth's value costs half its gradient)."""
+        return np.array([self.value(n, w) for n in names])
+
     def value(self, name: str, w: np.ndarray) -> float:
         """The value alone: girths skip their gradient, the costly part."""
         m = self.ms[name]
@@ -129,8 +143,8 @@ class ReducedMeasurements:
             p2 = self._points(m, w) @ m.axes.T
             return float(M._hull_edges(p2)[3].sum() * M.M_TO_CM)
         if m.kind == "mass":
-            c0, c1, c2, c3 = self._mass
-            return float(c0 + c1 @ w + w @ (c2 + c3 @ w) @ w)
+            c0, c1, c2, _ = self._mass
+            return float(c0 + c1 @ w + w @ (c2 + self._cubic @ w) @ w)
         return self.value_and_grad(name, w)[0]
 
     def values(self, w: np.ndarray) -> dict[str, float]:

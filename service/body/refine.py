@@ -63,9 +63,9 @@ def refine(reduced: ReducedMeasurements, targets: dict[str, float], start: np.nd
     t = np.array([targets[n] for n in names])
     tol = np.array([TOLERANCE[reduced.ms[n].unit] for n in names])
     u = prior.whiten(start.astype(np.float64))
+    m, jac = reduced.evaluate(prior.colour(u), names) if max_iter else (None, None)
     it = 0
     for it in range(1, max_iter + 1):
-        m, jac = reduced.evaluate(prior.colour(u), names)
         r = t - m
         if np.all(np.abs(r) < tol * 1e-3):
             break
@@ -80,6 +80,11 @@ def refine(reduced: ReducedMeasurements, targets: dict[str, float], start: np.nd
         u = u_new
         if done:
             break
+        # Converged steps end on a check, not a step: the values alone (no gradient) decide it.
+        m = reduced.evaluate_values(prior.colour(u), names)
+        if np.all(np.abs(t - m) < tol * 1e-3):
+            break
+        m, jac = reduced.evaluate(prior.colour(u), names)
     w = prior.colour(u)
     achieved = reduced.values(w)
     residuals = {n: achieved[n] - targets[n] for n in names}

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.gltf.writer import inverse_bind_matrices, json_extras, rest_offsets
+from service.gltf.writer import json_extras, rest_offsets
 
 _MAGIC, _VERSION = 0x46546C67, 2
 _JSON, _BIN = 0x4E4F534A, 0x004E4942
@@ -55,6 +55,21 @@ def _numbers(values: list[float]) -> str:
     return "[" + ",".join(map(repr, values)) + "]"
 
 
+def _rows(values: np.ndarray) -> list[str]:
+    """One JSON array per row of a [J, 3] float array: the C encoder formats all rows at once
+    (the same repr per float as `_numbers`, 3x faster for the 53 joints of a rig)."""
+    return ["[" + row + "]" for row in json.dumps(values.tolist(), separators=(",", ":"))[2:-2].split("],[")]
+
+
+def _ancestry(parents: np.ndarray) -> np.ndarray:
+    """[J, J] with A[j, i] = 1 where i is j or one of its ancestors: world = A @ local offsets."""
+    a = np.eye(len(parents))
+    for joint, parent in enumerate(parents):
+        if parent >= 0:
+            a[joint] += a[parent]  # parents precede children
+    return a
+
+
 @dataclass(frozen=True)
 class _Slot:
     start: int
@@ -77,6 +92,8 @@ class SkinnedGlbTemplate:
         self.slots["IBM"] = self._slot(self.doc["skins"][0]["inverseBindMatrices"])
         self.joint_nodes = self.doc["skins"][0]["joints"]
         self._json_parts = self._json_template()
+        self._ancestry = _ancestry(self.parents)
+        self._identity = np.tile(np.eye(4, dtype="<f4").reshape(16), (len(self.parents), 1))
 
     def _slot(self, accessor: int) -> _Slot:
         acc = self.doc["accessors"][accessor]
@@ -100,22 +117,28 @@ class SkinnedGlbTemplate:
         positions = np.ascontiguousarray(positions, dtype="<f4")
         offsets = rest_offsets(joint_positions, self.parents)
         arrays = {"POSITION": positions, "NORMAL": np.ascontiguousarray(normals, dtype="<f4"),
-                  "IBM": inverse_bind_matrices(offsets, self.parents).astype("<f4")}
+                  "IBM": self._inverse_binds(offsets)}
         pieces, cursor = [], 0
         for name, slot in sorted(self.slots.items(), key=lambda kv: kv[1].start):
-            raw = arrays[name].tobytes()
-            if len(raw) != slot.length:
-                raise ValueError(f"{name}: {len(raw)} bytes do not fit the template's {slot.length}")
+            raw = memoryview(arrays[name]).cast("B")  # no copy: joined once below
+            if raw.nbytes != slot.length:
+                raise ValueError(f"{name}: {raw.nbytes} bytes do not fit the template's {slot.length}")
             pieces += [self._static(cursor, slot.start), raw]
             cursor = slot.start + slot.length
         pieces.append(self._static(cursor, len(self.blob)))
         columns = np.ascontiguousarray(positions.T)  # 25x faster than reducing a [V, 3] array over axis 0
         values = {"min": _numbers(columns.min(axis=1).tolist()), "max": _numbers(columns.max(axis=1).tolist()),
                   "extras": json.dumps(json_extras(extras), separators=(",", ":"), sort_keys=True)}
-        values.update((f"t{j}", _numbers(row)) for j, row in enumerate(offsets.tolist()))
+        values.update((f"t{j}", row) for j, row in enumerate(_rows(offsets)))
         parts = self._json_parts
         text = "".join(part if i % 2 == 0 else values[part] for i, part in enumerate(parts))
         return join_chunks(text.encode(), pieces)
+
+    def _inverse_binds(self, offsets: np.ndarray) -> np.ndarray:
+        """What `inverse_bind_matrices` computes, with the world positions as one product."""
+        matrices = self._identity.copy()
+        matrices[:, 12:15] = -(self._ancestry @ offsets)
+        return matrices
 
     def _static(self, start: int, end: int) -> memoryview:
         return memoryview(self.blob)[start:end]

@@ -103,7 +103,7 @@ def _send_glb(request: Request, bodies: BodyService, canon: dict, rig: str, vary
 
 @router.post("/bodies", status_code=201, response_model=BodyResponse, summary="Make a body",
              responses=POST_RESPONSES)
-def create_body(request: Request, bodies: Bodies,
+async def create_body(request: Request, bodies: Bodies,
                 spec: Annotated[BodyRequest, Body(openapi_examples=POST_EXAMPLES)]):
     """Make a body from any subset of measurements (cm, kg). Answers `201` with the body JSON and a
     `Location`, or with `Accept: model/gltf-binary`, `200` with the GLB itself."""
@@ -120,7 +120,7 @@ def create_body(request: Request, bodies: Bodies,
 
 
 @router.get("/bodies/{body_id}.glb", summary="A body as GLB", response_class=Response, responses=GLB_RESPONSES)
-def get_body_glb(
+async def get_body_glb(
     request: Request,
     bodies: Bodies,
     body_id: Annotated[str, ID_PARAM],
@@ -134,7 +134,7 @@ def get_body_glb(
 
 
 @router.get("/bodies/{body_id}", summary="A body", response_model=BodyResponse, responses=GET_RESPONSES)
-def get_body(request: Request, bodies: Bodies, body_id: Annotated[str, ID_PARAM]):
+async def get_body(request: Request, bodies: Bodies, body_id: Annotated[str, ID_PARAM]):
     """The body of an id, recomputed from the id alone when not cached: the same on every replica and
     after restarts (immutable; `If-None-Match` -> 304)."""
     media = _media(request, OUTPUT_FORMATS)

@@ -36,7 +36,7 @@ def problem_doc(slug: str):
 
 @router.get("/healthz", tags=["operations"], response_model=Status, response_model_exclude_none=True,
             summary="Liveness", responses={200: {"content": {JSON: {"example": {"status": "ok"}}}}})
-def healthz():
+async def healthz():
     """The process is up (says nothing about the model: see `/readyz`)."""
     return {"status": "ok"}
 
@@ -44,7 +44,7 @@ def healthz():
 @router.get("/readyz", tags=["operations"], response_model=Status, summary="Readiness",
             responses={200: {"content": {JSON: {"example": {"status": "ready", "model_version": "d84aa883f3df66d8"}}}},
                        **problem_responses(503)})
-def readyz(bodies: Bodies):
+async def readyz(bodies: Bodies):
     """200 once this worker has loaded the model; 503 problem until then (or if loading failed)."""
     return {"status": "ready", "model_version": bodies.require_model().version}
 
