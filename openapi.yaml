@@ -1134,6 +1134,113 @@ paths:
                 instance: /model
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+  /bodies:batch:
+    post:
+      tags:
+      - bodies
+      summary: Make many bodies (NDJSON)
+      description: 'Make 1 to 1,000 bodies (cm, kg) and stream one NDJSON line per item, in order, as
+        each is
+
+        made. Refused items get a problem line; the request itself fails (422) only when malformed.'
+      operationId: create_bodies_bodies_batch_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/BatchRequest'
+            examples:
+              two:
+                summary: Two bodies
+                value:
+                  bodies:
+                  - measurements:
+                      height: 180
+                      weight: 80
+                  - age: 35
+                    measurements:
+                      height: 165
+                      weight: 62
+                    sex: female
+        required: true
+      responses:
+        '200':
+          description: 'One `BatchLine` JSON object per line (`application/x-ndjson`), one per item, in
+            order: `{"index", "body"}` or `{"index", "problem"}`.'
+          content:
+            application/x-ndjson:
+              schema:
+                $ref: '#/components/schemas/BatchLine'
+        '413':
+          description: Request body over 65536 bytes.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/payload-too-large
+                title: Request body too large
+                status: 413
+                detail: request body of 70000 bytes exceeds the limit of 65536 bytes
+                instance: /bodies
+                errors:
+                - field: body
+                  reason: too large
+                  max: 65536
+                  unit: bytes
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '415':
+          description: Request body is not application/json.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/unsupported-media-type
+                title: Unsupported media type
+                status: 415
+                detail: request body must be application/json, got text/plain
+                instance: /bodies
+                errors:
+                - field: Content-Type
+                  reason: unsupported media type
+                  allowed:
+                  - application/json
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: 'Invalid request: out-of-range or unknown measurement, wrong type, NaN/infinity,
+            unknown rig or solver, or (strict) unmet measurements.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-request
+                title: Invalid body request
+                status: 422
+                detail: 'measurements.height: 250.0 cm is outside the valid range'
+                instance: /bodies
+                errors:
+                - field: measurements.height
+                  reason: 250.0 cm is outside the valid range
+                  min: 148.96
+                  max: 190.01
+                  unit: cm
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '503':
+          description: The model is not loaded yet.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/not-ready
+                title: Service not ready
+                status: 503
+                detail: the body model is loading
+                instance: /model
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
 components:
   schemas:
     AgeInfo:
@@ -1156,6 +1263,76 @@ components:
       - min
       - max
       title: AgeInfo
+    BatchLine:
+      properties:
+        index:
+          type: integer
+          title: Index
+          description: Position of the item in `bodies` (0-based).
+        body:
+          anyOf:
+          - $ref: '#/components/schemas/BodyResponse'
+          - type: 'null'
+          description: The body (cm, kg), as `POST /bodies` answers it; its GLB is at `body.links.glb`.
+        problem:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Problem
+          description: 'RFC 9457 problem of an item that was refused (422: outside the ranges, or a strict
+            request not met); the other items still get their bodies.'
+      type: object
+      required:
+      - index
+      title: BatchLine
+      description: 'One line of the NDJSON answer of `POST /bodies:batch`: the item''s body, or its problem.'
+      examples:
+      - body:
+          achieved:
+            height: 180.0
+            weight: 80.0
+          id: b2930484f9c4eyJtIjp7ImhlaWdodCI6MTgwLjB9LCJyIjoiZ2FtZV9lbmdpbmUiLCJzIjoicmVmaW5lIiwidCI6ZmFsc2UsInYiOiJkODRhYTg4M2YzZGY2NmQ4In0
+          links:
+            glb: /bodies/b2930484f9c4eyJtIjp7ImhlaWdodCI6MTgwLjB9LCJyIjoiZ2FtZV9lbmdpbmUiLCJzIjoicmVmaW5lIiwidCI6ZmFsc2UsInYiOiJkODRhYTg4M2YzZGY2NmQ4In0.glb
+            self: /bodies/b2930484f9c4eyJtIjp7ImhlaWdodCI6MTgwLjB9LCJyIjoiZ2FtZV9lbmdpbmUiLCJzIjoicmVmaW5lIiwidCI6ZmFsc2UsInYiOiJkODRhYTg4M2YzZGY2NmQ4In0
+          warnings: []
+        index: 0
+      - index: 1
+        problem:
+          detail: 'measurements.height: 500.0 cm is outside the valid range'
+          errors:
+          - field: measurements.height
+            max: 210.0
+            min: 140.0
+          status: 422
+          type: /problems/invalid-request
+    BatchRequest:
+      properties:
+        bodies:
+          items:
+            $ref: '#/components/schemas/BodyRequest'
+          type: array
+          maxItems: 1000
+          minItems: 1
+          title: Bodies
+          description: 1 to 1000 body requests (cm, kg), answered in order.
+      additionalProperties: false
+      type: object
+      required:
+      - bodies
+      title: BatchRequest
+      description: 'Many bodies in one request (`POST /bodies:batch`): each item is a `POST /bodies` body.'
+      examples:
+      - bodies:
+        - measurements:
+            height: 180
+            weight: 80
+        - age: 35
+          measurements:
+            height: 165
+            weight: 62
+          sex: female
     BodyRequest:
       properties:
         measurements:

@@ -14,7 +14,7 @@ from service.api.logs import configure_logging
 from service.api.middleware import RequestContext
 from service.api.openapi import install_openapi
 from service.api.problems import install_handlers
-from service.api.routers import animations, bodies as body_routes, clips, operations, studio
+from service.api.routers import animations, batch, bodies as body_routes, clips, operations, studio
 from service.motion.library import ClipLibrary
 from service.jobs import JobManager
 from service.settings import Settings
@@ -56,7 +56,7 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     install_handlers(app)
-    for module in (studio, animations, clips, operations, body_routes):  # studio's `/` before operations'
+    for module in (studio, animations, clips, operations, body_routes, batch):  # studio's `/` before operations'
         app.include_router(module.router)
     app.mount(studio.ASSETS_URL, studio.studio_assets(), name="studio-assets")
     install_openapi(app)

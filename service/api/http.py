@@ -11,7 +11,11 @@ MULTIPART = "multipart/form-data"
 PROBLEM_JSON = "application/problem+json"
 IMMUTABLE = "public, max-age=31536000, immutable"
 OUTPUT_FORMATS = (JSON, GLB)  # what the body routes produce
+NDJSON = "application/x-ndjson"
 MAX_BODY_BYTES = 64 * 1024  # request bodies (JSON); larger ones are answered 413
+BATCH_PATH = "/bodies:batch"
+MAX_BATCH_BYTES = 1024 * 1024  # 1,000 body requests of ~1 KB at most
+JSON_BODY_PATHS = ("/bodies", BATCH_PATH)  # POST bodies checked for JSON before routing
 
 
 def _quality(params: list[str]) -> float:
@@ -70,5 +74,6 @@ def etag_matches(if_none_match: str | None, etag: str) -> bool:
     return any((t[2:] if t.startswith("W/") else t) == etag for t in tags)
 
 
-__all__ = ["JSON", "GLB", "MULTIPART", "PROBLEM_JSON", "IMMUTABLE", "OUTPUT_FORMATS", "MAX_BODY_BYTES",
+__all__ = ["JSON", "GLB", "MULTIPART", "PROBLEM_JSON", "NDJSON", "IMMUTABLE", "OUTPUT_FORMATS", "MAX_BODY_BYTES",
+           "BATCH_PATH", "MAX_BATCH_BYTES", "JSON_BODY_PATHS",
            "negotiate", "etag_matches"]

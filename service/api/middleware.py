@@ -13,7 +13,7 @@ from starlette.datastructures import Headers, MutableHeaders
 from starlette.responses import Response
 
 from service.api.routers.animations import request_body_limit
-from service.api.http import JSON, MAX_BODY_BYTES
+from service.api.http import BATCH_PATH, JSON, JSON_BODY_PATHS, MAX_BATCH_BYTES, MAX_BODY_BYTES
 from service.api.logs import log
 from service.api.metrics import Metrics
 from service.api.problems import problem_response
@@ -96,10 +96,10 @@ async def checked_body(scope, receive, headers: Headers, request_id: str):
     method, path = scope.get("method", "GET"), scope.get("path", "")
     if method not in BODY_METHODS:
         return receive
-    post_body = path == "/bodies" and method == "POST"
+    post_body = path in JSON_BODY_PATHS and method == "POST"
     if post_body:
-        scope["route_label"] = "/bodies"  # for the metrics of requests refused before routing
-    limit = request_body_limit(method, path, MAX_BODY_BYTES)
+        scope["route_label"] = path  # for the metrics of requests refused before routing
+    limit = MAX_BATCH_BYTES if path == BATCH_PATH else request_body_limit(method, path, MAX_BODY_BYTES)
     length = headers.get("content-length")
     if length is not None and length.strip().isdigit() and int(length) > limit:
         return _too_large(f"of {int(length)} bytes", limit, path, request_id)

@@ -8,7 +8,7 @@ import copy
 
 from fastapi import FastAPI
 
-from service.api.http import JSON, MAX_BODY_BYTES, OUTPUT_FORMATS, PROBLEM_JSON
+from service.api.http import JSON, MAX_BODY_BYTES, NDJSON, OUTPUT_FORMATS, PROBLEM_JSON
 from service.api.problems import PROBLEM_TYPES, Problem, problem_type
 
 EXAMPLE_REQUEST_ID = "5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a"
@@ -52,15 +52,19 @@ def problem_example(status: int) -> dict:
 
 
 def _as_problems(schema: dict) -> dict:
-    """FastAPI documents every response as JSON: error responses become problem+json, with an example."""
+    """FastAPI documents every response in the route's media type (JSON, or NDJSON for the batch):
+    error responses become problem+json, with an example; a streamed line schema keeps only its
+    `$ref` (FastAPI adds `type: string` beside it)."""
     for item in schema.get("paths", {}).values():
         for operation in item.values():
             for code, response in operation.get("responses", {}).items():
                 content = response.get("content", {})
-                if code.isdigit() and int(code) >= 400 and JSON in content:
-                    entry = content.pop(JSON)
+                if code.isdigit() and int(code) >= 400 and len(content) == 1 and PROBLEM_JSON not in content:
+                    entry = content.pop(next(iter(content)))
                     entry["example"] = problem_example(int(code))
                     content[PROBLEM_JSON] = entry
+                elif NDJSON in content and "$ref" in content[NDJSON].get("schema", {}):
+                    content[NDJSON]["schema"].pop("type", None)
     return schema
 
 

@@ -15,6 +15,7 @@ from service.body.prior import AGE_RANGE, POOLED, SEXES
 from service.rig.rig import RIG_NAMES
 
 MAX_MEASUREMENTS = 64
+MAX_BATCH = 1000  # bodies per `POST /bodies:batch`
 
 RigName = Literal[RIG_NAMES]  # type: ignore[valid-type]
 SolverName = Literal[SOLVERS]  # type: ignore[valid-type]
@@ -152,10 +153,38 @@ class ModelInfo(BaseModel):
     max_request_bytes: int
 
 
+class BatchRequest(BaseModel):
+    """Many bodies in one request (`POST /bodies:batch`): each item is a `POST /bodies` body."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"bodies": [
+        {"measurements": {"height": 180, "weight": 80}}, {"measurements": {"height": 165, "weight": 62},
+                                                           "sex": "female", "age": 35}]}]})
+    bodies: list[BodyRequest] = Field(min_length=1, max_length=MAX_BATCH,
+                                      description=f"1 to {MAX_BATCH} body requests (cm, kg), answered in order.")
+
+
+class BatchLine(BaseModel):
+    """One line of the NDJSON answer of `POST /bodies:batch`: the item's body, or its problem."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"index": 0, "body": {"id": EXAMPLE_ID, "achieved": {"height": 180.0, "weight": 80.0}, "warnings": [],
+                              "links": {"self": f"/bodies/{EXAMPLE_ID}", "glb": f"/bodies/{EXAMPLE_ID}.glb"}}},
+        {"index": 1, "problem": {"type": "/problems/invalid-request", "status": 422,
+                                 "detail": "measurements.height: 500.0 cm is outside the valid range",
+                                 "errors": [{"field": "measurements.height", "min": 140.0, "max": 210.0}]}}]})
+
+    index: int = Field(description="Position of the item in `bodies` (0-based).")
+    body: BodyResponse | None = Field(None, description="The body (cm, kg), as `POST /bodies` answers it; its GLB "
+                                                        "is at `body.links.glb`.")
+    problem: dict | None = Field(None, description="RFC 9457 problem of an item that was refused (422: outside the "
+                                                   "ranges, or a strict request not met); the other items still "
+                                                   "get their bodies.")
+
+
 class Status(BaseModel):
     status: str
     model_version: str | None = None
 
 
 __all__ = ["BodyRequest", "BodyResponse", "Links", "Plausibility", "MeasurementInfo", "ModelInfo", "ConditionsInfo",
-           "SexInfo", "AgeInfo", "Status", "RigName", "SolverName", "SexName", "MAX_MEASUREMENTS"]
+           "SexInfo", "AgeInfo", "Status", "BatchRequest", "BatchLine", "MAX_BATCH", "RigName", "SolverName", "SexName", "MAX_MEASUREMENTS"]

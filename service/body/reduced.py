@@ -63,6 +63,7 @@ class ReducedMeasurements:
                 b = np.einsum("spkc,pk->pcs", basis[:, m.idx], m.w)  # [P, 3, K]
                 self._affine[m.name] = (p0, b, b.reshape(-1, self.k))
         self._girths = self._stack_girths()
+        self._rows = self._stack_rows()
 
     def _stack_girths(self):
         """All girths' ring points projected on their planes, padded to one array, so every girth
@@ -80,6 +81,47 @@ class ReducedMeasurements:
             p0[g] = (gp0 @ m.axes.T)[pad]
             b[g] = np.einsum("pck,ac->pak", gb, m.axes)[pad]
         return [m.name for m in girths], p0, b.reshape(len(girths), size * 2, self.k)
+
+    def _stack_rows(self):
+        """Every vertical and path measurement's affine heights and points as one [R, K] map, so
+        their values for a served body are one product and a few slices (they cost 4x as much one
+        measurement at a time). Returns (r0 [R], map [R, K], plan: (name, kind, row ranges))."""
+        r0, rows, plan, start = [], [], [], 0
+        for m in self.ms.measurements:
+            if m.kind == "vertical":
+                ranges = []
+                for y0, by, extreme in self._affine[m.name]:
+                    r0.append(y0)
+                    rows.append(by)
+                    ranges.append((start, start + len(y0), extreme))
+                    start += len(y0)
+                plan.append((m.name, m.kind, ranges))
+            elif m.kind == "path":
+                p0, b, _ = self._affine[m.name]
+                r0.append(p0.reshape(-1))
+                rows.append(b.reshape(-1, self.k))
+                plan.append((m.name, m.kind, [(start, start + p0.size, None)]))
+                start += p0.size
+        if not plan:
+            return None
+        return np.concatenate(r0), np.ascontiguousarray(np.vstack(rows)), plan
+
+    def _row_values(self, w: np.ndarray) -> dict[str, float]:
+        """Values of the vertical and path measurements (see `_stack_rows`)."""
+        r0, rows, plan = self._rows
+        y = r0 + rows @ w
+        out = {}
+        for name, kind, ranges in plan:
+            if kind == "path":
+                (lo, hi, _), = ranges
+                d = np.diff(y[lo:hi].reshape(-1, 3), axis=0)
+                out[name] = float(np.sqrt(np.einsum("ij,ij->i", d, d)).sum() * M.M_TO_CM)
+                continue
+            (t0, t1, top_extreme), (b0, b1, bottom_extreme) = ranges
+            top = y[t0:t1].max() if top_extreme else y[t0]
+            bottom = y[b0:b1].min() if bottom_extreme else y[b0]
+            out[name] = float((top - bottom) * M.M_TO_CM)
+        return out
 
     @staticmethod
     def _vertical_row(mean: np.ndarray, basis: np.ndarray, idx: np.ndarray, w: np.ndarray, top: bool):
@@ -153,6 +195,8 @@ class ReducedMeasurements:
             names, p0, b = self._girths
             p2 = p0 + (b @ w).reshape(p0.shape)
             out.update(zip(names, (M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM).tolist()))
+        if self._rows is not None:
+            out.update(self._row_values(w))
         for name in self.ms.names:
             if name not in out:
                 out[name] = self.value(name, w)

@@ -52,7 +52,7 @@ def test_document_independent_of_model(served, small_model_dir, tmp_path):
 
 def test_every_route_documented_with_examples(served):
     paths = served["paths"]
-    assert set(paths) == {"/healthz", "/readyz", "/metrics", "/model", "/bodies", "/bodies/{body_id}",
+    assert set(paths) == {"/healthz", "/readyz", "/metrics", "/model", "/bodies", "/bodies:batch", "/bodies/{body_id}",
                           "/bodies/{body_id}.glb", "/bodies/{body_id}/animations", "/jobs/{job_id}",
                           "/animations/{anim_id}.glb", "/animations/{anim_id}.npz", "/clips", "/clips/{clip_id}.bvh"}
     schemas = served["components"]["schemas"]
