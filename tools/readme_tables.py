@@ -54,7 +54,8 @@ def accuracy_table(report: dict) -> str:
 
 
 def _latency(figure: dict) -> str:
-    return f"median {figure['median_ms']:.2f} ms, p99 {figure['p99_ms']:.2f} ms, n = {figure['n']}"
+    p90 = f", p90 {figure['p90_ms']:.2f}" if "p90_ms" in figure else ""
+    return f"median {figure['median_ms']:.2f} ms{p90}, p99 {figure['p99_ms']:.2f} ms, n = {figure['n']}"
 
 
 def _load_row(figure: dict) -> str:
@@ -67,21 +68,38 @@ def performance_table(bench: dict) -> str:
     if pop:
         rows.append((f"population of {pop['bodies']:,} bodies + PCA",
                      f"{pop['total_s']:.0f} s, peak {pop['peak_rss_gib']:.1f} GiB"))
-    body = bench.get("in_process", {}).get("body_refine_decode_glb")
-    if body:
-        rows.append(("one body in process (refine + decode + GLB bytes), one core", _latency(body)))
+    in_process = bench.get("in_process", {})
+    for key, label in (("fresh_glb", "GLB"), ("fresh_json", "JSON")):
+        if key in in_process:
+            rows.append((f"fresh body in process, all the HTTP path computes ({label}), one core",
+                         _latency(in_process[key])))
     http = bench.get("http", {})
+    for key, label in (("httpx_post_glb_w1_c1", "GLB"), ("httpx_post_json_w1_c1", "JSON")):
+        if key in http:
+            rows.append((f"`POST /bodies` -> {label}, fresh bodies, httpx client, 1 worker, concurrency 1",
+                         _latency(http[key])))
+    if "post_json_w1_c1" in http:
+        rows.append(("`POST /bodies` -> JSON, fresh bodies, socket client, 1 worker, concurrency 1",
+                     _load_row(http["post_json_w1_c1"])))
     for workers in (1, 2):
         for concurrency in (1, 8):
             figure = http.get(f"post_glb_w{workers}_c{concurrency}")
             if figure:
-                rows.append((f"`POST /bodies` -> GLB, {workers} worker(s), concurrency {concurrency}", _load_row(figure)))
+                rows.append((f"`POST /bodies` -> GLB, fresh bodies, socket client, {workers} worker(s), "
+                             f"concurrency {concurrency}", _load_row(figure)))
+        if workers == 1 and "post_glb_cache_hit_w1_c1" in http:
+            rows.append(("`POST /bodies` -> GLB, the same body again (cache hit), 1 worker, concurrency 1",
+                         _load_row(http["post_glb_cache_hit_w1_c1"])))
         cached = http.get(f"get_glb_304_w{workers}_c8")
         if cached:
             rows.append((f"cached `GET /bodies/{{id}}.glb` (304), {workers} worker(s), concurrency 8", _load_row(cached)))
         rss = http.get(f"worker_rss_mib_w{workers}")
         if rss:
             rows.append((f"resident memory per serving process, {workers} worker(s)", ", ".join(f"{r:.0f} MiB" for r in rss)))
+    batch = http.get("batch_w2")
+    if batch:
+        rows.append((f"`POST /bodies:batch`, {batch['clients']} clients x batches of {batch['batch']}, 2 workers",
+                     f"{batch['bodies_per_s']:,.0f} bodies/s ({batch['bodies']:,} bodies, {batch['errors']} errors)"))
     motion = bench.get("motion", {})
     parse = motion.get("parse_100k_frames")
     if parse:
@@ -97,6 +115,11 @@ def performance_table(bench: dict) -> str:
                      f"median {job['median_s']:.2f} s (runs: {', '.join(f'{r:.2f}' for r in job['runs_s'])} s)"))
     machine = bench.get("machine", {})
     lines = ["| figure | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
+    profile = in_process.get("profile_fresh_glb")
+    if profile:
+        lines += ["", "Where a fresh `POST /bodies` -> GLB request's time goes (medians, ms; the last row is the "
+                  "httpx figure minus the in-process one):", "", "| stage | ms |", "|---|---|"]
+        lines += [f"| {stage} | {ms:.3f} |" for stage, ms in profile.items()]
     lines += ["", f"Measured on {machine.get('cpus', '?')} CPUs, Python {machine.get('python', '?')}; "
               "the load client runs on the same cores as the server."]
     return "\n".join(lines)

@@ -19,7 +19,7 @@ from service.gltf.patch import SkinnedGlbTemplate
 from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
 from service.rig.rig import Rig, load_rig
 
-__all__ = ["body_mesh", "body_glb", "vertex_normals", "incidence_matrix"]
+__all__ = ["body_mesh", "body_glb", "vertex_normals", "normals_of_columns", "incidence_matrix"]
 
 
 def incidence_matrix(faces: np.ndarray, vertex_count: int) -> sp.csr_matrix:
@@ -43,13 +43,20 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_ma
     faces = np.asarray(faces)
     # float32 gathers: normals are written as float32 anyway, and this halves the memory traffic.
     columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).T)  # [3, V]: per-axis gathers
-    corners = columns.take(np.ascontiguousarray(faces.T), axis=1)  # [axis, corner, face]: one gather
-    if faces.shape[1] == 4:
+    if incidence is None:
+        incidence = incidence_matrix(faces, columns.shape[1])
+    return normals_of_columns(columns, np.ascontiguousarray(faces.T), incidence).T
+
+
+def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, incidence: sp.csr_matrix) -> np.ndarray:
+    """`vertex_normals` on vertex columns [3, V] float32 and faces transposed [3 or 4, F]: unit
+    normals [3, V]. The hot path's form (the server keeps `faces_t` and takes the columns as they
+    are decoded)."""
+    corners = columns.take(faces_t, axis=1)  # [axis, corner, face]: one gather
+    if faces_t.shape[0] == 4:
         u, v = corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 1]
     else:
         u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    if incidence is None:
-        incidence = incidence_matrix(faces, columns.shape[1])
     # Per axis: contiguous rows, and three sparse mat-vecs take half the time of one product with
     # a [F, 3] block (measured).
     normals = np.stack([incidence @ (u[1] * v[2] - u[2] * v[1]), incidence @ (u[2] * v[0] - u[0] * v[2]),
@@ -59,7 +66,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_ma
     normals /= np.maximum(length, 1e-30)
     if degenerate.any():
         normals[:, degenerate] = np.array([[0.0], [1.0], [0.0]], dtype=normals.dtype)
-    return normals.T
+    return normals
 
 
 @lru_cache(maxsize=None)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.assembly.body_glb import _body_incidence, _template, vertex_normals
+from service.assembly.body_glb import _body_incidence, _template, normals_of_columns
 from service.body.assets import TOTAL_VERTEX_COUNT
 from service.body.template import load_template
 from service.rig.rig import Rig, load_rig
@@ -38,25 +38,39 @@ class ShapeGlb:
         split = template.split_vertex
         k = basis.shape[0]
         mean3, basis3 = mean.reshape(TOTAL_VERTEX_COUNT, 3), basis.reshape(k, TOTAL_VERTEX_COUNT, 3)
-        self._mean = np.ascontiguousarray(mean3[split].reshape(-1), dtype=np.float32)
-        self._basis = np.ascontiguousarray(basis3[:, split].reshape(k, -1), dtype=np.float32)
+        # Decoded as columns [3, S] (x, y, z rows): the normals gather per axis from contiguous rows.
+        self._mean = np.ascontiguousarray(mean3[split].T.reshape(-1), dtype=np.float32)
+        self._basis = np.ascontiguousarray(basis3[:, split].transpose(0, 2, 1).reshape(k, -1), dtype=np.float32)
         self._heads0 = self.rig.heads(mean3)  # [J, 3]: heads are linear in the vertices
         self._heads = self.rig.heads(basis3).reshape(k, -1)  # [K, J*3] (floor rows are 0)
         first = np.zeros(TOTAL_VERTEX_COUNT, dtype=np.int64)
         first[split[::-1]] = np.arange(len(split))[::-1]  # the first split copy of each vertex
-        self._quads = first[template.quads].astype(np.int32)
+        self._faces_t = np.ascontiguousarray(first[template.quads].T, dtype=np.int32)  # [4, F] split indices
         self._incidence = _body_incidence()[split]  # [S, F]: split rows, original faces
         self._glb = _template(self.rig)
 
+    def columns(self, weights: np.ndarray) -> np.ndarray:
+        """Vertex positions [3, S] float32 (x, y, z rows, split order) of weights [K]."""
+        return (self._mean + np.asarray(weights).astype(np.float32) @ self._basis).reshape(3, -1)
+
+    def normals(self, columns: np.ndarray) -> np.ndarray:
+        """Unit smoothed normals [3, S] float32 of positions [3, S]."""
+        return normals_of_columns(columns, self._faces_t, self._incidence)
+
+    def heads(self, weights: np.ndarray) -> np.ndarray:
+        """Joint heads [J, 3] (metres) of weights [K]."""
+        return (self._heads0.reshape(-1) + np.asarray(weights, dtype=np.float64) @ self._heads).reshape(-1, 3)
+
     def arrays(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(positions [S, 3] float32, unit normals [S, 3] float32, joint heads [J, 3]) of weights [K]."""
-        w = np.asarray(weights, dtype=np.float64)
-        positions = (self._mean + w.astype(np.float32) @ self._basis).reshape(-1, 3)
-        normals = vertex_normals(positions, self._quads, self._incidence)
-        heads = (self._heads0.reshape(-1) + w @ self._heads).reshape(-1, 3)
-        return positions, normals, heads
+        """(positions [S, 3], unit normals [S, 3], joint heads [J, 3]) of weights [K]."""
+        columns = self.columns(weights)
+        return columns.T, self.normals(columns).T, self.heads(weights)
+
+    def render(self, columns: np.ndarray, normals: np.ndarray, heads: np.ndarray, extras: dict | None) -> bytes:
+        """The GLB of positions and normals [3, S] and joint heads [J, 3]."""
+        return self._glb.render(columns.T, normals.T, heads, extras)
 
     def glb(self, weights: np.ndarray, extras: dict | None = None) -> bytes:
         """The static rigged GLB of weights [K], byte for byte the structure `body_glb` writes."""
-        positions, normals, heads = self.arrays(weights)
-        return self._glb.render(positions, normals, heads, extras)
+        columns = self.columns(weights)
+        return self.render(columns, self.normals(columns), self.heads(weights), extras)

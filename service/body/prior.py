@@ -34,12 +34,17 @@ class Prior:
     name: str
     mean: np.ndarray  # [K]
     chol: np.ndarray  # [K, K] lower-triangular
+    identity: bool = False  # mean 0, chol I (the pooled prior): whitening is a no-op, skipped
 
     def whiten(self, w: np.ndarray) -> np.ndarray:
-        return solve_triangular(self.chol, w - self.mean, lower=True)
+        return w.copy() if self.identity else solve_triangular(self.chol, w - self.mean, lower=True)
 
     def colour(self, u: np.ndarray) -> np.ndarray:
-        return self.mean + self.chol @ u
+        return u.copy() if self.identity else self.mean + self.chol @ u
+
+    def colour_rows(self, jac: np.ndarray) -> np.ndarray:
+        """jac @ chol: a Jacobian in the weights [M, K] as one in the whitened coordinates."""
+        return jac if self.identity else jac @ self.chol
 
     def mahalanobis(self, w: np.ndarray) -> float:
         return float(np.linalg.norm(self.whiten(w)))
@@ -47,7 +52,7 @@ class Prior:
 
 def pooled_prior(k: int) -> Prior:
     """The prior of a request without sex or age: N(0, I), the shape space itself."""
-    return Prior(POOLED, np.zeros(k), np.eye(k))
+    return Prior(POOLED, np.zeros(k), np.eye(k), identity=True)
 
 
 @dataclass(frozen=True)

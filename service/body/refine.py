@@ -69,7 +69,7 @@ def refine(reduced: ReducedMeasurements, targets: dict[str, float], start: np.nd
         r = t - m
         if np.all(np.abs(r) < tol * 1e-3):
             break
-        js, rs = (jac @ prior.chol) / tol[:, None], r / tol  # equalise cm and kg rows
+        js, rs = prior.colour_rows(jac) / tol[:, None], r / tol  # equalise cm and kg rows
         gram = js @ js.T
         mu = 1e-9 * np.trace(gram) / len(gram)
         u_new = js.T @ np.linalg.solve(gram + mu * np.eye(len(gram)), rs + js @ u)

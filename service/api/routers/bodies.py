@@ -67,6 +67,13 @@ def _json_etag(content: bytes) -> str:
     return f'"{hashlib.sha256(content).hexdigest()[:32]}"'
 
 
+def json_response(body: dict) -> Response:
+    """The 201 answer of `POST /bodies` as JSON."""
+    content = _json_bytes(body)
+    return Response(content, status_code=201, media_type=JSON,
+                    headers={"Location": body["links"]["self"], "ETag": _json_etag(content)})
+
+
 def _media(request: Request, offered: tuple[str, ...]) -> str:
     """The media type to answer with; ProblemError 406 when Accept allows none of `offered`."""
     media = negotiate(request.headers.get("accept"), offered)
@@ -77,7 +84,7 @@ def _media(request: Request, offered: tuple[str, ...]) -> str:
     return media
 
 
-def _glb_response(data: bytes, etag: str, body: dict, status: int, extra: dict[str, str]) -> Response:
+def glb_response(data: bytes, etag: str, body: dict, status: int, extra: dict[str, str]) -> Response:
     headers = {"ETag": etag, "X-Body-Id": body["id"],
                "X-Body-Achieved": json.dumps(body["achieved"], separators=(",", ":")),
                "Content-Disposition": f'inline; filename="body-{body["id"][:HASH_CHARS]}.glb"', **extra}
@@ -100,7 +107,7 @@ def _send_glb(request: Request, bodies: BodyService, canon: dict, rig: str, vary
         return not_modified  # answered without solving or encoding the body
     data, etag, body = bodies.glb(canon, rig)
     extra = {"Cache-Control": IMMUTABLE, **({"Vary": "Accept"} if vary else {})}
-    return _glb_response(data, etag, body, 200, extra)
+    return glb_response(data, etag, body, 200, extra)
 
 
 @router.post("/bodies", status_code=201, response_model=BodyResponse, summary="Make a body",
@@ -113,12 +120,9 @@ async def create_body(request: Request, bodies: Bodies,
     canon = bodies.canonical(spec.measurements, spec.rig, spec.solver, spec.strict, spec.sex, spec.age)
     if media == GLB:
         data, etag, body = bodies.glb(canon, spec.rig)
-        return _glb_response(data, etag, body, 200, {"Content-Location": body["links"]["glb"],
+        return glb_response(data, etag, body, 200, {"Content-Location": body["links"]["glb"],
                                                      "Location": body["links"]["self"]})
-    body, _ = bodies.body(canon)
-    content = _json_bytes(body)
-    return Response(content, status_code=201, media_type=JSON,
-                    headers={"Location": body["links"]["self"], "ETag": _json_etag(content)})
+    return json_response(bodies.body(canon)[0])
 
 
 @router.get("/bodies/{body_id}.glb", summary="A body as GLB", response_class=Response, responses=GLB_RESPONSES)

@@ -1,0 +1,107 @@
+"""In-process body benchmark (section `in_process`): what the HTTP path computes, without HTTP.
+
+`fresh_glb` / `fresh_json` run, per distinct request, exactly the route's work: parse and validate
+the JSON body, canonicalise it into the body id, solve (start, Gauss-Newton, achieved
+measurements, report), and for a GLB the mesh, the GLB with its extras, the ETag and the response
+headers; for JSON the serialised body and its ETag. `profile` splits a fresh GLB request into
+those stages with the same functions; the HTTP figures of `bench/http.py` minus these give what
+routing, sending and the client cost. One core (BLAS limited to one thread), as a server worker.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from bench.http import fresh_bodies, stats
+
+GLB_HEADERS = {"Content-Location": "/", "Location": "/"}
+
+
+def bench_in_process(model_path: str, runs: int = 1000) -> dict:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        service = _service(model_path)
+        return {"fresh_glb": _route_runs(service, runs, glb=True, seed=1),
+                "fresh_json": _route_runs(service, runs, glb=False, seed=2),
+                "profile_fresh_glb": _profile(service, runs, seed=3)}
+
+
+def _service(model_path: str):
+    from service.api.body_service import BodyService
+
+    service = BodyService(model_path)
+    service.load()
+    return service
+
+
+def _route_runs(service, runs: int, glb: bool, seed: int) -> dict:
+    from service.api.routers.bodies import glb_response, json_response
+    from service.api.schemas import BodyRequest
+
+    times = []
+    for body in fresh_bodies(seed, runs + 20):
+        raw = json.dumps(body).encode()
+        start = time.perf_counter()
+        spec = BodyRequest.model_validate_json(raw)
+        canon = service.canonical(spec.measurements, spec.rig, spec.solver, spec.strict, spec.sex, spec.age)
+        if glb:
+            data, etag, doc = service.glb(canon, spec.rig)
+            glb_response(data, etag, doc, 200, GLB_HEADERS)
+        else:
+            json_response(service.body(canon)[0])
+        times.append(time.perf_counter() - start)
+    return stats(times[20:])
+
+
+def _profile(service, runs: int, seed: int) -> dict:
+    """Median ms of each stage of a fresh GLB request, and their sum."""
+    from service.api.body_ids import encode_id
+    from service.api.body_service import glb_etag
+    from service.api.schemas import BodyRequest
+    from service.body.refine import refine
+
+    model, exporter = service.model, service._exporter("game_engine")
+    stages: dict[str, list[float]] = {k: [] for k in (
+        "parse + validate JSON", "canonical request + id", "ranges", "start (forest / conditional)",
+        "Gauss-Newton iterations", "achieved measurements", "report", "decode (positions)", "normals + joints",
+        "GLB (patched template + extras)", "ETag + headers")}
+    for body in fresh_bodies(seed, runs):
+        t = [time.perf_counter()]
+        spec = BodyRequest.model_validate_json(json.dumps(body))
+        t.append(time.perf_counter())
+        canon = service.canonical(spec.measurements, spec.rig, spec.solver, spec.strict)
+        body_id = encode_id(canon)
+        t.append(time.perf_counter())
+        model.validate(canon["m"])
+        t.append(time.perf_counter())
+        start = model.regress("forest", canon["m"])
+        start = model.conditional_start(canon["m"]) if start is None else start
+        t.append(time.perf_counter())
+        sol = refine(model.reduced, canon["m"], start, model.plausible())
+        t.append(time.perf_counter())
+        model.reduced.values(sol.weights)  # refine computed these too: subtracted from its stage below
+        t.append(time.perf_counter())
+        report = sol.report(canon["m"])
+        t.append(time.perf_counter())
+        columns = exporter.columns(sol.weights)
+        t.append(time.perf_counter())
+        normals = exporter.normals(columns)
+        heads = exporter.heads(sol.weights)
+        t.append(time.perf_counter())
+        exporter.render(columns, normals, heads, {"semantic_bodies": {"id": body_id, **report}})
+        t.append(time.perf_counter())
+        glb_etag(body_id, "game_engine"), json.dumps(report["achieved"], separators=(",", ":"))
+        t.append(time.perf_counter())
+        for name, a, b in zip(stages, t[:-1], t[1:]):
+            stages[name].append(b - a)
+    out = {name: float(np.median(v) * 1e3) for name, v in stages.items()}
+    out["Gauss-Newton iterations"] -= out["achieved measurements"]
+    out["sum of medians"] = sum(out.values())
+    return out
+
+
+__all__ = ["bench_in_process"]
