@@ -23,8 +23,8 @@ GLB_HEADERS = {"Content-Location": "/", "Location": "/"}
 def bench_in_process(model_path: str, runs: int = 1000) -> dict:
     from threadpoolctl import threadpool_limits
 
+    service = _service(model_path)  # first: numpy's and scipy's BLAS are both loaded when limited
     with threadpool_limits(1):
-        service = _service(model_path)
         return {"fresh_glb": _route_runs(service, runs, glb=True, seed=1),
                 "fresh_json": _route_runs(service, runs, glb=False, seed=2),
                 "profile_fresh_glb": _profile(service, runs, seed=3)}

@@ -157,7 +157,7 @@ class BodyService:
                 "links": {"self": f"/bodies/{body_id}", "glb": f"/bodies/{body_id}.glb"}}
         return body, sol.weights.copy()
 
-    def glb(self, canon: dict, rig: str) -> tuple[bytes, str, dict]:
+    def glb(self, canon: dict, rig: str) -> tuple[bytearray, str, dict]:
         """(GLB bytes, ETag, body JSON dict) of a canonical request rigged with `rig`."""
         body, weights = self.body(canon)
         key = (body["id"], rig)

@@ -121,7 +121,7 @@ def body_glb(
     rig: str | Rig = "game_engine",
     extras: dict | None = None,
     animation: Animation | None = None,
-) -> bytes:
+) -> bytes | bytearray:
     """GLB bytes of the skinned body (optionally with one animation clip and scene `extras`).
 
     Deterministic: the same body, rig, extras and animation give byte-identical output.

@@ -66,11 +66,11 @@ class ShapeGlb:
         columns = self.columns(weights)
         return columns.T, self.normals(columns).T, self.heads(weights)
 
-    def render(self, columns: np.ndarray, normals: np.ndarray, heads: np.ndarray, extras: dict | None) -> bytes:
+    def render(self, columns: np.ndarray, normals: np.ndarray, heads: np.ndarray, extras: dict | None) -> bytearray:
         """The GLB of positions and normals [3, S] and joint heads [J, 3]."""
         return self._glb.render(columns.T, normals.T, heads, extras)
 
-    def glb(self, weights: np.ndarray, extras: dict | None = None) -> bytes:
+    def glb(self, weights: np.ndarray, extras: dict | None = None) -> bytearray:
         """The static rigged GLB of weights [K], byte for byte the structure `body_glb` writes."""
         columns = self.columns(weights)
         return self.render(columns, self.normals(columns), self.heads(weights), extras)

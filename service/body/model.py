@@ -6,7 +6,7 @@ Imports neither scikit-learn nor the trainer: everything here is numpy and onnxr
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -22,6 +22,9 @@ from service.body.shape import decode_bodies
 
 SOLVERS = ("refine", "forest", "linear")
 CONDITIONED = "sex_age"  # suffix of the regressors that take sex (1 male, 0 female) and age as extra columns
+
+
+MAX_GAINS = 1024  # cached conditional-start gains (one per distinct set of given measurements)
 
 
 class RequestError(InputRejected):
@@ -42,6 +45,7 @@ class BodyModel:
     stats: dict[str, np.ndarray]
     reduced: ReducedMeasurements
     gaussians: dict[str, JointGaussian]  # pooled and per sex, over (weights, age); empty without labels
+    _gains: dict = field(default_factory=dict, repr=False)  # conditional_start's gain per measurement set
 
     @classmethod
     def load(cls, path: str | Path) -> "BodyModel":
@@ -123,16 +127,24 @@ class BodyModel:
                           age: float | None = None) -> np.ndarray:
         """E[w | the specified measurements (and age)] under the training samples' joint Gaussian:
         the sex's labelled samples when `sex` is given (age is their last measurement column)."""
-        prefix = f"{sex}_" if sex else ""
-        idx = [self.names.index(n) for n in targets]
-        t = list(targets.values())
-        if sex and age is not None:
-            idx.append(len(self.names))
-            t.append(age)
-        cov_mm = self.stats[f"{prefix}cov_mm"][np.ix_(idx, idx)]
-        cov_wm = self.stats[f"{prefix}cov_wm"][:, idx]
-        delta = np.array(t) - self.stats[f"{prefix}mean_m"][idx]
-        return self.stats[f"{prefix}mean_w"] + cov_wm @ np.linalg.solve(cov_mm + 1e-9 * np.eye(len(idx)), delta)
+        mean_w, mean_m, gain = self._conditional_gain(tuple(targets), sex, age is not None)
+        t = list(targets.values()) + ([age] if sex and age is not None else [])
+        return mean_w + gain @ (np.array(t) - mean_m)
+
+    def _conditional_gain(self, names: tuple[str, ...], sex: str | None, with_age: bool):
+        """(mean_w [K], mean_m [M], gain [K, M]) of a set of given measurements: a property of the
+        set, not of the values, so it is solved once per set (requests repeat their sets)."""
+        key = (names, sex, with_age)
+        cached = self._gains.get(key)
+        if cached is None:
+            prefix = f"{sex}_" if sex else ""
+            idx = [self.names.index(n) for n in names] + ([len(self.names)] if sex and with_age else [])
+            cov_mm = self.stats[f"{prefix}cov_mm"][np.ix_(idx, idx)]
+            gain = np.linalg.solve(cov_mm + 1e-9 * np.eye(len(idx)), self.stats[f"{prefix}cov_wm"][:, idx].T).T
+            if len(self._gains) >= MAX_GAINS:  # bounded however many distinct sets clients send
+                self._gains.clear()
+            cached = self._gains[key] = (self.stats[f"{prefix}mean_w"], self.stats[f"{prefix}mean_m"][idx], gain)
+        return cached
 
     def prior(self, sex: str | None = None, age: float | None = None) -> Prior:
         """The plausibility prior of a request: the sex's Gaussian (else the pooled one)

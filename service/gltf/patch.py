@@ -16,8 +16,9 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
+import orjson
 
-from service.gltf.writer import json_extras, rest_offsets
+from service.gltf.writer import rest_offsets
 
 _MAGIC, _VERSION = 0x46546C67, 2
 _JSON, _BIN = 0x4E4F534A, 0x004E4942
@@ -38,27 +39,15 @@ def split_glb(data: bytes) -> tuple[dict, bytes]:
     return doc, data[bin_start + 8 : bin_start + 8 + bin_len]
 
 
-def join_chunks(text: bytes, blob: bytes | list) -> bytes:
-    """GLB bytes of serialised JSON and a BIN chunk given whole or as pieces, joined in one copy
-    (JSON padded with spaces, BIN with zeros)."""
-    pieces = [blob] if isinstance(blob, (bytes, bytearray, memoryview)) else list(blob)
-    length = sum(len(p) for p in pieces)
-    text += b" " * (-len(text) % 4)
-    pad = b"\0" * (-length % 4)
-    total = 12 + 8 + len(text) + 8 + length + len(pad)
-    return b"".join([struct.pack("<III", _MAGIC, _VERSION, total), struct.pack("<II", len(text), _JSON), text,
-                     struct.pack("<II", length + len(pad), _BIN), *pieces, pad])
-
-
 def _numbers(values: list[float]) -> str:
     """A JSON array of floats: float repr is what json.dumps writes, at a tenth of its cost."""
     return "[" + ",".join(map(repr, values)) + "]"
 
 
 def _rows(values: np.ndarray) -> list[str]:
-    """One JSON array per row of a [J, 3] float array: the C encoder formats all rows at once
-    (the same repr per float as `_numbers`, 3x faster for the 53 joints of a rig)."""
-    return ["[" + row + "]" for row in json.dumps(values.tolist(), separators=(",", ":"))[2:-2].split("],[")]
+    """One JSON array per row of a [J, 3] float array: orjson formats all rows at once (shortest
+    round-trip floats, as `_numbers`; 5x faster for the 53 joints of a rig)."""
+    return ["[" + row + "]" for row in orjson.dumps(values.tolist()).decode()[2:-2].split("],[")]
 
 
 def _ancestry(parents: np.ndarray) -> np.ndarray:
@@ -112,33 +101,39 @@ class SkinnedGlbTemplate:
         return re.split(r'"@@([a-z0-9]+)@@"', text)
 
     def render(self, positions: np.ndarray, normals: np.ndarray, joint_positions: np.ndarray,
-               extras: dict | None = None) -> bytes:
-        """GLB of this template with another body: positions and unit normals [V, 3], joint heads [J, 3]."""
-        positions = np.ascontiguousarray(positions, dtype="<f4")
+               extras: dict | None = None) -> bytearray:
+        """GLB of this template with another body: positions and unit normals [V, 3] (any strides),
+        joint heads [J, 3]. Written into one buffer: the template's BIN chunk copied once, the
+        body's arrays cast straight into their slots (no intermediate copies; a bytearray, which
+        is what the server sends)."""
         offsets = rest_offsets(joint_positions, self.parents)
-        arrays = {"POSITION": positions, "NORMAL": np.ascontiguousarray(normals, dtype="<f4"),
-                  "IBM": self._inverse_binds(offsets)}
-        pieces, cursor = [], 0
-        for name, slot in sorted(self.slots.items(), key=lambda kv: kv[1].start):
-            raw = memoryview(arrays[name]).cast("B")  # no copy: joined once below
-            if raw.nbytes != slot.length:
-                raise ValueError(f"{name}: {raw.nbytes} bytes do not fit the template's {slot.length}")
-            pieces += [self._static(cursor, slot.start), raw]
-            cursor = slot.start + slot.length
-        pieces.append(self._static(cursor, len(self.blob)))
-        columns = np.ascontiguousarray(positions.T)  # 25x faster than reducing a [V, 3] array over axis 0
+        text = self._json(positions, offsets, extras)
+        text += b" " * (-len(text) % 4)
+        base = 28 + len(text)
+        out = bytearray(base + len(self.blob))  # the template's BIN chunk is 4-byte aligned already
+        struct.pack_into("<IIIII", out, 0, _MAGIC, _VERSION, len(out), len(text), _JSON)
+        out[20 : 20 + len(text)] = text
+        struct.pack_into("<II", out, base - 8, len(self.blob), _BIN)
+        out[base:] = self.blob
+        for name, values in (("POSITION", positions), ("NORMAL", normals), ("IBM", self._inverse_binds(offsets))):
+            slot = self.slots[name]
+            if np.size(values) * 4 != slot.length:
+                raise ValueError(f"{name}: {np.size(values) * 4} bytes do not fit the template's {slot.length}")
+            view = np.frombuffer(out, dtype="<f4", count=slot.length // 4, offset=base + slot.start)
+            view.reshape(np.shape(values))[...] = values
+        return out
+
+    def _json(self, positions: np.ndarray, offsets: np.ndarray, extras: dict | None) -> bytes:
+        """The JSON chunk: the pre-serialised document with this body's bounds, joints and extras."""
+        columns = np.ascontiguousarray(np.asarray(positions, dtype=np.float32).T)  # per-axis min/max: 25x faster
         values = {"min": _numbers(columns.min(axis=1).tolist()), "max": _numbers(columns.max(axis=1).tolist()),
-                  "extras": json.dumps(json_extras(extras), separators=(",", ":"), sort_keys=True)}
+                  "extras": orjson.dumps(extras or {}, option=orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY).decode()}
         values.update((f"t{j}", row) for j, row in enumerate(_rows(offsets)))
         parts = self._json_parts
-        text = "".join(part if i % 2 == 0 else values[part] for i, part in enumerate(parts))
-        return join_chunks(text.encode(), pieces)
+        return "".join(part if i % 2 == 0 else values[part] for i, part in enumerate(parts)).encode()
 
     def _inverse_binds(self, offsets: np.ndarray) -> np.ndarray:
         """What `inverse_bind_matrices` computes, with the world positions as one product."""
         matrices = self._identity.copy()
         matrices[:, 12:15] = -(self._ancestry @ offsets)
         return matrices
-
-    def _static(self, start: int, end: int) -> memoryview:
-        return memoryview(self.blob)[start:end]

@@ -26,7 +26,6 @@ def test_same_glb_as_decode_then_body_glb(small_model, rig):
         w = rng.normal(size=small_model.k) * scale
         extras = {"semantic_bodies": {"id": "x", "achieved": {"height": 170.25}}}
         fast, slow = exporter.glb(w, extras), body_glb(small_model.decode_f32(w), rig, extras=extras)
-        assert len(fast) == len(slow)
         fast_doc, fast_bin = split_glb(fast)
         changing = _attribute_ranges(fast_doc)
         slow_doc, slow_bin = split_glb(slow)

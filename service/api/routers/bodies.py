@@ -5,7 +5,6 @@ ETags and `Cache-Control: immutable`, and `If-None-Match` gets a 304 without rec
 from __future__ import annotations
 
 import hashlib
-import json
 from typing import Annotated, Any
 
 import orjson
@@ -84,11 +83,11 @@ def _media(request: Request, offered: tuple[str, ...]) -> str:
     return media
 
 
-def glb_response(data: bytes, etag: str, body: dict, status: int, extra: dict[str, str]) -> Response:
-    headers = {"ETag": etag, "X-Body-Id": body["id"],
-               "X-Body-Achieved": json.dumps(body["achieved"], separators=(",", ":")),
+def glb_response(data: bytes | bytearray, etag: str, body: dict, status: int, extra: dict[str, str]) -> Response:
+    """The GLB answer; a bytearray (the patched template's buffer) is sent without a copy."""
+    headers = {"ETag": etag, "X-Body-Id": body["id"], "X-Body-Achieved": orjson.dumps(body["achieved"]).decode(),
                "Content-Disposition": f'inline; filename="body-{body["id"][:HASH_CHARS]}.glb"', **extra}
-    return Response(data, status_code=status, media_type=GLB, headers=headers)
+    return Response(memoryview(data), status_code=status, media_type=GLB, headers=headers)
 
 
 def _not_modified(request: Request, etag: str, vary: bool) -> Response | None:
