@@ -20,6 +20,7 @@ from service.api.metrics import Metrics
 from service.api.problems import ProblemError
 from service.assembly.shape_glb import ShapeGlb
 from service.body.model import SOLVERS, BodyModel, RequestError
+from service.body.refine import Solution
 from service.body.prior import SEXES
 from service.rig.rig import RIG_NAMES
 
@@ -136,14 +137,50 @@ class BodyService:
         self.metrics.body_generated(canon["s"], "json")
         return body, weights
 
+    def bodies(self, canons: list[dict]) -> list[dict | ProblemError]:
+        """Body JSON dicts of many canonical requests, in order (a refused one is its ProblemError);
+        the uncached ones solved together (`BodyModel.solve_batch`: one pass per group of requests
+        that give the same measurements). Solutions are not cached: a batch would flush the cache
+        of the single-body routes."""
+        model = self.require_model()
+        ids = [encode_id(c) for c in canons]
+        out: list[dict | ProblemError | None] = [None] * len(canons)
+        todo: dict[str, list[int]] = {}
+        for i, body_id in enumerate(ids):
+            cached = self.solutions.get(body_id)
+            if cached is not None:
+                out[i] = cached[0]
+            else:
+                todo.setdefault(canons[i]["s"], []).append(i)
+        for solver, members in todo.items():
+            with self.compute_lock:
+                results = model.solve_batch([(canons[i]["m"], canons[i].get("sex"), canons[i].get("age"))
+                                             for i in members], solver)
+            made = 0
+            for i, result in zip(members, results):
+                try:
+                    out[i] = self._body_of(ids[i], canons[i], result)[0]
+                    made += 1
+                except ProblemError as exc:
+                    out[i] = exc
+            self.metrics.body_generated(solver, "json", made)
+        return out
+
     def _solve(self, body_id: str, canon: dict) -> tuple[dict, np.ndarray]:
         model = self.require_model()
-        targets = canon["m"]
         with self.compute_lock:
             try:
-                sol = model.solve(targets, canon["s"], sex=canon.get("sex"), age=canon.get("age"))
+                sol = model.solve(canon["m"], canon["s"], sex=canon.get("sex"), age=canon.get("age"))
             except RequestError as exc:
-                raise ProblemError(422, "invalid-request", str(exc), exc.errors) from None
+                sol = exc
+        return self._body_of(body_id, canon, sol)
+
+    def _body_of(self, body_id: str, canon: dict, sol: Solution | RequestError) -> tuple[dict, np.ndarray]:
+        """(body JSON dict, weights) of a solved canonical request; ProblemError 422 when refused."""
+        model = self.require_model()
+        targets = canon["m"]
+        if isinstance(sol, RequestError):
+            raise ProblemError(422, "invalid-request", str(sol), sol.errors)
         if canon["t"] and sol.unmet:
             raise ProblemError(422, "unmet-measurements",
                                f"strict request: {', '.join(sol.unmet)} cannot be met by a plausible body",

@@ -42,9 +42,9 @@ class Metrics:
             h[-2] += seconds
             h[-1] += 1
 
-    def body_generated(self, solver: str, fmt: str) -> None:
+    def body_generated(self, solver: str, fmt: str, count: int = 1) -> None:
         with self._lock:
-            self.bodies[(solver, fmt)] += 1
+            self.bodies[(solver, fmt)] += count
 
     def cache_lookup(self, hit: bool) -> None:
         with self._lock:

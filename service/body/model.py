@@ -15,9 +15,9 @@ import numpy as np
 from service.errors import InputRejected
 from service.body.forest_runtime import OnnxRegressor
 from service.body.measure import MeasurementSet
-from service.body.prior import SEXES, JointGaussian, Prior, load_gaussians, pooled_prior
+from service.body.prior import POOLED, SEXES, JointGaussian, Prior, load_gaussians, pooled_prior
 from service.body.reduced import ReducedMeasurements
-from service.body.refine import Plausible, Solution, refine
+from service.body.refine import Plausible, Solution, refine_batch
 from service.body.shape import decode_bodies
 
 SOLVERS = ("refine", "forest", "linear")
@@ -114,22 +114,36 @@ class BodyModel:
         """Weights from the forest or linear map of the largest input set whose measurements are
         all given (with sex, the map that also takes sex and age: a missing age is the sex's mean);
         None when no input set is fully given."""
+        out = self.regress_batch(kind, [targets], sex, [age])
+        return None if out is None else out[0]
+
+    def regress_batch(self, kind: str, targets: list[dict[str, float]], sex: str | None,
+                      ages: list[float | None]) -> np.ndarray | None:
+        """`regress` for requests that give the same measurements: one ONNX call, weights [n, K]."""
         for name, inputs in sorted(self.input_sets.items(), key=lambda kv: -len(kv[1])):
-            if all(i in targets for i in inputs):
-                row = [targets[i] for i in inputs]
+            if all(i in targets[0] for i in inputs):
+                rows = np.array([[t[i] for i in inputs] for t in targets])
                 if sex is None:
-                    return self._regressors[f"{kind}:{name}"].predict(np.array([row]))[0]
-                row += [float(sex == "male"), self.gaussians[sex].mean_age if age is None else age]
-                return self._regressors[f"{kind}:{name}_{CONDITIONED}"].predict(np.array([row]))[0]
+                    return self._regressors[f"{kind}:{name}"].predict(rows)
+                mean_age = self.gaussians[sex].mean_age
+                extra = [[float(sex == "male"), mean_age if a is None else a] for a in ages]
+                return self._regressors[f"{kind}:{name}_{CONDITIONED}"].predict(np.hstack([rows, extra]))
         return None
 
     def conditional_start(self, targets: dict[str, float], sex: str | None = None,
                           age: float | None = None) -> np.ndarray:
         """E[w | the specified measurements (and age)] under the training samples' joint Gaussian:
         the sex's labelled samples when `sex` is given (age is their last measurement column)."""
-        mean_w, mean_m, gain = self._conditional_gain(tuple(targets), sex, age is not None)
-        t = list(targets.values()) + ([age] if sex and age is not None else [])
-        return mean_w + gain @ (np.array(t) - mean_m)
+        return self.conditional_starts([targets], sex, [age])[0]
+
+    def conditional_starts(self, targets: list[dict[str, float]], sex: str | None,
+                           ages: list[float | None]) -> np.ndarray:
+        """`conditional_start` of requests that give the same measurements (all with an age, or
+        none): starts [n, K]."""
+        with_age = bool(sex) and ages[0] is not None
+        mean_w, mean_m, gain = self._conditional_gain(tuple(targets[0]), sex, with_age)
+        x = np.array([list(t.values()) + ([a] if with_age else []) for t, a in zip(targets, ages)])
+        return mean_w + (x - mean_m) @ gain.T
 
     def _conditional_gain(self, names: tuple[str, ...], sex: str | None, with_age: bool):
         """(mean_w [K], mean_m [M], gain [K, M]) of a set of given measurements: a property of the
@@ -190,19 +204,53 @@ class BodyModel:
               sex: str | None = None, age: float | None = None) -> Solution:
         """Weights and the measured result for a request (validated against the ranges first,
         unless the caller evaluates held-out bodies that may lie in the outer percentiles)."""
-        if validate:
-            self.validate(targets, sex, age)
-        plausible = self.plausible(sex, age)
+        (out,) = self.solve_batch([(targets, sex, age)], solver, validate)
+        if isinstance(out, RequestError):
+            raise out
+        return out
+
+    def solve_batch(self, requests: list[tuple[dict[str, float], str | None, float | None]],
+                    solver: str = "refine", validate: bool = True) -> list[Solution | RequestError]:
+        """`solve` for many (targets, sex, age) requests, in order; a refused request is its
+        RequestError in the list. Requests that give the same measurements, sex and age-or-not are
+        solved together: one regression call and one batched refinement per group."""
+        out: list[Solution | RequestError | None] = [None] * len(requests)
+        groups: dict[tuple, list[int]] = {}
+        for i, (targets, sex, age) in enumerate(requests):
+            try:
+                if validate:
+                    self.validate(targets, sex, age)
+            except RequestError as exc:
+                out[i] = exc
+                continue
+            groups.setdefault((tuple(targets), sex, age is not None), []).append(i)
+        for (names, sex, _), members in groups.items():
+            for i, result in zip(members, self._solve_group([requests[i] for i in members], names, sex, solver)):
+                out[i] = result
+        return out
+
+    def _solve_group(self, group: list, names: tuple[str, ...], sex: str | None,
+                     solver: str) -> list[Solution] | list[RequestError]:
+        targets, ages = [t for t, _, _ in group], [a for _, _, a in group]
+        plausible = self.plausible(sex, ages[0])  # the conditional covariance is the same for every age
+        means = self._prior_means(sex, ages)
         if solver == "refine":
-            start = self.regress("forest", targets, sex, age) if targets else None
-            if start is None:
-                start = self.conditional_start(targets, sex, age) if targets else plausible.prior.mean
-            return refine(self.reduced, targets, start, plausible, max_iter=12 if targets else 0)
-        weights = self.regress(solver, targets, sex, age)
+            starts = self.regress_batch("forest", targets, sex, ages) if names else None
+            if starts is None:
+                starts = self.conditional_starts(targets, sex, ages) if names else means
+            return refine_batch(self.reduced, targets, starts, plausible, means, max_iter=12 if names else 0)
+        weights = self.regress_batch(solver, targets, sex, ages) if names else None
         if weights is None:
             needed = " or ".join(str(v) for v in self.input_sets.values())
-            raise RequestError([{"field": "measurements", "reason": f"solver '{solver}' needs all of {needed}"}])
-        return refine(self.reduced, targets, weights, plausible, max_iter=0)
+            error = RequestError([{"field": "measurements", "reason": f"solver '{solver}' needs all of {needed}"}])
+            return [error] * len(group)
+        return refine_batch(self.reduced, targets, weights, plausible, means, max_iter=0)
+
+    def _prior_means(self, sex: str | None, ages: list[float | None]) -> np.ndarray:
+        """The prior mean of each request [n, K] (age shifts it; its covariance does not change)."""
+        if sex is None and ages[0] is None:
+            return np.zeros((len(ages), self.k))
+        return self.gaussians[sex or POOLED].conditional_means(ages)
 
     def mean_values(self) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, self.stats["mean_body_m"])}

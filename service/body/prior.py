@@ -39,13 +39,6 @@ class Prior:
     def whiten(self, w: np.ndarray) -> np.ndarray:
         return w.copy() if self.identity else solve_triangular(self.chol, w - self.mean, lower=True)
 
-    def colour(self, u: np.ndarray) -> np.ndarray:
-        return u.copy() if self.identity else self.mean + self.chol @ u
-
-    def colour_rows(self, jac: np.ndarray) -> np.ndarray:
-        """jac @ chol: a Jacobian in the weights [M, K] as one in the whitened coordinates."""
-        return jac if self.identity else jac @ self.chol
-
     def mahalanobis(self, w: np.ndarray) -> float:
         return float(np.linalg.norm(self.whiten(w)))
 
@@ -69,6 +62,13 @@ class JointGaussian:
     @property
     def mean_age(self) -> float:
         return float(self.mean[-1])
+
+    def conditional_means(self, ages: list[float | None]) -> np.ndarray:
+        """The weights' mean [n, K] given each age (all given, or all None: the marginal mean)."""
+        k = self.k
+        if ages[0] is None:
+            return np.tile(self.mean[:k], (len(ages), 1))
+        return self.mean[:k] + np.outer(np.asarray(ages, dtype=float) - self.mean[k], self.cov[:k, k] / self.cov[k, k])
 
     def prior(self, name: str, age: float | None) -> Prior:
         """The weights' Gaussian, conditioned on `age` when given (else marginal)."""

@@ -55,7 +55,9 @@ class ReducedMeasurements:
         for m in ms.measurements:
             if m.kind == "mass":
                 self._mass = mass_poly if mass_poly is not None else volume_polynomial(mean, basis, m.triangles)
-                self._cubic = _symmetric(self._mass[3])
+                k = self.k
+                self._cubic2 = _symmetric(self._mass[3]).reshape(k * k, k)  # S as [K*K, K]: S w is one product
+                self._c2_sym = self._mass[2] + self._mass[2].T
             elif m.kind == "vertical":
                 self._affine[m.name] = [self._vertical_row(mean, basis, m.idx[r], m.w[r], top=r == 0) for r in range(2)]
             else:
@@ -106,21 +108,21 @@ class ReducedMeasurements:
             return None
         return np.concatenate(r0), np.ascontiguousarray(np.vstack(rows)), plan
 
-    def _row_values(self, w: np.ndarray) -> dict[str, float]:
-        """Values of the vertical and path measurements (see `_stack_rows`)."""
+    def _row_values(self, w: np.ndarray) -> dict[str, np.ndarray]:
+        """Values [n] of the vertical and path measurements (see `_stack_rows`) at weights [n, K]."""
         r0, rows, plan = self._rows
-        y = r0 + rows @ w
+        y = r0 + w @ rows.T  # [n, R]
         out = {}
         for name, kind, ranges in plan:
             if kind == "path":
                 (lo, hi, _), = ranges
-                d = np.diff(y[lo:hi].reshape(-1, 3), axis=0)
-                out[name] = float(np.sqrt(np.einsum("ij,ij->i", d, d)).sum() * M.M_TO_CM)
+                d = np.diff(y[:, lo:hi].reshape(len(w), -1, 3), axis=1)
+                out[name] = np.sqrt(np.einsum("npi,npi->np", d, d)).sum(axis=1) * M.M_TO_CM
                 continue
             (t0, t1, top_extreme), (b0, b1, bottom_extreme) = ranges
-            top = y[t0:t1].max() if top_extreme else y[t0]
-            bottom = y[b0:b1].min() if bottom_extreme else y[b0]
-            out[name] = float((top - bottom) * M.M_TO_CM)
+            top = y[:, t0:t1].max(axis=1) if top_extreme else y[:, t0]
+            bottom = y[:, b0:b1].min(axis=1) if bottom_extreme else y[:, b0]
+            out[name] = (top - bottom) * M.M_TO_CM
         return out
 
     @staticmethod
@@ -137,67 +139,79 @@ class ReducedMeasurements:
         keep = idx[y.max() - y < EXTREME_BAND] if top else idx[y - y.min() < EXTREME_BAND]
         return mean[keep, 1], np.ascontiguousarray(basis[:, keep, 1].T), True
 
-    def _mass_value_and_grad(self, w: np.ndarray) -> tuple[float, np.ndarray]:
-        """Mass and its gradient from the symmetrised cubic term: one contraction S w instead of
-        three einsums over c3 (the cubic part of the gradient is 3 S[w, w])."""
+    # Every evaluation is batched over bodies: weights W [n, K]. One body is n = 1 (same cost), a
+    # batch of the `POST /bodies:batch` route is one pass per step instead of n.
+
+    def _mass_batch(self, w: np.ndarray, grad: bool):
+        """Mass [n] (and gradient [n, K]) from the symmetrised cubic term: one contraction S w instead
+        of three einsums over c3 (the cubic part of the gradient is 3 S[w, w])."""
         c0, c1, c2, _ = self._mass
-        sww = (self._cubic @ w) @ w  # [K]
-        value = c0 + c1 @ w + w @ c2 @ w + w @ sww
-        return float(value), c1 + (c2 + c2.T) @ w + 3.0 * sww
+        k = self.k
+        sww = ((w @ self._cubic2.T).reshape(-1, k, k) @ w[..., None])[..., 0]  # [n, K]: S[w, w]
+        value = c0 + w @ c1 + ((w @ c2 + sww) * w).sum(axis=1)
+        return (value, c1 + w @ self._c2_sym + 3.0 * sww) if grad else (value, None)
 
-    def _points(self, m: Measurement, w: np.ndarray) -> np.ndarray:
-        p0, b, _ = self._affine[m.name]
-        return p0 + b @ w
+    def _points_batch(self, name: str, w: np.ndarray) -> np.ndarray:
+        p0, _, flat_b = self._affine[name]
+        return p0 + (w @ flat_b.T).reshape(len(w), *p0.shape)  # [n, P, 3]
 
-    def value_and_grad(self, name: str, w: np.ndarray) -> tuple[float, np.ndarray]:
+    def _vertical_batch(self, name: str, w: np.ndarray, grad: bool):
+        ends, grads = [], []
+        for row, (pick, extreme_of) in enumerate(((np.argmax, np.max), (np.argmin, np.min))):
+            y0, by, extreme = self._affine[name][row]
+            ys = y0 + w @ by.T  # [n, C]
+            ends.append(extreme_of(ys, axis=1) if extreme else ys[:, 0])
+            if grad:
+                grads.append(by[pick(ys, axis=1)] if extreme else np.broadcast_to(by[0], w.shape))
+        value = (ends[0] - ends[1]) * M.M_TO_CM
+        return value, ((grads[0] - grads[1]) * M.M_TO_CM if grad else None)
+
+    def value_and_grad_batch(self, name: str, w: np.ndarray, grad: bool = True):
+        """Values [n] and (unless `grad` is False: None) Jacobian rows [n, K] of one measurement."""
         m = self.ms[name]
         if m.kind == "mass":
-            return self._mass_value_and_grad(w)
+            return self._mass_batch(w, grad)
         if m.kind == "vertical":
-            ends, grads = [], []
-            for row, pick in enumerate((np.argmax, np.argmin)):
-                y0, by, extreme = self._affine[name][row]
-                ys = y0 + by @ w
-                j = pick(ys) if extreme else 0
-                ends.append(ys[j])
-                grads.append(by[j])
-            return float((ends[0] - ends[1]) * M.M_TO_CM), (grads[0] - grads[1]) * M.M_TO_CM
-        p = self._points(m, w)
-        _, _, flat_b = self._affine[name]
+            return self._vertical_batch(name, w, grad)
+        p = self._points_batch(name, w)
+        flat_b = self._affine[name][2]
         if m.kind == "girth":
-            perimeter, g2 = M.hull_perimeter(p @ m.axes.T)
-            return float(perimeter * M.M_TO_CM), ((g2 @ m.axes).reshape(-1) @ flat_b) * M.M_TO_CM
+            p2 = p @ m.axes.T
+            if not grad:  # the value alone: the gradient is the costly part of a girth
+                return M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM, None
+            perimeter, g2 = M.hull_perimeter(p2)
+            return perimeter * M.M_TO_CM, ((g2 @ m.axes).reshape(len(w), -1) @ flat_b) * M.M_TO_CM
         length, gp = M.polyline_length(p)
-        return float(length * M.M_TO_CM), (gp.reshape(-1) @ flat_b) * M.M_TO_CM
+        return length * M.M_TO_CM, (gp.reshape(len(w), -1) @ flat_b) * M.M_TO_CM
+
+    def evaluate_batch(self, w: np.ndarray, names: list[str], grad: bool = True):
+        """Values [n, M] and Jacobians [n, M, K] (None without `grad`) of `names` at weights [n, K]."""
+        out = [self.value_and_grad_batch(n, w, grad) for n in names]
+        values = np.stack([v for v, _ in out], axis=1) if out else np.zeros((len(w), 0))
+        if not grad:
+            return values, None
+        return values, (np.stack([g for _, g in out], axis=1) if out else np.zeros((len(w), 0, self.k)))
 
     def evaluate(self, w: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        out = [self.value_and_grad(n, w) for n in names]
-        return np.array([v for v, _ in out]), np.stack([g for _, g in out]) if out else np.zeros((0, self.k))
+        """Values [M] and Jacobian [M, K] of one body's weights [K]."""
+        values, jac = self.evaluate_batch(w[None], names)
+        return values[0], jac[0]
 
-    def evaluate_values(self, w: np.ndarray, names: list[str]) -> np.ndarray:
-        """Values [M] of `names` at w, without their Jacobian (a girth's value costs half its gradient)."""
-        return np.array([self.value(n, w) for n in names])
-
-    def value(self, name: str, w: np.ndarray) -> float:
-        """The value alone: girths skip their gradient, the costly part."""
-        m = self.ms[name]
-        if m.kind == "girth":
-            p2 = self._points(m, w) @ m.axes.T
-            return float(M._hull_edges(p2)[3].sum() * M.M_TO_CM)
-        if m.kind == "mass":
-            c0, c1, c2, _ = self._mass
-            return float(c0 + c1 @ w + w @ (c2 + self._cubic @ w) @ w)
-        return self.value_and_grad(name, w)[0]
-
-    def values(self, w: np.ndarray) -> dict[str, float]:
+    def values_batch(self, w: np.ndarray) -> np.ndarray:
+        """Every measurement [n, M_all] (in `ms.names` order) of weights [n, K]."""
+        n = len(w)
         out = {}
         if self._girths is not None:
             names, p0, b = self._girths
-            p2 = p0 + (b @ w).reshape(p0.shape)
-            out.update(zip(names, (M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM).tolist()))
+            p2 = p0 + (w @ b.reshape(-1, self.k).T).reshape(n, *p0.shape)  # [n, G, P, 2]
+            out.update(zip(names, (M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM).T))
         if self._rows is not None:
             out.update(self._row_values(w))
         for name in self.ms.names:
             if name not in out:
-                out[name] = self.value(name, w)
-        return {n: out[n] for n in self.ms.names}
+                out[name] = self.value_and_grad_batch(name, w, grad=False)[0]
+        return np.stack([out[n] for n in self.ms.names], axis=1)
+
+    def values(self, w: np.ndarray) -> dict[str, float]:
+        """Every measurement of one body's weights [K], by name."""
+        return dict(zip(self.ms.names, self.values_batch(w[None])[0].tolist()))

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from service.body.prior import Prior
 from service.body.reduced import ReducedMeasurements
@@ -58,39 +59,86 @@ class Plausible:
 def refine(reduced: ReducedMeasurements, targets: dict[str, float], start: np.ndarray, plausible: Plausible,
            max_iter: int = 12) -> Solution:
     """Weights meeting `targets` (names -> cm/kg) from `start`, in the reduced (weight-space) form."""
-    names = list(targets)
+    return refine_batch(reduced, [targets], start[None], plausible, max_iter=max_iter)[0]
+
+
+def refine_batch(reduced: ReducedMeasurements, targets: list[dict[str, float]], starts: np.ndarray,
+                 plausible: Plausible, means: np.ndarray | None = None, max_iter: int = 12) -> list[Solution]:
+    """`refine` for n requests of the same measurements at once: targets (n dicts, same keys),
+    starts [n, K], one prior (its covariance; `means` [n, K] replaces its mean per request, as an
+    age-conditioned prior's does). Each request stops on its own test; the batch runs until all do."""
+    names = list(targets[0])
     prior = plausible.prior
-    t = np.array([targets[n] for n in names])
+    means = np.broadcast_to(prior.mean, starts.shape) if means is None else means
+    t = np.array([[request[n] for n in names] for request in targets]).reshape(len(targets), len(names))
     tol = np.array([TOLERANCE[reduced.ms[n].unit] for n in names])
-    u = prior.whiten(start.astype(np.float64))
-    m, jac = reduced.evaluate(prior.colour(u), names) if max_iter else (None, None)
-    it = 0
-    for it in range(1, max_iter + 1):
-        r = t - m
-        if np.all(np.abs(r) < tol * 1e-3):
-            break
-        js, rs = prior.colour_rows(jac) / tol[:, None], r / tol  # equalise cm and kg rows
-        gram = js @ js.T
-        mu = 1e-9 * np.trace(gram) / len(gram)
-        u_new = js.T @ np.linalg.solve(gram + mu * np.eye(len(gram)), rs + js @ u)
-        norm = np.linalg.norm(u_new)
-        if norm > plausible.radius:
-            u_new *= plausible.radius / norm
-        done = np.max(np.abs(u_new - u)) < 1e-9
-        u = u_new
-        if done:
-            break
+    u = _whiten(prior, starts.astype(np.float64) - means)
+    iterations = np.zeros(len(t), dtype=int)
+    if max_iter:
+        _iterate(reduced, names, t, tol, u, means, plausible, max_iter, iterations)
+    w = means + _colour(prior, u)
+    achieved = reduced.values_batch(w)
+    return [_solution(reduced, names, targets[i], w[i], achieved[i], u[i], iterations[i], plausible, tol)
+            for i in range(len(t))]
+
+
+def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol: np.ndarray, u: np.ndarray,
+             means: np.ndarray, plausible: Plausible, max_iter: int, iterations: np.ndarray) -> None:
+    """Gauss-Newton steps on the rows of u [n, K] in place until each request's residuals are below
+    tol / 1000 or its step vanishes."""
+    prior = plausible.prior
+    active = np.arange(len(u))
+    m, jac = reduced.evaluate_batch(means + _colour(prior, u), names)
+    for _ in range(max_iter):
+        r = t[active] - m
+        left = ~np.all(np.abs(r) < tol * 1e-3, axis=1)
+        active, r, jac = active[left], r[left], jac[left]
+        if not len(active):
+            return
+        iterations[active] += 1
+        js, rs = _colour_rows(prior, jac) / tol[:, None], r / tol  # equalise cm and kg rows
+        gram = js @ js.transpose(0, 2, 1)
+        mu = 1e-9 * np.trace(gram, axis1=1, axis2=2) / gram.shape[1]
+        rhs = rs[..., None] + js @ u[active][..., None]  # [n, M, 1]
+        lam = np.linalg.solve(gram + mu[:, None, None] * np.eye(gram.shape[1]), rhs)
+        u_new = (js.transpose(0, 2, 1) @ lam)[..., 0]
+        norm = np.linalg.norm(u_new, axis=1)
+        u_new *= np.minimum(1.0, plausible.radius / np.maximum(norm, 1e-300))[:, None]
+        moving = np.max(np.abs(u_new - u[active]), axis=1) >= 1e-9
+        u[active] = u_new
+        active = active[moving]
+        if not len(active):
+            return
         # Converged steps end on a check, not a step: the values alone (no gradient) decide it.
-        m = reduced.evaluate_values(prior.colour(u), names)
-        if np.all(np.abs(t - m) < tol * 1e-3):
-            break
-        m, jac = reduced.evaluate(prior.colour(u), names)
-    w = prior.colour(u)
-    achieved = reduced.values(w)
+        w = means[active] + _colour(prior, u[active])
+        m, _ = reduced.evaluate_batch(w, names, grad=False)
+        left = ~np.all(np.abs(t[active] - m) < tol * 1e-3, axis=1)
+        active = active[left]
+        if not len(active):
+            return
+        m, jac = reduced.evaluate_batch(w[left], names)
+
+
+def _whiten(prior: Prior, centred: np.ndarray) -> np.ndarray:
+    return centred.copy() if prior.identity else solve_triangular(prior.chol, centred.T, lower=True).T
+
+
+def _colour(prior: Prior, u: np.ndarray) -> np.ndarray:
+    return u.copy() if prior.identity else u @ prior.chol.T
+
+
+def _colour_rows(prior: Prior, jac: np.ndarray) -> np.ndarray:
+    return jac if prior.identity else jac @ prior.chol
+
+
+def _solution(reduced: ReducedMeasurements, names: list[str], targets: dict[str, float], w: np.ndarray,
+              achieved_row: np.ndarray, u: np.ndarray, iterations: int, plausible: Plausible,
+              tol: np.ndarray) -> Solution:
+    achieved = dict(zip(reduced.ms.names, achieved_row.tolist()))
     residuals = {n: achieved[n] - targets[n] for n in names}
     unmet = {n: r for (n, r), tl in zip(residuals.items(), tol) if abs(r) > tl}
     norm = float(np.linalg.norm(u))
-    return Solution(w, achieved, residuals, norm, unmet, it, prior.name,
+    return Solution(w, achieved, residuals, norm, unmet, int(iterations), plausible.prior.name,
                     _warnings(reduced, unmet, norm, plausible))
 
 
@@ -106,4 +154,4 @@ def _warnings(reduced: ReducedMeasurements, unmet: dict[str, float], norm: float
     return []
 
 
-__all__ = ["Solution", "Plausible", "refine", "TOLERANCE"]
+__all__ = ["Solution", "Plausible", "refine", "refine_batch", "TOLERANCE"]

@@ -34,7 +34,7 @@ def test_batch_lines_match_single_requests(server, small_model):
     items[3] = {"measurements": {"height": hi + 50}}  # outside the range: a problem line
     items[5] = {"measurements": {"height": 170.0}, "sex": "female", "age": 40, "rig": "mixamo"}
     got = lines(server.client.post("/bodies:batch", json={"bodies": items}))
-    assert [line["index"] for line in got] == list(range(len(items)))  # in order, 80 > one chunk of 32
+    assert [line["index"] for line in got] == list(range(len(items)))  # in order
     problem = got[3]["problem"]
     assert "body" not in got[3] and problem["status"] == 422
     assert problem["errors"][0]["field"] == "measurements.height" and problem["errors"][0]["max"] == hi

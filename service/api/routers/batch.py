@@ -27,7 +27,7 @@ from service.api.schemas import BatchLine, BatchRequest
 
 router = APIRouter(tags=["bodies"])
 
-LINES_PER_CHUNK = 32  # lines per write; between chunks the event loop serves other requests
+LINES_PER_CHUNK = 128  # bodies solved together and written at once (the first lines come after ~30 ms)
 BATCH_EXAMPLES = {"two": {"summary": "Two bodies", "value": BatchRequest.model_json_schema()["examples"][0]}}
 RESPONSES = {
     200: {"model": BatchLine, "description": f"One `BatchLine` JSON object per line (`{NDJSON}`), one per item, "
@@ -47,22 +47,18 @@ def _problem_of(exc: ProblemError, index: int, request_id: str) -> dict:
 
 
 async def _lines(bodies: BodyService, canons: list[dict], request_id: str) -> AsyncIterator[bytes]:
-    """The NDJSON lines, LINES_PER_CHUNK at a time."""
-    chunk: list[bytes] = []
-    for index, canon in enumerate(canons):
-        try:
-            line = {"index": index, "body": bodies.body(canon)[0]}
-        except ProblemError as exc:
-            if exc.status != 422:
-                raise
-            line = {"index": index, "problem": _problem_of(exc, index, request_id)}
-        chunk.append(orjson.dumps(line))
-        if len(chunk) == LINES_PER_CHUNK:
-            yield b"\n".join(chunk) + b"\n"
-            chunk = []
-            await asyncio.sleep(0)
-    if chunk:
-        yield b"\n".join(chunk) + b"\n"
+    """The NDJSON lines, LINES_PER_CHUNK bodies solved together at a time."""
+    for lo in range(0, len(canons), LINES_PER_CHUNK):
+        lines = []
+        for index, result in enumerate(bodies.bodies(canons[lo : lo + LINES_PER_CHUNK]), start=lo):
+            if isinstance(result, ProblemError):
+                if result.status != 422:
+                    raise result
+                lines.append(orjson.dumps({"index": index, "problem": _problem_of(result, index, request_id)}))
+            else:
+                lines.append(orjson.dumps({"index": index, "body": result}))
+        yield b"\n".join(lines) + b"\n"
+        await asyncio.sleep(0)  # between chunks the event loop serves other requests
 
 
 @router.post(BATCH_PATH, summary="Make many bodies (NDJSON)", response_class=NdjsonResponse, responses=RESPONSES)
