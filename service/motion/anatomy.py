@@ -34,7 +34,7 @@ import numpy as np
 
 from service.errors import InputRejected
 from service.geometry import quat
-from service.motion.skeleton import ancestors, children, common_ancestor, leaves, path
+from service.motion.skeleton import ancestors, children, common_ancestor, leaves, path, subtree
 
 SIDES = ("l", "r")
 _TORSO = ("spine", "neck", "head")
@@ -90,6 +90,7 @@ class Anatomy:
     leaves: dict[str, int]  # foot_l, foot_r, hand_l, hand_r, head
     chains: dict[str, Chain]
     rest: np.ndarray  # [J, 3]
+    stubs: tuple[int, ...] = ()  # leaves that drive nothing: pelvis / breast stubs, face leaves
 
     def arc(self, role: str) -> np.ndarray:
         """Cumulative rest arc length of a chain's points, normalised to [0, 1] (zeros if the
@@ -125,14 +126,16 @@ def analyse_skeleton(parents: np.ndarray, rest: np.ndarray, tips: dict[int, np.n
     kids = children(parents)
     ends = [j for j in range(len(parents)) if not kids[j]]
     point = {j: tips.get(j, rest[j]) for j in ends}
+    # Sides are taken about the root (a LAFAN1 rest puts the root far from the origin).
+    x = {j: point[j][0] - rest[0][0] for j in ends}
 
     # 1. feet: lowest leaf on each side.
     feet = {}
     for side, sign in (("l", 1.0), ("r", -1.0)):
-        candidates = [j for j in ends if sign * point[j][0] > 0]
+        candidates = [j for j in ends if sign * x[j] > 0]
         if not candidates:
             raise MatchError(f"no leaf joint on the {'left' if side == 'l' else 'right'} side: not a biped")
-        feet[side] = min(candidates, key=lambda j: (point[j][1], -sign * point[j][0], j))
+        feet[side] = min(candidates, key=lambda j: (point[j][1], -sign * x[j], j))
     hips = common_ancestor(parents, feet["l"], feet["r"])
     if hips in (feet["l"], feet["r"]):
         raise MatchError("the two feet lie on one chain: not a biped")
@@ -153,9 +156,13 @@ def analyse_skeleton(parents: np.ndarray, rest: np.ndarray, tips: dict[int, np.n
     if not upper:
         raise MatchError("no upper body below the common ancestor of the feet")
     head_leaf = max(upper, key=lambda j: (point[j][1], -j))
+    stubs = []
+    if _face_leaf(head_leaf, parents, rest, tips):
+        stubs.append(head_leaf)
+        head_leaf = int(parents[head_leaf])  # the head itself, without extent
     hands = {}
     for side, sign in (("l", 1.0), ("r", -1.0)):
-        candidates = [j for j in upper if sign * point[j][0] > 0 and j != head_leaf]
+        candidates = [j for j in upper if sign * x[j] > 0 and j != head_leaf]
         if not candidates:
             raise MatchError(f"no {'left' if side == 'l' else 'right'} hand found")
         hands[side] = max(candidates, key=lambda j: (dist[j] + np.linalg.norm(point[j] - rest[j]), -j))
@@ -180,17 +187,7 @@ def analyse_skeleton(parents: np.ndarray, rest: np.ndarray, tips: dict[int, np.n
     # 3. limbs.
     for side in SIDES:
         arm = path(parents, chest, hands[side])[1:]
-        wrist_at = _wrist(arm, kids, hands[side], tips, rest)
-        limb = arm[: wrist_at + 1]
-        g, u = _partition(limb, rest, "arm")
-        wrist = limb[-1]
-        hand_leaves = leaves(kids, wrist)
-        far = max(hand_leaves, key=lambda j: (np.linalg.norm(tips.get(j, rest[j]) - rest[wrist]), -j))
-        hand_tip = tips.get(far, rest[far]) if far != wrist else tips.get(wrist)
-        chains[f"clavicle_{side}"] = Chain(f"clavicle_{side}", tuple(limb[: g + 1]))
-        chains[f"upperarm_{side}"] = Chain(f"upperarm_{side}", tuple(limb[g : u + 1]))
-        chains[f"forearm_{side}"] = Chain(f"forearm_{side}", tuple(limb[u:]))
-        chains[f"hand_{side}"] = Chain(f"hand_{side}", (wrist,), _tip(hand_tip, rest[wrist]))
+        chains.update(_arm(side, arm, kids, hands[side], tips, rest))
 
         leg = path(parents, hips, feet[side])[1:]
         ankle_at = _ankle(leg, tips.get(feet[side]), rest)
@@ -215,7 +212,58 @@ def analyse_skeleton(parents: np.ndarray, rest: np.ndarray, tips: dict[int, np.n
                 "head": head_leaf},
         chains=chains,
         rest=rest,
+        stubs=tuple(sorted(stubs + _stubs(ends, chains, kids, head))),
     )
+
+
+def _arm(side: str, arm: list[int], kids: list[list[int]], leaf: int, tips: dict, rest: np.ndarray) -> dict[str, Chain]:
+    """Clavicle, upper arm, forearm and hand chains of one arm (chest excluded).
+
+    With fingers the wrist is where they branch. Without, the arm's last point is either a hand's
+    end (the wrist one bone before) or the wrist itself (a LAFAN1 hand leaf; a Rigify forearm leaf
+    whose tip is the wrist, no hand at all): the hypothesis whose limb partitions better wins."""
+    tip = _tip(tips.get(leaf), rest[leaf])
+    if len(leaves(kids, arm[0])) > 1 or (tip is None and len(arm) < 3):
+        return _arm_chains(side, arm[: _wrist(arm, kids, leaf, tips, rest) + 1], kids, tips, rest)
+    if tip is not None:  # the tip as a virtual last joint (index J)
+        points = np.vstack([rest, tip[None]])
+        wrist_at_tip = _best_partition(arm + [len(rest)], points, "arm")[1] < _best_partition(arm, rest, "arm")[1]
+        if wrist_at_tip:
+            (g, u), _ = _best_partition(arm + [len(rest)], points, "arm")
+            return {f"clavicle_{side}": Chain(f"clavicle_{side}", tuple(arm[: g + 1])),
+                    f"upperarm_{side}": Chain(f"upperarm_{side}", tuple(arm[g : u + 1])),
+                    f"forearm_{side}": Chain(f"forearm_{side}", tuple(arm[u:]), tip),
+                    f"hand_{side}": Chain(f"hand_{side}", ())}
+        return _arm_chains(side, arm, kids, tips, rest)
+    wrist_at_leaf = _best_partition(arm, rest, "arm")[1] < _best_partition(arm[:-1], rest, "arm")[1]
+    return _arm_chains(side, arm if wrist_at_leaf else arm[:-1], kids, tips, rest)
+
+
+def _arm_chains(side: str, limb: list[int], kids: list[list[int]], tips: dict, rest: np.ndarray) -> dict[str, Chain]:
+    g, u = _partition(limb, rest, "arm")
+    wrist = limb[-1]
+    far = max(leaves(kids, wrist), key=lambda j: (np.linalg.norm(tips.get(j, rest[j]) - rest[wrist]), -j))
+    hand_tip = tips.get(far, rest[far]) if far != wrist else tips.get(wrist)
+    return {f"clavicle_{side}": Chain(f"clavicle_{side}", tuple(limb[: g + 1])),
+            f"upperarm_{side}": Chain(f"upperarm_{side}", tuple(limb[g : u + 1])),
+            f"forearm_{side}": Chain(f"forearm_{side}", tuple(limb[u:])),
+            f"hand_{side}": Chain(f"hand_{side}", (wrist,), _tip(hand_tip, rest[wrist]))}
+
+
+def _face_leaf(leaf: int, parents: np.ndarray, rest: np.ndarray, tips: dict) -> bool:
+    """A face, jaw or eye leaf: the highest leaf, but its bone runs forwards more than up."""
+    tip = tips.get(leaf)
+    bone = tip - rest[leaf] if _tip(tip, rest[leaf]) is not None else rest[leaf] - rest[parents[leaf]]
+    return parents[leaf] > 0 and bone[2] > abs(bone[1])
+
+
+def _stubs(ends: list[int], chains: dict[str, Chain], kids: list[list[int]], head: int) -> list[int]:
+    """Leaves outside every chain and outside the hands, feet and head (whose fingers, toes and
+    face bones are expected): stubs such as Rigify's pelvis.L/R, breasts or a face leaf."""
+    used = {j for c in chains.values() for j in c.joints}
+    extremities = [c.joints[0] for r, c in chains.items() if r.startswith(("hand_", "foot_", "toe_")) and c.joints]
+    below = {j for top in extremities + [head] for j in subtree(kids, top)}
+    return [j for j in ends if j not in used and j not in below]
 
 
 def _tip(tip: np.ndarray | None, joint: np.ndarray) -> np.ndarray | None:
@@ -256,9 +304,14 @@ def _ankle(leg: list[int], leaf_tip: np.ndarray | None, rest: np.ndarray) -> int
 def _partition(limb: list[int], rest: np.ndarray, kind: str) -> tuple[int, int]:
     """Split limb joints g_0..g_n (g_n = wrist/ankle) into girdle [0, a), upper [a, b) and lower
     [b, n) segment groups; returns (a, b): the shoulder/hip and elbow/knee indices."""
+    return _best_partition(limb, rest, kind)[0]
+
+
+def _best_partition(limb: list[int], rest: np.ndarray, kind: str) -> tuple[tuple[int, int], float]:
+    """`_partition`'s split and its score (lower is more limb-like)."""
     n = len(limb) - 1
     if n < 2:
-        return 0, min(n, 1) if n >= 1 else 0
+        return (0, min(n, 1) if n >= 1 else 0), np.inf
     segs = np.diff(rest[limb], axis=0)
     lengths = np.linalg.norm(segs, axis=1)
     dirs = quat.unit(segs, eps=1e-6)
@@ -283,7 +336,7 @@ def _partition(limb: list[int], rest: np.ndarray, kind: str) -> tuple[int, int]:
             cost += (max(excess, 0.0) / _GIRDLE_SIGMA) ** 2
         if cost < best_cost - 1e-12:
             best, best_cost = (a, b), cost
-    return best
+    return best, best_cost
 
 
 __all__ = ["MatchError", "Chain", "Anatomy", "analyse_skeleton", "CHAIN_ROLES", "SIDES", "ARC_EPS"]

@@ -138,6 +138,7 @@ class _RestPose:
     torso_tips: np.ndarray | None = None  # leaf points of the branch holding head and hands
     leg_tips: np.ndarray | None = None  # leaf points of the other branches (feet)
     leg_tops: np.ndarray | None = None  # where each of those branches starts (hips)
+    foot_bases: np.ndarray | None = None  # where each leg's last bone starts (the toes' base)
 
 
 def _rest_pose(names: list[str], parents: np.ndarray, bones: np.ndarray, end_sites: dict) -> _RestPose:
@@ -165,6 +166,8 @@ def _find_body_parts(pose: _RestPose, parents: np.ndarray, tips: dict[int, np.nd
     legs = [(top, leaf) for top, tops_leaves in groups[1:] for leaf in tops_leaves]
     pose.leg_tips = np.array([tips.get(leaf, pose.joints[leaf]) for _, leaf in legs])
     pose.leg_tops = np.array([pose.joints[top] for top, _ in legs])
+    # The last bone of each leg (toe), from its joint to the tip, or from its parent to the leaf.
+    pose.foot_bases = np.array([pose.joints[leaf if leaf in tips else parents[leaf]] for _, leaf in legs])
 
 
 def _detect_up(pose: _RestPose) -> np.ndarray:
@@ -175,8 +178,16 @@ def _detect_up(pose: _RestPose) -> np.ndarray:
 
 
 def _detect_forward(pose: _RestPose, up: np.ndarray) -> tuple[np.ndarray, str]:
-    """Toes point forward; failing that, left-named joints lie left of right-named ones."""
+    """Toes point forward; failing that, left-named joints lie left of right-named ones.
+
+    The toes' own bones are asked first (in a posed reference, see `service.motion.reference`,
+    the feet need not lie ahead of the hips), then the legs from hip to tip."""
     if pose.leg_tips is not None:
+        toes = pose.leg_tips - pose.foot_bases
+        flat = toes - np.outer(toes @ up, up)
+        forward = flat.mean(axis=0)
+        if np.linalg.norm(forward) > 0.5 * np.linalg.norm(toes, axis=1).mean() and np.all(flat @ forward > 0):
+            return _snap(forward, exclude=up), "feet"
         legs = pose.leg_tips - pose.leg_tops
         flat = legs - np.outer(legs @ up, up)
         spread = pose.leg_tips - pose.leg_tips.mean(axis=0)

@@ -28,7 +28,10 @@ class Motion:
     The remaining fields describe the source file: its unit name and ``scale``
     (metres per file unit), its up and forward axes (e.g. ``"+Z"``, ``"-Y"``),
     ``axis_rotation`` (the quaternion taking file axes to canonical axes) and how
-    the facing was found (``"feet"``, ``"names"``, ``"default"`` or ``"override"``).
+    the facing was found (``"feet"``, ``"names"``, ``"default"`` or ``"override"``), and which
+    pose is the rest: ``reference_frame`` None for the file's own rest pose, else the source frame
+    that became the rest because the file's was not standing (``reference_reason`` says why; see
+    ``service.motion.reference``).
     """
 
     names: list[str]
@@ -45,6 +48,8 @@ class Motion:
     forward_axis: str = "+Z"
     axis_rotation: np.ndarray = field(default_factory=quat.identity)
     facing_source: str = "default"
+    reference_frame: int | None = None
+    reference_reason: str = ""
 
     def __post_init__(self) -> None:
         self.parents = np.asarray(self.parents, dtype=np.int64)

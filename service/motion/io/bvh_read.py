@@ -17,6 +17,7 @@ BVH semantics used here:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import warnings
@@ -29,6 +30,7 @@ from service.errors import InputRejected
 from service.geometry import quat
 from service.motion.ops import reorient
 from service.motion.orientation import check_units, detect_frame
+from service.motion.reference import rebase, standing_reference
 from service.motion.skeleton import Motion
 
 MIB = 1 << 20
@@ -412,8 +414,6 @@ def parse_bvh(
     check_units(units)
     sk, frame_time, values = _read(data, limits)
     root_positions, rotations, translations = _animate(sk, values)
-    frame = detect_frame(sk.names, np.asarray(sk.parents), _reference_bones(sk, translations), sk.end_sites,
-                         units=units, up=up, forward=forward)
     motion = Motion(
         names=sk.names,
         parents=np.asarray(sk.parents),
@@ -423,12 +423,23 @@ def parse_bvh(
         rotations=rotations,
         end_sites={j: np.asarray(site, dtype=float) for j, site in sk.end_sites.items()},
         translations=translations,
+    )
+    bones = _reference_bones(sk, translations)
+    reference = standing_reference(motion, bones)
+    if reference.frame is not None:
+        motion = rebase(motion, reference.frame)
+        bones = motion.offsets
+    frame = detect_frame(sk.names, motion.parents, bones, motion.end_sites, units=units, up=up, forward=forward)
+    motion = dataclasses.replace(
+        motion,
         source_units=frame.units,
         scale=frame.scale,
         up_axis=frame.up_axis,
         forward_axis=frame.forward_axis,
         axis_rotation=frame.rotation,
         facing_source=frame.facing_source,
+        reference_frame=reference.frame,
+        reference_reason=reference.reason,
     )
     return reorient(motion, frame.rotation, frame.scale)
 
