@@ -29,9 +29,16 @@ def match_command(path: str, rig: str) -> str:
     header = (
         f"{Path(path).name}: {motion.num_joints} joints, {motion.num_frames} frames at "
         f"{1.0 / motion.frame_time:.4g} fps, units {motion.source_units}, up {motion.up_axis}, "
-        f"forward {motion.forward_axis}\nrig {rig}: {skeleton.joint_count} joints\n"
+        f"forward {motion.forward_axis}\n{reference_line(motion)}\nrig {rig}: {skeleton.joint_count} joints\n"
     )
     return header + str(mapping)
+
+
+def reference_line(motion) -> str:
+    """Which pose the skeleton's geometry was read from (`service.motion.reference`)."""
+    if motion.reference_frame is None:
+        return "reference pose: the file's rest pose"
+    return f"reference pose: frame {motion.reference_frame} ({motion.reference_reason}; the most standing frame)"
 
 
 def _print_list(lib: ClipLibrary, out: TextIO) -> None:

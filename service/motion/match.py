@@ -88,6 +88,10 @@ class Mapping:
     def target_chains(self) -> dict[str, list[str]]:
         return {role: [self.target_names[j] for j in c.joints] for role, c in self.target.chains.items()}
 
+    def stubs(self) -> list[str]:
+        """Source leaves recognised as stubs (pelvis, breast, face leaves): they drive nothing."""
+        return [self.source_names[j] for j in self.source.stubs]
+
     def as_dict(self) -> dict:
         """JSON-ready form (for an API response or a log)."""
         return {
@@ -95,6 +99,7 @@ class Mapping:
             "roles": dict(self.roles),
             "source_chains": self.source_chains(),
             "target_chains": self.target_chains(),
+            "stubs": self.stubs(),
             "hubs": {
                 "hips": [self.target_names[self.target.hips], self.source_names[self.source.hips]],
                 "chest": [self.target_names[self.target.chest], self.source_names[self.source.chest]],
@@ -122,6 +127,7 @@ class Mapping:
         used = {n for n in self.joints.values() if n is not None}
         spare = [n for n in self.source_names if n not in used]
         lines.append(f"source joints driving nothing: {', '.join(spare) if spare else '-'}")
+        lines.append(f"stub leaves ignored: {', '.join(self.stubs()) if self.stubs() else '-'}")
         return "\n".join(lines)
 
 

@@ -30,6 +30,7 @@ from service.motion.skeleton import Motion, children, leaves
 __all__ = ["Reference", "standing_reference", "rebase"]
 
 _STANDING_LEGS = 0.6  # legs at least this straight and vertical (cosine-like score) in a standing rest
+_HEAD_OFF_AXIS = 0.2  # the highest torso leaf (head) this close to the pelvis's vertical, in leg lengths
 _MAX_CANDIDATES = 400  # frames scored when looking for the most standing one
 
 
@@ -69,11 +70,16 @@ def _parts(motion: Motion, bones: np.ndarray) -> _Parts | None:
 
 def _leg_scores(points: np.ndarray, parts: _Parts, up: np.ndarray) -> np.ndarray:
     """Per frame: the worse leg's (pelvis - foot) . up / chain length; -1 unless the torso's
-    highest leaf lies above the pelvis."""
+    highest leaf (the head: arms may hang, but not be raised) lies above the pelvis and close to
+    its vertical (within `_HEAD_OFF_AXIS` leg lengths)."""
     pelvis = points[:, parts.pelvis]
     legs = [((pelvis - points[:, f]) @ up) / max(n, 1e-9) for f, n in zip(parts.feet, parts.leg_lengths)]
-    torso = (points[:, parts.torso] @ up).max(axis=1) - pelvis @ up  # the head (arms may hang)
-    return np.where(torso > 0, np.minimum(*legs), -1.0)
+    torso = points[:, parts.torso] - pelvis[:, None]
+    height = torso @ up
+    top = np.take_along_axis(torso, np.argmax(height, axis=1)[:, None, None], axis=1)[:, 0]
+    off_axis = np.linalg.norm(top - np.outer(top @ up, up), axis=1) / max(parts.leg_lengths.mean(), 1e-9)
+    upright = (height.max(axis=1) > 0) & (off_axis < _HEAD_OFF_AXIS)
+    return np.where(upright, np.minimum(*legs), -1.0)
 
 
 def _up(points: np.ndarray, parts: _Parts) -> np.ndarray:
