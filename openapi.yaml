@@ -197,6 +197,17 @@ paths:
                   description: Remove the horizontal root motion (walk on the spot).
                   title: In Place
                   type: boolean
+                contact:
+                  default: auto
+                  description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
+                    the root height set from the planted feet, planted feet pinned by leg IK so they neither
+                    slide nor float); `off`: the source''s leg angles kept exactly, one lift for the whole
+                    clip.'
+                  enum:
+                  - auto
+                  - 'off'
+                  title: Contact
+                  type: string
                 format:
                   default: glb
                   description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:
@@ -263,6 +274,16 @@ paths:
                   default: false
                   description: Remove the horizontal root motion (walk on the spot).
                   type: boolean
+                contact:
+                  default: auto
+                  description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
+                    the root height set from the planted feet, planted feet pinned by leg IK so they neither
+                    slide nor float); `off`: the source''s leg angles kept exactly, one lift for the whole
+                    clip.'
+                  enum:
+                  - auto
+                  - 'off'
+                  type: string
                 format:
                   default: glb
                   description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:

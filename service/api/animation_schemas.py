@@ -37,6 +37,10 @@ class AnimationRequest(BaseModel):
     end: float | None = Field(None, gt=0, allow_inf_nan=False,
                               description="Last second of the clip to use (default: its end).")
     in_place: bool = Field(False, description="Remove the horizontal root motion (walk on the spot).")
+    contact: Literal["auto", "off"] = Field(
+        "auto", description="`auto`: feet that touch the floor stay on it (contacts detected per frame, the root "
+                            "height set from the planted feet, planted feet pinned by leg IK so they neither slide "
+                            "nor float); `off`: the source's leg angles kept exactly, one lift for the whole clip.")
     format: Literal["glb", "npz"] = Field(
         "glb", description="`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`: numpy arrays "
                            "of the joint tracks.")
@@ -48,7 +52,7 @@ def form_fields() -> dict:
     """The multipart form fields: AnimationRequest's options with the same constraints (one source)."""
     props = AnimationRequest.model_json_schema()["properties"]
     fields = {}
-    for name in ("fps", "start", "end", "in_place", "format", "rig"):
+    for name in ("fps", "start", "end", "in_place", "contact", "format", "rig"):
         spec = dict(props[name])
         spec.pop("title", None)
         choices = [s for s in spec.pop("anyOf", []) if s.get("type") != "null"]

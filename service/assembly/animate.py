@@ -40,6 +40,7 @@ __all__ = [
 GLB_MEDIA_TYPE = "model/gltf-binary"
 NPZ_MEDIA_TYPE = "application/x-npz"
 FORMATS = ("glb", "npz")
+CONTACT_MODES = ("auto", "off")
 #: NPZ output holds every vertex of every frame (13,380 x 3 float32 = 160 kB a frame): 900 frames
 #: (30 s at 30 fps) are a 145 MB file, about twice that in memory while it is written.
 MAX_NPZ_FRAMES = 900
@@ -53,6 +54,7 @@ class AnimationOptions:
     end: float | None = None
     in_place: bool = False
     format: str = "glb"
+    contact: str = "auto"  # "auto": per-frame ground contact and leg IK; "off": one lift per clip
 
 
 @dataclass
@@ -83,6 +85,8 @@ def animate_body(
     fmt = options.format.lower()
     if fmt not in FORMATS:
         raise InputRejected(f"format must be one of {FORMATS}, got {options.format!r}")
+    if options.contact not in CONTACT_MODES:
+        raise InputRejected(f"contact must be one of {CONTACT_MODES}, got {options.contact!r}")
     try:
         fps = None if options.fps is None else float(options.fps)
     except (TypeError, ValueError):
@@ -96,7 +100,8 @@ def animate_body(
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
     report(0.35)
-    settings = RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place)
+    settings = RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place,
+                               contact=options.contact == "auto")
     clip = retarget(motion, mapping, target, settings)
     frames = len(clip.times)
     if fmt == "npz" and frames > MAX_NPZ_FRAMES:
@@ -132,6 +137,8 @@ def _glb(vertices: np.ndarray, rig: str, clip: Retargeted, mapping: dict[str, st
             "source_start_s": clip.source_start_s,
             "skipped_calibration_frame": clip.skipped_tpose,
             "root_scale": clip.scale,
+            "contact": "off" if clip.contacts is None else "auto",
+            "contact_frames": None if clip.contacts is None else [int(n) for n in clip.contacts.sum(axis=1)],
             "mapping": {t: s for t, s in mapping.items() if s is not None},
         }
     }

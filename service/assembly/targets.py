@@ -35,8 +35,9 @@ def target_from_body(vertices: np.ndarray, rig: Rig | str) -> TargetSkeleton:
 def _sole_candidates(
     body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.ndarray, tails: np.ndarray
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Support points of each foot's skinned vertices in 2048 directions (the lowest point of a
-    nearly rigid foot in any orientation is one of them, to a fraction of a millimetre), with
+    """Support points of each foot's skinned vertices in 2048 directions, of the whole foot and of
+    each of its parts (the lowest point of a nearly rigid part in any orientation is one of them,
+    to a fraction of a millimetre), with
     their skin weights as dense rows; None when no body vertex is skinned to a foot."""
     try:
         anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
@@ -47,11 +48,15 @@ def _sole_candidates(
     kids = children(parents)
     directions = _sphere_directions(_SUPPORT_DIRECTIONS)
     picked = []
+    dominant = joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
     for side in ("l", "r"):
         foot = subtree(kids, anatomy.chains[f"foot_{side}"].joints[0])
-        members = np.flatnonzero(np.isin(joints, foot).any(axis=1))
-        if len(members):
-            picked.append(members[np.unique(np.argmin(directions @ body[members].T, axis=1))])
+        # Per rigid part (foot, toes): the toes bend, so support points of the whole foot miss
+        # the toe tips when they do.
+        for part in [foot] + [[j] for j in foot]:
+            members = np.flatnonzero(np.isin(joints, part).any(axis=1) if len(part) > 1 else dominant == part[0])
+            if len(members):
+                picked.append(members[np.unique(np.argmin(directions @ body[members].T, axis=1))])
     if not picked:
         return None, None
     idx = np.unique(np.concatenate(picked))

@@ -35,6 +35,7 @@ from typing import Any, TypedDict
 import numpy as np
 
 FORMATS = {"glb": "model/gltf-binary", "npz": "application/x-npz"}
+CONTACT_MODES = ("auto", "off")  # per-frame ground contact with leg IK, or one lift per clip
 ID_CHARS = 32
 
 QUEUED, RUNNING, DONE, FAILED, CANCELLED = "queued", "running", "done", "failed", "cancelled"
@@ -61,14 +62,18 @@ def job_error(kind: str, detail: str, errors: list[dict[str, Any]] | None = None
 
 
 def canonical_options(fps: float = 30.0, start: float | None = None, end: float | None = None,
-                      in_place: bool = False, format: str = "glb") -> dict:
-    """The options as they enter the job id: floats rounded to 1e-4, fixed keys."""
+                      in_place: bool = False, format: str = "glb", contact: str = "auto") -> dict:
+    """The options as they enter the job id: floats rounded to 1e-4, fixed keys (`contact` only when
+    it is not the default, so the ids of jobs made before it existed stay valid)."""
     def num(v: float | None) -> float | None:
         return None if v is None else float(round(float(v), 4))
 
     if format not in FORMATS:
         raise ValueError(f"format must be one of {sorted(FORMATS)}, got {format!r}")
-    return {"end": num(end), "format": format, "fps": num(fps), "in_place": bool(in_place), "start": num(start)}
+    if contact not in CONTACT_MODES:
+        raise ValueError(f"contact must be one of {list(CONTACT_MODES)}, got {contact!r}")
+    out = {"end": num(end), "format": format, "fps": num(fps), "in_place": bool(in_place), "start": num(start)}
+    return out if contact == "auto" else {**out, "contact": contact}
 
 
 def _canonical_json(value: Any) -> str:

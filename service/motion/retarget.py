@@ -26,7 +26,9 @@ straightened: girdle drop + thigh + shin + ankle height), starting over the rig'
 source's horizontal position at the first output frame is removed, its heading is kept;
 `in_place` removes all horizontal motion). The whole clip is
 then lifted so that its lowest foot point, linear-blend-skinned exactly like a viewer does on a
-set of sole candidate vertices, touches y = 0.
+set of sole candidate vertices, touches y = 0. With `contact` (the default) the feet are then
+kept on the floor frame by frame: contacts detected, the root height set from the planted feet and
+planted feet pinned by two-bone leg IK (`service.motion.contact`).
 
 Time. The source is cut to `[start, end]` seconds and resampled (`ops.resample`: local rotations
 by slerp, root by linear interpolation) to `fps` *before* retargeting, so only the output frames
@@ -43,6 +45,7 @@ import numpy as np
 from service.errors import InputRejected
 from service.geometry import quat
 from service.motion.anatomy import CHAIN_ROLES, Anatomy
+from service.motion.contact import apply_contact
 from service.motion.match import Mapping, chain_correspondence, segment_at
 from service.motion.ops import forward_kinematics, resample, take_frames, world_position
 from service.motion.skeleton import Motion, ancestors
@@ -85,6 +88,7 @@ class RetargetOptions:
     end: float | None = None
     in_place: bool = False
     skip_tpose: bool = True
+    contact: bool = True  # per-frame ground contact and leg IK (`service.motion.contact`)
 
 
 @dataclass
@@ -103,6 +107,7 @@ class Retargeted:
     lift: float
     skipped_tpose: bool
     source_start_s: float  # where the output starts, seconds into the source file
+    contacts: np.ndarray | None = None  # [2, F] left / right foot planted (None: contact off)
 
 
 # --------------------------------------------------------------------------- calibration frame
@@ -307,14 +312,7 @@ def retarget(
     parents = np.asarray(target.parents)
     world = _world_rotations(clip, mapping, plan, parents)
     count = len(parents)
-
-    local = np.empty_like(world)
-    local[:] = quat.identity()
     animated = np.array([p.kind != _FOLLOW for p in plan])
-    for j in np.flatnonzero(animated):
-        p = parents[j]
-        local[:, j] = world[:, j] if p < 0 else quat.conjugate_multiply(world[:, p], world[:, j])
-    local = quat.normalize(local)
 
     # Root: hips follow the scaled source hips.
     sole_y = None if target.sole_points is None else float(target.sole_points[:, 1].min())
@@ -337,6 +335,16 @@ def retarget(
     lift = -_lowest_point(positions, world, target, mapping.target)
     root_translation[:, 1] += lift
     positions[..., 1] += lift
+    contacts = None
+    if options.contact and target.sole_points is not None and len(times) > 1:
+        contacts = apply_contact(world, positions, root_translation, rest, parents, mapping.target,
+                                 target.sole_points, target.sole_weights, 1.0 / float(times[1] - times[0])).mask
+    local = np.empty_like(world)
+    local[:] = quat.identity()
+    for j in np.flatnonzero(animated):
+        p = parents[j]
+        local[:, j] = world[:, j] if p < 0 else quat.conjugate_multiply(world[:, p], world[:, j])
+    local = quat.normalize(local)
     return Retargeted(
         times=times,
         rotations=local,
@@ -348,6 +356,7 @@ def retarget(
         lift=float(lift),
         skipped_tpose=skipped,
         source_start_s=float(first * motion.frame_time + offset),
+        contacts=contacts,
     )
 
 

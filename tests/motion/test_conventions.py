@@ -56,7 +56,7 @@ def direction_errors(motion, convention: str, vertices: np.ndarray, rig_name: st
     rig = load_rig(rig_name)
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
-    clip = retarget(motion, mapping, target, RetargetOptions(fps=None, skip_tpose=False))
+    clip = retarget(motion, mapping, target, RetargetOptions(fps=None, skip_tpose=False, contact=False))
     pos, rot = forward_kinematics(motion)
     ends = end_site_positions(motion, pos, rot)
 

@@ -76,7 +76,10 @@ def _clip(mocap_dir, clip: str) -> bytes:
 def _animated(mocap_dir, bodies, clip: str, body: str) -> bytes:
     key = (clip, body)
     if key not in _CACHE:
-        result = animate_body(bodies[body], "game_engine", _clip(mocap_dir, clip), AnimationOptions(end=SECONDS))
+        # contact "off": the leg angles exactly as the source's (with contact the legs are the IK's,
+        # measured in test_contact.py)
+        result = animate_body(bodies[body], "game_engine", _clip(mocap_dir, clip),
+                              AnimationOptions(end=SECONDS, contact="off"))
         _CACHE[key] = result
     return _CACHE[key]
 
@@ -263,7 +266,7 @@ def test_other_rigs(mocap_dir, bodies, rig_name):
     rig = load_rig(rig_name)
     target = target_from_body(bodies["heavy"], rig)
     mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
-    clip = retarget(motion, mapping, target, RetargetOptions(fps=None, end=4.0))
+    clip = retarget(motion, mapping, target, RetargetOptions(fps=None, end=4.0, contact=False))
     src_pos, _ = forward_kinematics(motion)
     src_pos = src_pos[: len(clip.times)]
     for role in ("upperarm_l", "forearm_r", "thigh_l", "shin_r", "spine"):

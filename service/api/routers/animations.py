@@ -183,7 +183,7 @@ def prepare(bodies: BodyService, jobs: JobManager, library: ClipLibrary, body_id
     check_range(options, duration)
     rig = options.rig or canon["r"]
     opts = {"fps": options.fps, "start": options.start, "end": options.end, "in_place": options.in_place,
-            "format": options.format}
+            "format": options.format, "contact": options.contact}
 
     def vertices():  # only for a new job: 422 problems of strict bodies propagate
         _body, weights = bodies.body(canon)

@@ -1,0 +1,230 @@
+"""Per-frame ground contact: feet that touch the floor stay on it, without sliding or floating.
+
+One global lift per clip cannot be right when the source has glitches, jumps or a floor of its
+own height. On the retargeted clip (world rotations and joint positions of the target rig):
+
+1. Soles. The rig's sole candidates (support points of each foot, `TargetSkeleton.sole_points`)
+   are skinned exactly as a viewer does; per foot and frame, the lowest one gives the foot's
+   height, and its *material* motion since the previous frame (the same vertex) the foot's slide:
+   a foot rolling from heel to toe moves its lowest point but slides nothing.
+2. Contacts, with hysteresis: a foot touches down when it is within `on_height` of the local floor
+   (a running low percentile of the lower foot, so a source floor that differs or a few glitch
+   frames do not matter) and slides slower than `on_speed`; it lifts off above `off_height` or
+   faster than `off_speed`.
+3. Root height per frame: the contact feet's height (the higher one, so the other leg bends rather
+   than stretches), interpolated across flights, smoothed (Gaussian, `smooth_s`).
+4. Pinning by analytic two-bone leg IK (thigh and shin, the knee turning in its own bend plane, the
+   foot keeping its world orientation): a planted foot's lowest point is put on y = 0 and its
+   material slide is cancelled; the correction fades out over `blend_s` around each contact, and no
+   foot is ever left below the floor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d, maximum_filter1d, percentile_filter
+
+from service.geometry import quat
+from service.motion.anatomy import Anatomy
+from service.motion.skeleton import children, subtree
+
+_PASSES = 3  # IK passes: later ones pin what the first left (shin-weighted soles, a lowered root)
+
+__all__ = ["ContactSettings", "Contacts", "skin_points", "apply_contact", "footing"]
+
+
+@dataclass(frozen=True)
+class ContactSettings:
+    on_height: float = 0.03  # m above the local floor to touch down ...
+    off_height: float = 0.06  # ... and to lift off
+    on_speed: float = 0.3  # m/s of material slide to touch down ...
+    off_speed: float = 0.8  # ... and to lift off
+    floor_window_s: float = 2.0
+    floor_percentile: float = 10.0
+    smooth_s: float = 0.08
+    blend_s: float = 0.1
+
+
+@dataclass
+class Contacts:
+    """What `apply_contact` did: contact masks [2, F] (left, right), the root height offset [F] (m)."""
+
+    mask: np.ndarray
+    root_offset: np.ndarray
+
+
+def skin_points(points: np.ndarray, weights: np.ndarray, rest: np.ndarray, world: np.ndarray,
+                positions: np.ndarray) -> np.ndarray:
+    """Linear-blend-skinned positions [F, N, 3] of rest `points` [N, 3] with dense `weights` [N, J]."""
+    used = np.flatnonzero(weights.any(axis=0))
+    r = quat.to_matrix(world[:, used])  # [F, B, 3, 3]
+    t = positions[:, used] - np.einsum("fbij,bj->fbi", r, rest[used])
+    m = np.concatenate([r, t[..., None]], axis=-1)  # [F, B, 3, 4]
+    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1)
+    blend = np.einsum("nb,nc->bcn", weights[:, used], homogeneous).reshape(4 * len(used), -1)
+    frames = len(world)
+    out = m.transpose(0, 2, 1, 3).reshape(frames * 3, 4 * len(used)) @ blend  # [F*3, N]
+    return out.reshape(frames, 3, -1).transpose(0, 2, 1)
+
+
+def _hysteresis(on: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """State per frame: set where `on`, cleared where `off`, else the previous state (from False)."""
+    event = np.where(on, 1, np.where(off, 0, -1))
+    last = np.maximum.accumulate(np.where(event >= 0, np.arange(len(event)), -1))
+    return np.where(last >= 0, event[np.maximum(last, 0)] == 1, False)
+
+
+def _nearest(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the nearest True frame and the distance to it (frames) for every frame."""
+    idx = np.arange(len(mask))
+    before = np.maximum.accumulate(np.where(mask, idx, -1))
+    after = np.minimum.accumulate(np.where(mask, idx, len(mask))[::-1])[::-1]
+    d_before = np.where(before >= 0, idx - before, np.iinfo(np.int64).max)
+    d_after = np.where(after < len(mask), after - idx, np.iinfo(np.int64).max)
+    nearest = np.where(d_before <= d_after, before, after)
+    return np.clip(nearest, 0, len(mask) - 1), np.minimum(d_before, d_after)
+
+
+def _foot_tracks(soles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest height [F] and material slide [F, 3] (horizontal, from the previous frame) of one foot."""
+    lowest = np.argmin(soles[..., 1], axis=1)
+    frames = np.arange(len(soles))
+    height = soles[frames, lowest, 1]
+    slide = np.zeros((len(soles), 3))
+    slide[1:] = soles[frames[1:], lowest[1:]] - soles[frames[:-1], lowest[1:]]
+    slide[:, 1] = 0.0
+    return height, slide
+
+
+def _corrections(mask: np.ndarray, height: np.ndarray, slide: np.ndarray, blend: float) -> np.ndarray:
+    """Per frame [F, 3]: the ankle displacement that pins a planted foot (faded out around contacts)."""
+    held = mask & np.concatenate([[False], mask[:-1]])  # both this frame and the previous in contact
+    cumulative = -np.cumsum(np.where(held[:, None], slide, 0.0), axis=0)
+    starts = mask & ~np.concatenate([[False], mask[:-1]])
+    segment = np.cumsum(starts) - 1
+    base = cumulative[np.flatnonzero(starts)]
+    pin = np.zeros_like(slide)
+    if len(base):
+        pin[mask] = cumulative[mask] - base[segment[mask]]
+        pin[mask, 1] = -height[mask]
+        nearest, distance = _nearest(mask)
+        fade = np.clip(1.0 - distance / max(blend, 1.0), 0.0, 1.0)
+        pin[~mask] = pin[nearest[~mask]] * fade[~mask, None]
+    pin[:, 1] = np.maximum(pin[:, 1], -height)  # never below the floor
+    return pin
+
+
+def _root_offset(masks: np.ndarray, heights: np.ndarray, floor: np.ndarray, sigma: float) -> np.ndarray:
+    """Root height change [F] putting the (higher) contact foot on y = 0, smoothed over frames."""
+    contact_height = np.where(masks, heights, -np.inf).max(axis=0)
+    touching = np.isfinite(contact_height)
+    if not touching.any():
+        return -floor
+    frames = np.arange(len(floor))
+    offset = np.interp(frames, frames[touching], -contact_height[touching])
+    return gaussian_filter1d(offset, sigma, mode="nearest") if sigma > 0 else offset
+
+
+def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, kids: list[list[int]],
+              leg: tuple[int, int, int], target: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Move the ankle of `leg` (hip, knee, ankle joints) to `target` [f, 3] at `frames`, in place:
+    the knee bends in its current plane (the rest bend's when straight), the thigh swings by the
+    shortest arc, the foot keeps its world rotation. Returns how far each target was out of reach."""
+    hip, knee, ankle = leg
+    w, p = world[frames], positions[frames]
+    h, k, a = p[:, hip].copy(), p[:, knee].copy(), p[:, ankle].copy()
+    upper, lower = np.linalg.norm(rest[knee] - rest[hip]), np.linalg.norm(rest[ankle] - rest[knee])
+    u, v = k - h, a - k
+    normal = np.cross(u, v)
+    rest_normal = np.cross(rest[knee] - rest[hip], rest[ankle] - rest[knee])
+    fallback = quat.rotate(w[:, hip], np.broadcast_to(rest_normal, u.shape))
+    small = np.linalg.norm(normal, axis=1) < 1e-3 * upper * lower
+    normal = quat.unit(np.where(small[:, None], fallback, normal))
+    wanted_reach = np.linalg.norm(target - h, axis=1)
+    reach = np.clip(wanted_reach, abs(upper - lower) + 1e-4, (upper + lower) * (1 - 1e-5))
+    current = np.arccos(np.clip(np.einsum("fi,fi->f", -u, v) / (upper * lower), -1.0, 1.0))
+    wanted = np.arccos(np.clip((upper ** 2 + lower ** 2 - reach ** 2) / (2 * upper * lower), -1.0, 1.0))
+    bend = quat.from_axis_angle(normal, current - wanted)
+    a_bent = k + quat.rotate(bend, v)
+    swing = quat.between(a_bent - h, target - h)
+    shin_side = set(subtree(kids, knee))
+    foot_side = set(subtree(kids, ankle))
+    new_a = h + quat.rotate(swing, a_bent - h)
+    for j in subtree(kids, hip):
+        if j in foot_side:
+            p[:, j] = p[:, j] + (new_a - a)
+            continue
+        q, x = w[:, j], p[:, j]
+        if j in shin_side:
+            q, x = quat.multiply(bend, q), k + quat.rotate(bend, x - k)
+        w[:, j], p[:, j] = quat.multiply(swing, q), h + quat.rotate(swing, x - h)
+    world[frames], positions[frames] = w, p
+    return np.maximum(wanted_reach - reach, 0.0)
+
+
+def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np.ndarray, rest: np.ndarray,
+                  parents: np.ndarray, anatomy: Anatomy, sole_points: np.ndarray, sole_weights: np.ndarray,
+                  fps: float, settings: ContactSettings = ContactSettings()) -> Contacts:
+    """Contacts, root heights and leg IK on a retargeted clip, in place (see module doc).
+
+    `world` [F, J, 4] and `positions` [F, J, 3] are the rig's world rotations and joint heads,
+    `root_translation` [F, 3] the root joint's translation, `rest` [J, 3] the bind pose."""
+    kids = children(parents)
+    side_of = np.sign(sole_points[:, 0] - rest[anatomy.hips][0])
+    soles = skin_points(sole_points, sole_weights, rest, world, positions)
+    feet = [soles[:, side_of == sign] for sign in (1.0, -1.0)]
+    tracks = [_foot_tracks(f) for f in feet]
+    heights = np.stack([t[0] for t in tracks])
+    speeds = np.stack([np.linalg.norm(t[1], axis=1) * fps for t in tracks])
+    window = max(3, int(round(settings.floor_window_s * fps)) | 1)
+    floor = percentile_filter(heights.min(axis=0), settings.floor_percentile, size=window, mode="nearest")
+    above = heights - floor[None]
+    on = (above < settings.on_height) & (speeds < settings.on_speed)
+    off = (above > settings.off_height) | (speeds > settings.off_speed)
+    masks = np.stack([_hysteresis(on[i], off[i]) for i in range(2)])
+    offset = _root_offset(masks, heights, floor, settings.smooth_s * fps)
+    positions[..., 1] += offset[:, None]
+    root_translation[:, 1] += offset
+    heights += offset[None]
+    for attempt in range(_PASSES):
+        if attempt:  # what the previous pass left (shin-weighted soles, a lowered root): pin it too
+            soles = skin_points(sole_points, sole_weights, rest, world, positions)
+            tracks = [_foot_tracks(soles[:, side_of == sign]) for sign in (1.0, -1.0)]
+            heights = np.stack([t[0] for t in tracks])
+        short = np.zeros(len(offset))
+        for i, side in enumerate(("l", "r")):
+            pin = _corrections(masks[i], heights[i], tracks[i][1], settings.blend_s * fps)
+            frames = np.flatnonzero(np.abs(pin).max(axis=1) > 1e-6)
+            if len(frames):
+                leg = (anatomy.chains[f"thigh_{side}"].joints[0], anatomy.chains[f"shin_{side}"].joints[0],
+                       anatomy.chains[f"foot_{side}"].joints[0])
+                target = positions[frames, leg[2]] + pin[frames]
+                short[frames] = np.maximum(short[frames], _two_bone(world, positions, rest, kids, leg, target, frames))
+        if attempt == 0 and short.max() > 1e-4:  # a planted foot out of reach: lower the root there
+            size = max(1, int(round(settings.blend_s * fps)))
+            drop = gaussian_filter1d(maximum_filter1d(short, 2 * size + 1), size / 2.0, mode="nearest")
+            positions[..., 1] -= drop[:, None]
+            root_translation[:, 1] -= drop
+            offset -= drop
+    return Contacts(mask=masks, root_offset=offset)
+
+
+def footing(feet: list[np.ndarray], masks: np.ndarray) -> dict[str, float]:
+    """Figures of skinned foot vertices `feet` (per foot [F, N, 3]) over contact `masks` [2, F]:
+    the median lowest point of planted feet (m), the largest and 99th-percentile slide of a planted
+    foot's lowest vertex per frame (m, the same vertex on consecutive contact frames), the lowest
+    point of any foot over the clip (m) and the share of frames with a foot planted."""
+    lows, slides = [], []
+    for soles, mask in zip(feet, masks):
+        height, slide = _foot_tracks(soles)
+        held = mask & np.concatenate([[False], mask[:-1]])
+        lows.append(height[mask])
+        slides.append(np.linalg.norm(slide[held], axis=1))
+    low, slide = np.concatenate(lows), np.concatenate(slides)
+    lowest = min(float(f[..., 1].min()) for f in feet)
+    return {"contact_median_lowest_m": float(np.median(low)) if len(low) else float("nan"),
+            "contact_slide_max_m": float(slide.max()) if len(slide) else 0.0,
+            "contact_slide_p99_m": float(np.percentile(slide, 99)) if len(slide) else 0.0,
+            "lowest_m": lowest, "contact_share": float(masks.any(axis=0).mean())}
