@@ -30,8 +30,6 @@ from service.geometry import quat
 from service.motion.anatomy import Anatomy
 from service.motion.skeleton import children, subtree
 
-_PASSES = 3  # IK passes: later ones pin what the first left (shin-weighted soles, a lowered root)
-
 __all__ = ["ContactSettings", "Contacts", "skin_points", "apply_contact", "footing"]
 
 
@@ -127,12 +125,35 @@ def _root_offset(masks: np.ndarray, heights: np.ndarray, floor: np.ndarray, sigm
     return gaussian_filter1d(offset, sigma, mode="nearest") if sigma > 0 else offset
 
 
-def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, kids: list[list[int]],
-              leg: tuple[int, int, int], target: np.ndarray, frames: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class _Leg:
+    """Hip, knee and ankle joints, and the joints that turn with the thigh only, with the shin,
+    and with the foot (which keeps its world rotation)."""
+
+    hip: int
+    knee: int
+    ankle: int
+    thigh_side: np.ndarray
+    shin_side: np.ndarray
+    foot_side: np.ndarray
+
+    @classmethod
+    def of(cls, anatomy: Anatomy, kids: list[list[int]], side: str) -> "_Leg":
+        hip, knee = anatomy.chains[f"thigh_{side}"].joints[0], anatomy.chains[f"shin_{side}"].joints[0]
+        ankle = anatomy.chains[f"foot_{side}"].joints[0]
+        below_knee, below_ankle = set(subtree(kids, knee)), set(subtree(kids, ankle))
+        every = subtree(kids, hip)
+        pick = lambda keep: np.array(sorted(j for j in every if keep(j)), dtype=np.int64)  # noqa: E731
+        return cls(hip, knee, ankle, pick(lambda j: j not in below_knee),
+                   pick(lambda j: j in below_knee and j not in below_ankle), pick(lambda j: j in below_ankle))
+
+
+def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, leg: _Leg, target: np.ndarray,
+              frames: np.ndarray) -> np.ndarray:
     """Move the ankle of `leg` (hip, knee, ankle joints) to `target` [f, 3] at `frames`, in place:
     the knee bends in its current plane (the rest bend's when straight), the thigh swings by the
     shortest arc, the foot keeps its world rotation. Returns how far each target was out of reach."""
-    hip, knee, ankle = leg
+    hip, knee, ankle = leg.hip, leg.knee, leg.ankle
     w, p = world[frames], positions[frames]
     h, k, a = p[:, hip].copy(), p[:, knee].copy(), p[:, ankle].copy()
     upper, lower = np.linalg.norm(rest[knee] - rest[hip]), np.linalg.norm(rest[ankle] - rest[knee])
@@ -149,17 +170,14 @@ def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, kids: 
     bend = quat.from_axis_angle(normal, current - wanted)
     a_bent = k + quat.rotate(bend, v)
     swing = quat.between(a_bent - h, target - h)
-    shin_side = set(subtree(kids, knee))
-    foot_side = set(subtree(kids, ankle))
     new_a = h + quat.rotate(swing, a_bent - h)
-    for j in subtree(kids, hip):
-        if j in foot_side:
-            p[:, j] = p[:, j] + (new_a - a)
-            continue
-        q, x = w[:, j], p[:, j]
-        if j in shin_side:
-            q, x = quat.multiply(bend, q), k + quat.rotate(bend, x - k)
-        w[:, j], p[:, j] = quat.multiply(swing, q), h + quat.rotate(swing, x - h)
+    p[:, leg.foot_side] += (new_a - a)[:, None]
+    shin = leg.shin_side
+    w[:, shin] = quat.multiply(bend[:, None], w[:, shin])
+    p[:, shin] = k[:, None] + quat.rotate(bend[:, None], p[:, shin] - k[:, None])
+    turned = np.concatenate([leg.thigh_side, shin])
+    w[:, turned] = quat.multiply(swing[:, None], w[:, turned])
+    p[:, turned] = h[:, None] + quat.rotate(swing[:, None], p[:, turned] - h[:, None])
     world[frames], positions[frames] = w, p
     return np.maximum(wanted_reach - reach, 0.0)
 
@@ -188,26 +206,29 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
     positions[..., 1] += offset[:, None]
     root_translation[:, 1] += offset
     heights += offset[None]
-    for attempt in range(_PASSES):
+    legs = [_Leg.of(anatomy, kids, side) for side in ("l", "r")]
+    passes = 2  # the second pins what the first left (soles weighted to the shin moved with the knee)
+    attempt = 0
+    while attempt < passes:
         if attempt:  # what the previous pass left (shin-weighted soles, a lowered root): pin it too
             soles = skin_points(sole_points, sole_weights, rest, world, positions)
             tracks = [_foot_tracks(soles[:, side_of == sign]) for sign in (1.0, -1.0)]
             heights = np.stack([t[0] for t in tracks])
         short = np.zeros(len(offset))
-        for i, side in enumerate(("l", "r")):
+        for i, leg in enumerate(legs):
             pin = _corrections(masks[i], heights[i], tracks[i][1], settings.blend_s * fps)
             frames = np.flatnonzero(np.abs(pin).max(axis=1) > 1e-6)
             if len(frames):
-                leg = (anatomy.chains[f"thigh_{side}"].joints[0], anatomy.chains[f"shin_{side}"].joints[0],
-                       anatomy.chains[f"foot_{side}"].joints[0])
-                target = positions[frames, leg[2]] + pin[frames]
-                short[frames] = np.maximum(short[frames], _two_bone(world, positions, rest, kids, leg, target, frames))
-        if attempt == 0 and short.max() > 1e-4:  # a planted foot out of reach: lower the root there
+                target = positions[frames, leg.ankle] + pin[frames]
+                short[frames] = np.maximum(short[frames], _two_bone(world, positions, rest, leg, target, frames))
+        attempt += 1
+        if attempt == 1 and short.max() > 1e-4:  # a planted foot out of reach: lower the root there
             size = max(1, int(round(settings.blend_s * fps)))
             drop = gaussian_filter1d(maximum_filter1d(short, 2 * size + 1), size / 2.0, mode="nearest")
             positions[..., 1] -= drop[:, None]
             root_translation[:, 1] -= drop
             offset -= drop
+            passes = 3
     return Contacts(mask=masks, root_offset=offset)
 
 

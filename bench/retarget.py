@@ -1,0 +1,134 @@
+"""Retargeting benchmark: speed with ground contact on and off, and the figures of issue 12.
+
+`run(model_path, mocap_dir)` is called by `bench/run.py` (section `retarget`); on its own:
+`python -m bench.retarget [--model DIR] [--mocap DIR]`. For both CMU clips onto bodies 152/48,
+190/88 and 170/115 (cm/kg, solved by the model): output frames per second on one core at 30 fps
+(retarget only, best of `repeats`), with contact and leg IK on and off; the contact figures on every
+foot vertex (median lowest point of planted feet, their slide per frame, the lowest point over the
+clip); and bone directions per skeleton convention (the clips converted by the test corpus's
+converter, contact off: no bone is constrained).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CLIPS = ("cmu_01_01", "cmu_131_01")
+BODIES = {"152/48": (152.0, 48.0), "190/88": (190.0, 88.0), "170/115": (170.0, 115.0)}
+RIG = "game_engine"
+
+
+def _best(fn, repeats: int) -> tuple[float, object]:
+    best, out = np.inf, None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - start)
+    return best, out
+
+
+def _foot_vertices(vertices: np.ndarray, rig, target, anatomy) -> list[tuple[np.ndarray, np.ndarray]]:
+    from service.body.assets import BODY_VERTEX_COUNT
+    from service.motion.skeleton import children, subtree
+
+    kids = children(target.parents)
+    joints = np.asarray(rig.skin_joints[:BODY_VERTEX_COUNT])
+    weights = np.asarray(rig.skin_weights[:BODY_VERTEX_COUNT])
+    out = []
+    for side in ("l", "r"):
+        idx = np.flatnonzero(np.isin(joints, subtree(kids, anatomy.chains[f"foot_{side}"].joints[0])).any(axis=1))
+        dense = np.zeros((len(idx), len(target.parents)))
+        np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
+        out.append((vertices[:BODY_VERTEX_COUNT][idx], dense / dense.sum(axis=1, keepdims=True)))
+    return out
+
+
+def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
+    from service.assembly.targets import target_from_body
+    from service.motion.contact import footing, skin_points
+    from service.motion.match import match_skeleton
+    from service.motion.retarget import RetargetOptions, retarget
+    from service.rig.rig import load_rig
+
+    rig = load_rig(RIG)
+    target = target_from_body(vertices, rig)
+    mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
+    on_s, on = _best(lambda: retarget(motion, mapping, target, RetargetOptions(contact=True)), repeats)
+    off_s, off = _best(lambda: retarget(motion, mapping, target, RetargetOptions(contact=False)), repeats)
+    feet = _foot_vertices(vertices, rig, target, mapping.target)
+    figures = {}
+    for name, clip in (("contact_on", on), ("contact_off", off)):
+        skinned = [skin_points(p, w, target.rest, clip.world_rotations, clip.positions) for p, w in feet]
+        figures[name] = {(k[:-2] + "_mm" if k.endswith("_m") else k): (v * 1e3 if k.endswith("_m") else v)
+                         for k, v in footing(skinned, on.contacts).items()}
+    legs = []
+    for side in ("l", "r"):
+        for role in (f"thigh_{side}", f"shin_{side}"):
+            a, b = mapping.target.chains[role].joints[0], mapping.target.chains[role].joints[-1]
+            d_on, d_off = (c.positions[:, b] - c.positions[:, a] for c in (on, off))
+            cos = np.sum(d_on * d_off, -1) / np.linalg.norm(d_on, axis=-1) / np.linalg.norm(d_off, axis=-1)
+            legs.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    legs = np.concatenate(legs)
+    frames = len(on.times)
+    return {"output_frames": frames, "contact_on_frames_per_s": frames / on_s, "contact_off_frames_per_s": frames / off_s,
+            **figures, "leg_bones_moved_by_ik_mean_deg": float(legs.mean()),
+            "leg_bones_moved_by_ik_p99_deg": float(np.percentile(legs, 99))}
+
+
+def _conventions(motion, clip: str, vertices: np.ndarray) -> dict:
+    sys.path.insert(0, str(ROOT / "tests"))
+    from motion.conventions import CONVENTIONS, convert
+    from motion.test_conventions import direction_errors
+    from service.motion.io.bvh_read import parse_bvh
+    from service.motion.io.bvh_write import write_bvh
+
+    out = {}
+    frames = slice(1, 1 + int(20.0 / motion.frame_time))
+    for name, conv in CONVENTIONS.items():
+        text = write_bvh(convert(motion, clip, conv, frames), order=conv.order, units=conv.units, up=conv.up)
+        converted = parse_bvh(text)
+        angles = direction_errors(converted, name, vertices)
+        out[name] = {"bone_angle_mean_deg": float(angles.mean()), "bone_angle_p99_deg": float(np.percentile(angles, 99)),
+                     "reference_frame": converted.reference_frame}
+    return out
+
+
+def run(model_path: str, mocap_dir: str | Path, repeats: int = 5) -> dict:
+    from threadpoolctl import threadpool_limits
+
+    from service.body.model import BodyModel
+    from service.motion.io.bvh_read import parse_bvh
+
+    model = BodyModel.load(model_path)
+    bodies = {name: model.decode(model.solve({"height": h, "weight": w}).weights) for name, (h, w) in BODIES.items()}
+    results: dict = {"rig": RIG, "fps": 30.0, "note": "one core; timings on a shared machine are noisy"}
+    with threadpool_limits(1):
+        for clip in CLIPS:
+            path = Path(mocap_dir) / f"{clip}.bvh"
+            if not path.is_file():
+                continue
+            motion = parse_bvh(path.read_bytes())
+            results[clip] = {body: _clip_body(motion, v, repeats) for body, v in bodies.items()}
+            results[clip]["conventions_onto_170/115"] = _conventions(motion, clip, bodies["170/115"])
+    return results
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default=str(ROOT / "model_store" / "default"))
+    p.add_argument("--mocap", default=str(ROOT.parent / "shared" / "data" / "mocap"))
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args()
+    print(json.dumps(run(args.model, args.mocap, args.repeats), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
