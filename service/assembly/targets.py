@@ -10,11 +10,14 @@ import numpy as np
 
 from service.body.assets import BODY_VERTEX_COUNT
 from service.motion.anatomy import MatchError, analyse_skeleton
+from service.motion.penetration import solid_of
 from service.motion.retarget import TargetSkeleton
 from service.motion.skeleton import children, subtree
 from service.rig.rig import Rig, load_rig
 
 _SUPPORT_DIRECTIONS = 2048
+_ARM_DIRECTIONS = 512  # support directions of each forearm and hand checked against torso and thighs
+_REST_CLEARANCE = 0.01  # m: arm vertices closer than this to them at rest (the armpit) are not checked
 
 
 class RigAnalysisError(RuntimeError):
@@ -29,7 +32,47 @@ def target_from_body(vertices: np.ndarray, rig: Rig | str) -> TargetSkeleton:
     heads, tails = rig.heads(vertices), rig.tails(vertices)
     parents = np.asarray(rig.parents, dtype=np.int64)
     sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
-    return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights)
+    arms, solids = _arms_and_solids(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
+    return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights, arms, solids)
+
+
+def _dense(joints: np.ndarray, weights: np.ndarray, count: int) -> np.ndarray:
+    dense = np.zeros((len(joints), count))
+    np.add.at(dense, (np.repeat(np.arange(len(joints)), joints.shape[1]), joints.ravel()), weights.ravel())
+    return dense / dense.sum(axis=1, keepdims=True)
+
+
+def _arms_and_solids(body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.ndarray,
+                     tails: np.ndarray) -> tuple[tuple, tuple]:
+    """The torso and thigh bones as solids (from the vertices each dominates), and per arm up to
+    support points of its forearm and of its hand among the vertices clear of them at rest."""
+    anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
+    joints = np.asarray(rig.skin_joints[: len(body)])
+    weights = np.asarray(rig.skin_weights[: len(body)])
+    dominant = joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
+    bones = [anatomy.hips, *anatomy.chains["spine"].joints, anatomy.chest,
+             *anatomy.chains["thigh_l"].owners, *anatomy.chains["thigh_r"].owners]
+    solids = tuple(solid_of(b, heads[b], tails[b], body[dominant == b]) for b in dict.fromkeys(bones)
+                   if np.count_nonzero(dominant == b) >= 20)
+    kids = children(parents)
+    directions = _sphere_directions(_ARM_DIRECTIONS)
+    arms = []
+    for side in ("l", "r"):
+        # Forearm and hand (the upper arm always touches the chest at the armpit): the support
+        # points of each, the first to go in when it moves into a solid (it is nearly rigid).
+        forearm = anatomy.chains[f"forearm_{side}"].joints[0]
+        hand = anatomy.chains[f"hand_{side}"].joints[0] if anatomy.chains[f"hand_{side}"].joints else forearm
+        whole = set(subtree(kids, forearm))
+        parts = [whole - set(subtree(kids, hand)), set(subtree(kids, hand))] if hand != forearm else [whole]
+        picked = []
+        for part in parts:
+            members = np.flatnonzero(np.isin(dominant, sorted(part)))
+            members = members[np.all([s.depth(body[members], _REST_CLEARANCE) == 0 for s in solids], axis=0)]
+            if len(members):
+                picked.append(members[np.unique(np.argmax(directions @ body[members].T, axis=1))])
+        members = np.unique(np.concatenate(picked)) if picked else np.zeros(0, dtype=np.int64)
+        arms.append((body[members], _dense(joints[members], weights[members], len(parents))))
+    return tuple(arms), solids
 
 
 def _sole_candidates(

@@ -28,7 +28,8 @@ source's horizontal position at the first output frame is removed, its heading i
 then lifted so that its lowest foot point, linear-blend-skinned exactly like a viewer does on a
 set of sole candidate vertices, touches y = 0. With `contact` (the default) the feet are then
 kept on the floor frame by frame: contacts detected, the root height set from the planted feet and
-planted feet pinned by two-bone leg IK (`service.motion.contact`).
+planted feet pinned by two-bone leg IK (`service.motion.contact`); with `penetration` the upper
+arms are abducted where the arms would enter the torso or thighs (`service.motion.penetration`).
 
 Time. The source is cut to `[start, end]` seconds and resampled (`ops.resample`: local rotations
 by slerp, root by linear interpolation) to `fps` *before* retargeting, so only the output frames
@@ -46,6 +47,7 @@ from service.errors import InputRejected
 from service.geometry import quat
 from service.motion.anatomy import CHAIN_ROLES, Anatomy
 from service.motion.contact import apply_contact
+from service.motion.penetration import limit_penetration
 from service.motion.match import Mapping, chain_correspondence, segment_at
 from service.motion.ops import forward_kinematics, resample, take_frames, world_position
 from service.motion.skeleton import Motion, ancestors
@@ -79,6 +81,8 @@ class TargetSkeleton:
     tails: np.ndarray | None = None
     sole_points: np.ndarray | None = None
     sole_weights: np.ndarray | None = None
+    arms: tuple | None = None  # per side: (rest points [N, 3], dense skin weights [N, J]) of the arm
+    solids: tuple | None = None  # `penetration.Solid`s the arms must stay out of (torso, thighs)
 
 
 @dataclass(frozen=True)
@@ -89,6 +93,7 @@ class RetargetOptions:
     in_place: bool = False
     skip_tpose: bool = True
     contact: bool = True  # per-frame ground contact and leg IK (`service.motion.contact`)
+    penetration: bool = True  # arms kept out of torso and thighs (`service.motion.penetration`)
 
 
 @dataclass
@@ -335,10 +340,12 @@ def retarget(
     lift = -_lowest_point(positions, world, target, mapping.target)
     root_translation[:, 1] += lift
     positions[..., 1] += lift
-    contacts = None
+    contacts, fps = None, 1.0 / float(times[1] - times[0]) if len(times) > 1 else 30.0
     if options.contact and target.sole_points is not None and len(times) > 1:
         contacts = apply_contact(world, positions, root_translation, rest, parents, mapping.target,
-                                 target.sole_points, target.sole_weights, 1.0 / float(times[1] - times[0])).mask
+                                 target.sole_points, target.sole_weights, fps).mask
+    if options.penetration and target.solids:
+        limit_penetration(world, positions, rest, parents, mapping.target, list(target.arms), list(target.solids), fps)
     local = np.empty_like(world)
     local[:] = quat.identity()
     for j in np.flatnonzero(animated):
