@@ -201,8 +201,9 @@ paths:
                   default: auto
                   description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
                     the root height set from the planted feet, planted feet pinned by leg IK so they neither
-                    slide nor float); `off`: the source''s leg angles kept exactly, one lift for the whole
-                    clip.'
+                    slide nor float) and arms are turned out of the torso and thighs where they would
+                    go through them; `off`: the source''s joint angles kept exactly, one lift for the
+                    whole clip.'
                   enum:
                   - auto
                   - 'off'
@@ -278,8 +279,9 @@ paths:
                   default: auto
                   description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
                     the root height set from the planted feet, planted feet pinned by leg IK so they neither
-                    slide nor float); `off`: the source''s leg angles kept exactly, one lift for the whole
-                    clip.'
+                    slide nor float) and arms are turned out of the torso and thighs where they would
+                    go through them; `off`: the source''s joint angles kept exactly, one lift for the
+                    whole clip.'
                   enum:
                   - auto
                   - 'off'

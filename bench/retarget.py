@@ -3,10 +3,11 @@
 `run(model_path, mocap_dir)` is called by `bench/run.py` (section `retarget`); on its own:
 `python -m bench.retarget [--model DIR] [--mocap DIR]`. For both CMU clips onto bodies 152/48,
 190/88 and 170/115 (cm/kg, solved by the model): output frames per second on one core at 30 fps
-(retarget only, best of `repeats`), with contact and leg IK on and off; the contact figures on every
-foot vertex (median lowest point of planted feet, their slide per frame, the lowest point over the
-clip); and bone directions per skeleton convention (the clips converted by the test corpus's
-converter, contact off: no bone is constrained).
+(retarget only, best of `repeats`): nothing constrained, contact and leg IK on, and contact plus the
+arms kept out of the body (the default); the contact figures on every foot vertex (median lowest
+point of planted feet, their slide per frame, the lowest point over the clip); arm penetration into
+torso and thighs before and after; and bone directions per skeleton convention (the clips converted
+by the test corpus's converter, nothing constrained).
 """
 
 from __future__ import annotations
@@ -60,8 +61,10 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     rig = load_rig(RIG)
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
-    on_s, on = _best(lambda: retarget(motion, mapping, target, RetargetOptions(contact=True)), repeats)
-    off_s, off = _best(lambda: retarget(motion, mapping, target, RetargetOptions(contact=False)), repeats)
+    full_s, full = _best(lambda: retarget(motion, mapping, target, RetargetOptions()), repeats)
+    on_s, on = _best(lambda: retarget(motion, mapping, target, RetargetOptions(penetration=False)), repeats)
+    off_s, off = _best(lambda: retarget(motion, mapping, target, RetargetOptions(contact=False, penetration=False)),
+                       repeats)
     feet = _foot_vertices(vertices, rig, target, mapping.target)
     figures = {}
     for name, clip in (("contact_on", on), ("contact_off", off)):
@@ -78,8 +81,24 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     legs = np.concatenate(legs)
     frames = len(on.times)
     return {"output_frames": frames, "contact_on_frames_per_s": frames / on_s, "contact_off_frames_per_s": frames / off_s,
+            "contact_and_penetration_on_frames_per_s": frames / full_s,
             **figures, "leg_bones_moved_by_ik_mean_deg": float(legs.mean()),
-            "leg_bones_moved_by_ik_p99_deg": float(np.percentile(legs, 99))}
+            "leg_bones_moved_by_ik_p99_deg": float(np.percentile(legs, 99)),
+            **_penetration(vertices, rig, target, off, full)}
+
+
+def _penetration(vertices: np.ndarray, rig, target, before, after) -> dict:
+    """p99 and max over frames of the deepest forearm / hand vertex in the torso or thighs (mm)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from motion.test_penetration import _deepest_per_frame, every_arm_vertex
+
+    arms = every_arm_vertex(vertices, rig, target)
+    out = {}
+    for name, clip in (("before", before), ("after", after)):
+        deepest = _deepest_per_frame(clip, target, arms)
+        out[f"arm_penetration_{name}_p99_mm"] = float(np.percentile(deepest, 99) * 1e3)
+        out[f"arm_penetration_{name}_max_mm"] = float(deepest.max() * 1e3)
+    return out
 
 
 def _conventions(motion, clip: str, vertices: np.ndarray) -> dict:

@@ -40,7 +40,9 @@ class AnimationRequest(BaseModel):
     contact: Literal["auto", "off"] = Field(
         "auto", description="`auto`: feet that touch the floor stay on it (contacts detected per frame, the root "
                             "height set from the planted feet, planted feet pinned by leg IK so they neither slide "
-                            "nor float); `off`: the source's leg angles kept exactly, one lift for the whole clip.")
+                            "nor float) and arms are turned out of the torso and thighs where they would go "
+                            "through them; `off`: the source's joint angles kept exactly, one lift for the whole "
+                            "clip.")
     format: Literal["glb", "npz"] = Field(
         "glb", description="`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`: numpy arrays "
                            "of the joint tracks.")

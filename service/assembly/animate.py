@@ -54,7 +54,7 @@ class AnimationOptions:
     end: float | None = None
     in_place: bool = False
     format: str = "glb"
-    contact: str = "auto"  # "auto": per-frame ground contact and leg IK; "off": one lift per clip
+    contact: str = "auto"  # "auto": ground contact, leg IK, arms out of the body; "off": none of it
 
 
 @dataclass
@@ -100,8 +100,9 @@ def animate_body(
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
     report(0.35)
+    constrained = options.contact == "auto"  # "off": the source's joint angles, untouched
     settings = RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place,
-                               contact=options.contact == "auto")
+                               contact=constrained, penetration=constrained)
     clip = retarget(motion, mapping, target, settings)
     frames = len(clip.times)
     if fmt == "npz" and frames > MAX_NPZ_FRAMES:

@@ -56,7 +56,8 @@ def _run(mocap_dir, bodies, clip: str, body: str, contact: bool):
         rig = load_rig("game_engine")
         target = target_from_body(bodies[body], rig)
         mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
-        result = retarget(motion, mapping, target, RetargetOptions(contact=contact))
+        # penetration off: it turns the arms out of the thighs, which the leg IK moves
+        result = retarget(motion, mapping, target, RetargetOptions(contact=contact, penetration=False))
         feet = [skin_points(p, w, target.rest, result.world_rotations, result.positions)
                 for p, w in foot_vertices(bodies[body], rig, target, mapping.target)]
         _CACHE[key] = (motion, mapping, result, feet)

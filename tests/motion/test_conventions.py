@@ -56,7 +56,8 @@ def direction_errors(motion, convention: str, vertices: np.ndarray, rig_name: st
     rig = load_rig(rig_name)
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
-    clip = retarget(motion, mapping, target, RetargetOptions(fps=None, skip_tpose=False, contact=False))
+    raw = RetargetOptions(fps=None, skip_tpose=False, contact=False, penetration=False)  # nothing constrained
+    clip = retarget(motion, mapping, target, raw)
     pos, rot = forward_kinematics(motion)
     ends = end_site_positions(motion, pos, rot)
 

@@ -266,7 +266,8 @@ def test_other_rigs(mocap_dir, bodies, rig_name):
     rig = load_rig(rig_name)
     target = target_from_body(bodies["heavy"], rig)
     mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
-    clip = retarget(motion, mapping, target, RetargetOptions(fps=None, end=4.0, contact=False))
+    raw = RetargetOptions(fps=None, end=4.0, contact=False, penetration=False)
+    clip = retarget(motion, mapping, target, raw)
     src_pos, _ = forward_kinematics(motion)
     src_pos = src_pos[: len(clip.times)]
     for role in ("upperarm_l", "forearm_r", "thigh_l", "shin_r", "spine"):
