@@ -25,6 +25,7 @@ from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
 from service.motion.retarget import Retargeted, RetargetOptions, TargetSkeleton, retarget
 from service.rig.rig import load_rig
+from service.rig.shoulders import corrected_weights
 
 __all__ = [
     "AnimationOptions",
@@ -175,11 +176,11 @@ def skin_vertices(rest_vertices: np.ndarray, skin_joints: np.ndarray, skin_weigh
 
 def _npz(vertices: np.ndarray, rig: str, clip: Retargeted, target: TargetSkeleton,
          report: Callable[[float], None]) -> bytes:
-    skeleton = load_rig(rig)
+    skin_joints, skin_weights = corrected_weights(load_rig(rig))  # as the GLB skins
     skinned = skin_vertices(
         vertices[:BODY_VERTEX_COUNT],
-        np.asarray(skeleton.skin_joints[:BODY_VERTEX_COUNT]),
-        np.asarray(skeleton.skin_weights[:BODY_VERTEX_COUNT]),
+        np.asarray(skin_joints[:BODY_VERTEX_COUNT]),
+        np.asarray(skin_weights[:BODY_VERTEX_COUNT]),
         target.rest,
         clip.world_rotations,
         clip.positions,

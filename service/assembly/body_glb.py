@@ -18,6 +18,7 @@ from service.body.template import load_template
 from service.gltf.patch import SkinnedGlbTemplate
 from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
 from service.rig.rig import Rig, load_rig
+from service.rig.shoulders import corrected_weights
 
 __all__ = ["body_mesh", "body_glb", "vertex_normals", "incidence_matrix"]
 
@@ -62,10 +63,12 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_ma
 
 @lru_cache(maxsize=None)
 def _split_skin(rig: Rig) -> tuple[np.ndarray, np.ndarray]:
-    """The rig's influences gathered to the glTF (split) vertices, computed once per rig."""
+    """The rig's influences (shoulder-corrected, `service.rig.shoulders`) gathered to the glTF
+    (split) vertices, computed once per rig."""
     template = load_template()
-    joints = np.ascontiguousarray(rig.skin_joints[template.split_vertex])
-    weights = np.ascontiguousarray(rig.skin_weights[template.split_vertex])
+    skin_joints, skin_weights = corrected_weights(rig)
+    joints = np.ascontiguousarray(skin_joints[template.split_vertex])
+    weights = np.ascontiguousarray(skin_weights[template.split_vertex])
     joints.setflags(write=False)
     weights.setflags(write=False)
     return joints, weights
