@@ -27,7 +27,7 @@ from service.geometry import quat
 from service.motion.ops import chain_offsets, forward_kinematics, take_frames
 from service.motion.skeleton import Motion, children, leaves
 
-__all__ = ["Reference", "standing_reference", "rebase"]
+__all__ = ["Reference", "standing_reference", "rebase", "standing_rest"]
 
 _STANDING_LEGS = 0.6  # legs at least this straight and vertical (cosine-like score) in a standing rest
 _HEAD_OFF_AXIS = 0.2  # the highest torso leaf (head) this close to the pelvis's vertical, in leg lengths
@@ -137,3 +137,13 @@ def rebase(motion: Motion, frame: int) -> Motion:
         translations=translations,
         end_sites={j: quat.rotate(world[j], np.asarray(s)) for j, s in motion.end_sites.items()},
     )
+
+
+def standing_rest(motion: Motion, bones: np.ndarray) -> tuple[Motion, np.ndarray, Reference]:
+    """`motion` rebased onto its most standing frame when its rest is not standing (else as it
+    is), with the rest bone vectors [J, 3] and the `Reference` used."""
+    reference = standing_reference(motion, bones)
+    if reference.frame is None:
+        return motion, bones, reference
+    rebased = rebase(motion, reference.frame)
+    return rebased, rebased.offsets, reference

@@ -30,7 +30,7 @@ from service.errors import InputRejected
 from service.geometry import quat
 from service.motion.ops import reorient
 from service.motion.orientation import check_units, detect_frame
-from service.motion.reference import rebase, standing_reference
+from service.motion.reference import standing_rest
 from service.motion.skeleton import Motion
 
 MIB = 1 << 20
@@ -414,33 +414,17 @@ def parse_bvh(
     check_units(units)
     sk, frame_time, values = _read(data, limits)
     root_positions, rotations, translations = _animate(sk, values)
-    motion = Motion(
-        names=sk.names,
-        parents=np.asarray(sk.parents),
-        offsets=np.asarray(sk.offsets, dtype=float),
-        frame_time=frame_time,
-        root_positions=root_positions,
-        rotations=rotations,
-        end_sites={j: np.asarray(site, dtype=float) for j, site in sk.end_sites.items()},
-        translations=translations,
-    )
-    bones = _reference_bones(sk, translations)
-    reference = standing_reference(motion, bones)
-    if reference.frame is not None:
-        motion = rebase(motion, reference.frame)
-        bones = motion.offsets
+    motion = Motion(names=sk.names, parents=np.asarray(sk.parents), offsets=np.asarray(sk.offsets, dtype=float),
+                    frame_time=frame_time, root_positions=root_positions, rotations=rotations,
+                    end_sites={j: np.asarray(site, dtype=float) for j, site in sk.end_sites.items()},
+                    translations=translations)
+    # A rest that is no standing pose (LAFAN1): the most standing frame becomes the rest.
+    motion, bones, reference = standing_rest(motion, _reference_bones(sk, translations))
     frame = detect_frame(sk.names, motion.parents, bones, motion.end_sites, units=units, up=up, forward=forward)
     motion = dataclasses.replace(
-        motion,
-        source_units=frame.units,
-        scale=frame.scale,
-        up_axis=frame.up_axis,
-        forward_axis=frame.forward_axis,
-        axis_rotation=frame.rotation,
-        facing_source=frame.facing_source,
-        reference_frame=reference.frame,
-        reference_reason=reference.reason,
-    )
+        motion, source_units=frame.units, scale=frame.scale, up_axis=frame.up_axis,
+        forward_axis=frame.forward_axis, axis_rotation=frame.rotation, facing_source=frame.facing_source,
+        reference_frame=reference.frame, reference_reason=reference.reason)
     return reorient(motion, frame.rotation, frame.scale)
 
 
