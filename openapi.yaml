@@ -197,6 +197,18 @@ paths:
                   description: Remove the horizontal root motion (walk on the spot).
                   title: In Place
                   type: boolean
+                contact:
+                  default: auto
+                  description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
+                    the root height set from the planted feet, planted feet pinned by leg IK so they neither
+                    slide nor float) and arms are turned out of the torso and thighs where they would
+                    go through them; `off`: the source''s joint angles kept exactly, one lift for the
+                    whole clip.'
+                  enum:
+                  - auto
+                  - 'off'
+                  title: Contact
+                  type: string
                 format:
                   default: glb
                   description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:
@@ -263,6 +275,17 @@ paths:
                   default: false
                   description: Remove the horizontal root motion (walk on the spot).
                   type: boolean
+                contact:
+                  default: auto
+                  description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
+                    the root height set from the planted feet, planted feet pinned by leg IK so they neither
+                    slide nor float) and arms are turned out of the torso and thighs where they would
+                    go through them; `off`: the source''s joint angles kept exactly, one lift for the
+                    whole clip.'
+                  enum:
+                  - auto
+                  - 'off'
+                  type: string
                 format:
                   default: glb
                   description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:

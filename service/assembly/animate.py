@@ -25,6 +25,7 @@ from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
 from service.motion.retarget import Retargeted, RetargetOptions, TargetSkeleton, retarget
 from service.rig.rig import load_rig
+from service.rig.shoulders import corrected_weights
 
 __all__ = [
     "AnimationOptions",
@@ -40,6 +41,7 @@ __all__ = [
 GLB_MEDIA_TYPE = "model/gltf-binary"
 NPZ_MEDIA_TYPE = "application/x-npz"
 FORMATS = ("glb", "npz")
+CONTACT_MODES = ("auto", "off")
 #: NPZ output holds every vertex of every frame (13,380 x 3 float32 = 160 kB a frame): 900 frames
 #: (30 s at 30 fps) are a 145 MB file, about twice that in memory while it is written.
 MAX_NPZ_FRAMES = 900
@@ -53,6 +55,7 @@ class AnimationOptions:
     end: float | None = None
     in_place: bool = False
     format: str = "glb"
+    contact: str = "auto"  # "auto": ground contact, leg IK, arms out of the body; "off": none of it
 
 
 @dataclass
@@ -83,6 +86,8 @@ def animate_body(
     fmt = options.format.lower()
     if fmt not in FORMATS:
         raise InputRejected(f"format must be one of {FORMATS}, got {options.format!r}")
+    if options.contact not in CONTACT_MODES:
+        raise InputRejected(f"contact must be one of {CONTACT_MODES}, got {options.contact!r}")
     try:
         fps = None if options.fps is None else float(options.fps)
     except (TypeError, ValueError):
@@ -96,7 +101,9 @@ def animate_body(
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
     report(0.35)
-    settings = RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place)
+    constrained = options.contact == "auto"  # "off": the source's joint angles, untouched
+    settings = RetargetOptions(fps=fps, start=options.start, end=options.end, in_place=options.in_place,
+                               contact=constrained, penetration=constrained)
     clip = retarget(motion, mapping, target, settings)
     frames = len(clip.times)
     if fmt == "npz" and frames > MAX_NPZ_FRAMES:
@@ -132,6 +139,8 @@ def _glb(vertices: np.ndarray, rig: str, clip: Retargeted, mapping: dict[str, st
             "source_start_s": clip.source_start_s,
             "skipped_calibration_frame": clip.skipped_tpose,
             "root_scale": clip.scale,
+            "contact": "off" if clip.contacts is None else "auto",
+            "contact_frames": None if clip.contacts is None else [int(n) for n in clip.contacts.sum(axis=1)],
             "mapping": {t: s for t, s in mapping.items() if s is not None},
         }
     }
@@ -167,11 +176,11 @@ def skin_vertices(rest_vertices: np.ndarray, skin_joints: np.ndarray, skin_weigh
 
 def _npz(vertices: np.ndarray, rig: str, clip: Retargeted, target: TargetSkeleton,
          report: Callable[[float], None]) -> bytes:
-    skeleton = load_rig(rig)
+    skin_joints, skin_weights = corrected_weights(load_rig(rig))  # as the GLB skins
     skinned = skin_vertices(
         vertices[:BODY_VERTEX_COUNT],
-        np.asarray(skeleton.skin_joints[:BODY_VERTEX_COUNT]),
-        np.asarray(skeleton.skin_weights[:BODY_VERTEX_COUNT]),
+        np.asarray(skin_joints[:BODY_VERTEX_COUNT]),
+        np.asarray(skin_weights[:BODY_VERTEX_COUNT]),
         target.rest,
         clip.world_rotations,
         clip.positions,
