@@ -40,6 +40,23 @@ class Settings(BaseSettings):
     animation_queue: int = Field(64, ge=1, description="queued animation jobs at most; more are answered 429")
     animation_timeout: float = Field(600.0, gt=0, description="seconds one animation job may run before it fails")
     animation_work: str = Field(DEFAULT_WORK, description="`module:function` that computes an animation (tests swap it)")
+    animation_retries: int = Field(1, ge=0, description="times a job whose worker process crashed is run again before it fails")
+    api_keys: str = Field("", description="comma-separated API keys; when any key is set (here or in the keys file) "
+                          "every route but `/healthz`, `/readyz` and the studio's assets needs `Authorization: Bearer KEY`")
+    api_keys_file: Path | None = Field(None, description="file of `name:sha256-hex-of-key` lines (hashed keys, `#` comments)")
+    metrics_key: str | None = Field(None, description="the key `/metrics` needs (instead of an API key) when set")
+    cors_origins: str = Field("", description="comma-separated origins browsers may call the API from (`*`: any); "
+                              "empty: no CORS headers")
+    quota_jobs: int = Field(8, ge=0, description="unfinished animation jobs per key (or client address without keys); 0: no limit")
+    quota_rate: float = Field(50.0, ge=0, description="requests per second per key (or client address), bursts of "
+                              "twice that; 0: no limit")
+    result_ttl: float = Field(7 * 86400.0, gt=0, description="seconds animation results and uploads are kept")
+    data_max_bytes: int = Field(0, ge=0, description="bytes the result files may take in all (oldest removed first); 0: no limit")
+    sweep_interval: float = Field(300.0, gt=0, description="seconds between two retention sweeps")
+    header_timeout: float = Field(10.0, gt=0, description="seconds a client may take to send a request's headers")
+    body_timeout: float = Field(60.0, gt=0, description="seconds a client may take to send a request's body")
+    keep_alive: float = Field(5.0, gt=0, description="seconds an idle keep-alive connection stays open")
+    max_connections: int = Field(1000, ge=1, description="open connections per API process; more are answered 503")
 
     @field_validator("animation_work")
     @classmethod
@@ -47,6 +64,13 @@ class Settings(BaseSettings):
         module, sep, name = value.partition(":")
         if not (module and sep and name):
             raise ValueError(f"must be 'module:function', got {value!r}")
+        return value
+
+    @field_validator("api_keys", "cors_origins")
+    @classmethod
+    def _no_blank_items(cls, value: str) -> str:
+        if value.strip() and any(not item.strip() for item in value.split(",")):
+            raise ValueError("a comma-separated list without empty items")
         return value
 
     @property

@@ -33,7 +33,8 @@ def settings_table() -> str:
         if field.default_factory is not None:
             default = {"cache": "`~/.cache/semantic-bodies`", "animation_workers": "one per core"}[name]
         else:
-            default = "`$BODIES_DATA/clips`" if field.default is None else f"`{field.default}`"
+            default = {None: "unset", "": "empty"}.get(field.default, f"`{field.default}`")
+            default = "`$BODIES_DATA/clips`" if name == "clips" else default
         lines.append(f"| `BODIES_{name.upper()}` | {default} | {field.description} |")
     return "\n".join(lines)
 

@@ -1,10 +1,18 @@
 """Reading `POST /bodies/{body_id}/animations`: a JSON body with a library `clip`, or a
 multipart form with a BVH `file` and the options as fields. Size limits are checked before a
-body is read (Content-Length) and while an upload streams in; errors are problems naming the field."""
+body is read (Content-Length) and while an upload streams in (the body guard of `middleware`);
+errors are problems naming the field.
+
+An uploaded file never sits whole in memory while it arrives: Starlette's form parser keeps at
+most 1 MiB of it in memory before spilling to a temporary file, and it is copied from there in
+1 MiB chunks (hashed on the way) to `<data>/uploads/`, whence the job's inputs are copied."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +26,17 @@ from service.api.http import JSON, MULTIPART
 from service.api.problems import ProblemError
 
 MAX_FORM_PART_BYTES = 64 * 1024  # each non-file form field
+CHUNK = 1 << 20
+
+
+@dataclass(frozen=True)
+class Upload:
+    """An uploaded clip spooled to disk (the caller removes `path`)."""
+
+    path: Path
+    filename: str
+    sha256: str
+    size: int
 
 
 def invalid(field: str, reason: str, slug: str = "invalid-request", **extra: Any) -> ProblemError:
@@ -44,14 +63,23 @@ def _form_value(value: str) -> Any:
     return None if value == "" or value.lower() == "null" else value
 
 
-async def _read_upload(upload: UploadFile) -> bytes:
-    chunks, total = [], 0
-    while chunk := await upload.read(1 << 20):
-        total += len(chunk)
-        if total > MAX_UPLOAD_BYTES:
-            raise _too_large("file", f"file exceeds the limit of {MAX_UPLOAD_BYTES} bytes")
-        chunks.append(chunk)
-    return b"".join(chunks)
+async def _spool_upload(upload: UploadFile, spool_dir: Path) -> Upload:
+    """The upload copied to `spool_dir` in chunks, hashed on the way; 413 past MAX_UPLOAD_BYTES."""
+    spool_dir.mkdir(parents=True, exist_ok=True)
+    path = spool_dir / f"{uuid.uuid4().hex}.bvh"
+    digest, total = hashlib.sha256(), 0
+    try:
+        with open(path, "wb") as out:
+            while chunk := await upload.read(CHUNK):
+                total += len(chunk)
+                if total > MAX_UPLOAD_BYTES:
+                    raise _too_large("file", f"file exceeds the limit of {MAX_UPLOAD_BYTES} bytes")
+                digest.update(chunk)
+                out.write(chunk)
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    return Upload(path, Path(upload.filename or "upload.bvh").name[:200], digest.hexdigest(), total)
 
 
 async def _json_request(request: Request) -> AnimationRequest:
@@ -69,9 +97,11 @@ async def _json_request(request: Request) -> AnimationRequest:
     return _validated(raw, "body")
 
 
-async def _multipart_request(request: Request) -> tuple[AnimationRequest, bytes | None, str | None]:
+async def _multipart_request(request: Request, spool_dir: Path) -> tuple[AnimationRequest, Upload | None]:
     try:
         form = await request.form(max_files=1, max_fields=16, max_part_size=MAX_FORM_PART_BYTES)
+    except ProblemError:  # the body guard's 413 / 408 while the body streamed in
+        raise
     except Exception as exc:  # noqa: BLE001 - malformed multipart bodies
         raise invalid("body", f"invalid multipart/form-data: {exc}") from None
     try:
@@ -82,30 +112,29 @@ async def _multipart_request(request: Request) -> tuple[AnimationRequest, bytes 
             raise invalid(files[0], "unexpected file field (the BVH goes in `file`)")
         options = _validated({k: v for k, v in raw.items() if v is not None}, "body")
         if upload is None:
-            return options, None, None
+            return options, None
         if isinstance(upload, str):
             raise invalid("file", "must be a file part (filename and content), not a text field")
-        data = await _read_upload(upload)
-        return options, data, Path(upload.filename or "upload.bvh").name[:200]
+        return options, await _spool_upload(upload, spool_dir)
     finally:
         await form.close()
 
 
-async def parse_request(request: Request) -> tuple[AnimationRequest, bytes | None, str | None]:
-    """(options, uploaded bytes or None, upload file name)."""
+async def parse_request(request: Request, spool_dir: Path) -> tuple[AnimationRequest, Upload | None]:
+    """(options, the upload spooled under `spool_dir` or None)."""
     ctype = request.headers.get("content-type", "")
     media = ctype.split(";")[0].strip().lower()
     length = request.headers.get("content-length", "")
     if length.strip().isdigit() and int(length) > MAX_UPLOAD_BYTES:
         raise _too_large("body", f"request body of {int(length)} bytes exceeds the limit of {MAX_UPLOAD_BYTES} bytes")
     if media == JSON or (media.startswith("application/") and media.endswith("+json")):
-        return await _json_request(request), None, None
+        return await _json_request(request), None
     if media == MULTIPART:
-        return await _multipart_request(request)
+        return await _multipart_request(request, spool_dir)
     raise ProblemError(415, "unsupported-media-type", f"request body must be {JSON} (with a library `clip`) or "
                        f"{MULTIPART} (with a BVH `file`), got {ctype or 'no Content-Type'}",
                        [{"field": "Content-Type", "reason": "unsupported media type", "allowed": [JSON, MULTIPART]}],
                        headers={"Accept-Post": f"{JSON}, {MULTIPART}"})
 
 
-__all__ = ["parse_request", "invalid"]
+__all__ = ["parse_request", "invalid", "Upload"]

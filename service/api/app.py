@@ -11,12 +11,14 @@ from fastapi import FastAPI
 
 from service.api.body_service import BodyService
 from service.api.logs import configure_logging
-from service.api.middleware import RequestContext
+from service.api.middleware import BodyGuard, RequestContext
 from service.api.openapi import install_openapi
 from service.api.problems import install_handlers
+from service.api.quotas import RateGuard
+from service.api.security import install_security
 from service.api.routers import animations, bodies as body_routes, clips, operations, studio
 from service.motion.library import ClipLibrary
-from service.jobs import JobManager
+from service.jobs import JobManager, Retention
 from service.settings import Settings
 
 API_VERSION = "1.0.0"
@@ -39,6 +41,15 @@ async def lifespan(app: FastAPI):
     app.state.jobs.close()
 
 
+def job_manager(settings: Settings) -> JobManager:
+    """The animation job manager the settings describe."""
+    retention = Retention(settings.result_ttl, settings.data_max_bytes, settings.animation_timeout + 60.0)
+    return JobManager(settings.data, workers=settings.animation_workers, max_queued=settings.animation_queue,
+                      job_timeout_s=settings.animation_timeout, work=settings.animation_work,
+                      retries=settings.animation_retries, per_client=settings.quota_jobs, retention=retention,
+                      sweep_s=settings.sweep_interval)
+
+
 def create_app(settings: Settings | None = None, *, bodies: BodyService | None = None,
                jobs: JobManager | None = None, library: ClipLibrary | None = None) -> FastAPI:
     """The API app; what is not given is built from `settings` (default: `Settings()`, the environment)."""
@@ -50,10 +61,12 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     app.state.settings = settings
     app.state.bodies = bodies if bodies is not None else BodyService(settings.model)
     app.state.metrics = app.state.bodies.metrics
-    app.state.jobs = jobs if jobs is not None else JobManager(
-        settings.data, workers=settings.animation_workers, max_queued=settings.animation_queue,
-        job_timeout_s=settings.animation_timeout, work=settings.animation_work)
+    app.state.jobs = jobs if jobs is not None else job_manager(settings)
     app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)
+    # Outermost last: request context > CORS > key guard > rate quota > body guard > routes.
+    app.add_middleware(BodyGuard, body_timeout=settings.body_timeout)
+    app.add_middleware(RateGuard, rate=settings.quota_rate)
+    app.state.keys = install_security(app, settings)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     install_handlers(app)
     for module in (studio, animations, clips, operations, body_routes):  # studio's `/` before operations'

@@ -23,14 +23,15 @@ class JsonFormatter(logging.Formatter):
 
 
 def configure_logging() -> None:
-    """The API logger writes JSON to stderr (once, however many apps a process builds)."""
-    if not any(getattr(h, "_bodies_json", False) for h in log.handlers):
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(JsonFormatter())
-        handler._bodies_json = True  # type: ignore[attr-defined]
-        log.addHandler(handler)
-    log.setLevel(logging.INFO)
-    log.propagate = False
+    """The API's and the jobs' loggers write JSON to stderr (once, however many apps a process builds)."""
+    for logger in (log, logging.getLogger("service.jobs")):
+        if not any(getattr(h, "_bodies_json", False) for h in logger.handlers):
+            handler = logging.StreamHandler(sys.stderr)
+            handler.setFormatter(JsonFormatter())
+            handler._bodies_json = True  # type: ignore[attr-defined]
+            logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+    log.propagate = False  # the jobs' records still reach the root (tests' caplog), which has no handler to repeat them
 
 
 __all__ = ["log", "JsonFormatter", "configure_logging"]

@@ -1,9 +1,16 @@
-"""The request-context middleware (pure ASGI, outermost): request id, HEAD as GET, the body limit
-(413) and `POST /bodies` content checks (415, undecodable JSON) before routing, a JSON log line and
-metrics per request, and problem+json 500s for unexpected errors (logged with the traceback)."""
+"""The app's pure ASGI middlewares.
+
+`RequestContext` (outermost): request id, HEAD as GET, a JSON log line and metrics per request,
+and problem+json 500s for unexpected errors (logged with the traceback).
+
+`BodyGuard` (innermost, after the key check and the quotas, so a refused client sends no body
+into memory): the body limit (413) and the body read timeout (408), and the `POST /bodies`
+content checks (415, undecodable JSON) before routing. JSON bodies (64 KiB at most) are buffered;
+uploads are not: they stream through to the route, counted and timed chunk by chunk."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import time
@@ -12,11 +19,11 @@ import uuid
 from starlette.datastructures import Headers, MutableHeaders
 from starlette.responses import Response
 
-from service.api.routers.animations import request_body_limit
+from service.api.routers.animations import is_upload, request_body_limit
 from service.api.http import JSON, MAX_BODY_BYTES
 from service.api.logs import log
 from service.api.metrics import Metrics
-from service.api.problems import problem_response
+from service.api.problems import ProblemError, problem_response
 
 REQUEST_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 BODY_METHODS = ("POST", "PUT", "PATCH")
@@ -24,6 +31,13 @@ BODY_METHODS = ("POST", "PUT", "PATCH")
 
 class _TooLarge(Exception):
     """The streamed request body went over its limit."""
+
+
+class _TooSlow(Exception):
+    """The request body did not arrive within the body timeout."""
+
+
+CLOSE = {"Connection": "close"}
 
 
 def _request_id(headers: Headers) -> str:
@@ -38,11 +52,26 @@ def _too_large(size: str, limit: int, path: str, request_id: str) -> Response:
                                                 "unit": "bytes"}], headers={"Connection": "close"})
 
 
-async def _read_body(receive, limit: int) -> bytes | None:
-    """The whole request body, None if the client disconnected; _TooLarge past `limit` bytes."""
+async def _timed(receive, deadline: float):
+    """The next message, _TooSlow once the loop's clock passes `deadline`."""
+    try:
+        return await asyncio.wait_for(receive(), max(deadline - asyncio.get_running_loop().time(), 0.001))
+    except asyncio.TimeoutError:
+        raise _TooSlow from None
+
+
+def _too_slow(path: str, request_id: str, seconds: float) -> Response:
+    return problem_response(408, "request-timeout", f"the request body did not arrive within {seconds:g} s", path,
+                            request_id, [{"field": "body", "reason": "too slow", "max": seconds, "unit": "s"}],
+                            headers=CLOSE)
+
+
+async def _read_body(receive, limit: int, deadline: float) -> bytes | None:
+    """The whole request body, None if the client disconnected; _TooLarge past `limit` bytes,
+    _TooSlow past the deadline."""
     chunks, total, more = [], 0, True
     while more:
-        message = await receive()
+        message = await _timed(receive, deadline)
         if message["type"] != "http.request":
             return None
         chunk = message.get("body", b"")
@@ -91,8 +120,34 @@ def _replaying(body: bytes, receive):
     return replay
 
 
-async def checked_body(scope, receive, headers: Headers, request_id: str):
-    """A `receive` replaying the buffered body, or the 413/415/422 problem response."""
+def _streaming(receive, limit: int, deadline: float, timeout: float):
+    """A `receive` passing an upload through as it arrives: 413 / 408 problems (raised into the
+    route reading it) past `limit` bytes or the deadline."""
+    total, more = 0, True
+
+    async def guarded():
+        nonlocal total, more
+        if not more:  # the body is in: later calls wait for a disconnect, untimed
+            return await receive()
+        try:
+            message = await _timed(receive, deadline)
+        except _TooSlow:
+            raise ProblemError(408, "request-timeout", f"the request body did not arrive within {timeout:g} s",
+                               [{"field": "body", "reason": "too slow", "max": timeout, "unit": "s"}], CLOSE) from None
+        if message["type"] == "http.request":
+            total += len(message.get("body", b""))
+            more = message.get("more_body", False)
+            if total > limit:
+                raise ProblemError(413, "payload-too-large", f"request body (streamed) exceeds the limit of {limit} "
+                                   "bytes", [{"field": "body", "reason": "too large", "max": limit, "unit": "bytes"}],
+                                   CLOSE)
+        return message
+
+    return guarded
+
+
+async def checked_body(scope, receive, headers: Headers, request_id: str, timeout: float):
+    """A `receive` replaying the buffered body (streaming an upload), or the 408/413/415/422 problem."""
     method, path = scope.get("method", "GET"), scope.get("path", "")
     if method not in BODY_METHODS:
         return receive
@@ -103,10 +158,15 @@ async def checked_body(scope, receive, headers: Headers, request_id: str):
     length = headers.get("content-length")
     if length is not None and length.strip().isdigit() and int(length) > limit:
         return _too_large(f"of {int(length)} bytes", limit, path, request_id)
+    deadline = asyncio.get_running_loop().time() + timeout
+    if is_upload(method, path):
+        return _streaming(receive, limit, deadline, timeout)
     try:
-        body = await _read_body(receive, limit)
+        body = await _read_body(receive, limit, deadline)
     except _TooLarge:
         return _too_large("(streamed)", limit, path, request_id)
+    except _TooSlow:
+        return _too_slow(path, request_id, timeout)
     if body is None:
         return receive  # disconnected: let the app see it
     problem = _json_body_problem(body, headers, path, request_id) if post_body and body else None
@@ -148,14 +208,10 @@ class RequestContext:
             self._record(scope, method, state["status"], time.perf_counter() - start, request_id)
 
     async def _answer(self, scope, receive, send, headers: Headers, request_id: str, state: dict) -> None:
-        """Run the app (or the early problem response); an unexpected error becomes a logged 500."""
+        """Run the app; an unexpected error becomes a logged 500."""
         path = scope.get("path", "")
         try:
-            replay = await checked_body(scope, receive, headers, request_id)
-            if isinstance(replay, Response):
-                await replay(scope, receive, send)
-            else:
-                await self.app(scope, replay, send)
+            await self.app(scope, receive, send)
         except Exception:  # noqa: BLE001 - the one place unexpected errors are answered
             log.exception("unhandled error", extra={"fields": {"event": "unhandled_error", "request_id": request_id,
                                                                "method": scope.get("method"), "path": path}})
@@ -173,4 +229,20 @@ class RequestContext:
             "status": status, "latency_ms": round(seconds * 1000, 2), "request_id": request_id}})
 
 
-__all__ = ["RequestContext", "checked_body", "REQUEST_ID_RE"]
+class BodyGuard:
+    """Pure ASGI middleware: the request body's limits (see the module docstring)."""
+
+    def __init__(self, app, body_timeout: float):
+        self.app, self.body_timeout = app, body_timeout
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope.get("method") not in BODY_METHODS:
+            return await self.app(scope, receive, send)
+        replay = await checked_body(scope, receive, Headers(scope=scope), scope.get("request_id", ""),
+                                    self.body_timeout)
+        if isinstance(replay, Response):
+            return await replay(scope, receive, send)
+        await self.app(scope, replay, send)
+
+
+__all__ = ["RequestContext", "BodyGuard", "checked_body", "REQUEST_ID_RE"]

@@ -82,6 +82,19 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "clip-not-found": ("Clip not found", "No clip in the library has this id; `GET /clips` lists them."),
     "queue-full": ("Animation queue full",
                    "Too many animations are waiting; retry after the number of seconds in Retry-After."),
+    "quota-exceeded": ("Animation quota exceeded",
+                       "This API key (or client address) has as many unfinished animation jobs as it may; retry "
+                       "after the number of seconds in Retry-After (the queue's measured pace)."),
+    "rate-limited": ("Too many requests",
+                     "This API key (or client address) sent more requests per second than allowed; retry after "
+                     "the number of seconds in Retry-After."),
+    "unauthorized": ("Unauthorized",
+                     "The route needs an API key: send `Authorization: Bearer <key>` with a key the server "
+                     "was given (`BODIES_API_KEYS` or the keys file); `/metrics` may need its own key."),
+    "animation-expired": ("Animation expired",
+                          "The animation's result was removed by the retention policy (`BODIES_RESULT_TTL`, "
+                          "`BODIES_DATA_MAX_BYTES`); request the animation again to make it anew."),
+    "request-timeout": ("Request timeout", "The client did not send the request body within the server's limit."),
 }
 
 # request fields with a closed set of values: their validation errors list the allowed ones

@@ -1,9 +1,12 @@
-"""Animation jobs: a SQLite job store (`store`), worker processes (`pool`, `worker`) and the
-`JobManager` that queues, dispatches, cancels and recovers them (`manager`)."""
+"""Animation jobs: a SQLite job store (`store`), worker processes (`pool`, `worker`), admission
+(`admission`: full queue, per-client quota, Retry-After), retention (`retention`) and the
+`JobManager` that queues, dispatches, retries, cancels and recovers them (`manager`)."""
 
-from service.jobs.manager import JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull
+from service.jobs.admission import JobFinished, JobNotFound, ManagerClosed, QueueFull, QuotaExceeded
+from service.jobs.manager import JobManager
+from service.jobs.retention import Retention
 from service.jobs.store import Job, JobError, JobStore
 from service.jobs.worker import CLIP_LIMITS
 
-__all__ = ["JobManager", "JobStore", "Job", "JobError", "QueueFull", "JobNotFound", "JobFinished", "ManagerClosed",
-           "CLIP_LIMITS"]
+__all__ = ["JobManager", "JobStore", "Job", "JobError", "QueueFull", "QuotaExceeded", "JobNotFound", "JobFinished",
+           "ManagerClosed", "Retention", "CLIP_LIMITS"]

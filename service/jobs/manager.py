@@ -8,7 +8,11 @@ one queue), and `max_queued` bounds it (`QueueFull`). A worker reports progress 
 the database; cancelling a job marks it `cancelled` there, its worker is stopped (killed when it
 is this process's, and it stops itself at its next progress report otherwise) and any result it
 still produces is discarded. On start, `running` jobs whose manager is gone (a restart, a crashed
-API process) are queued again; results and the history survive restarts.
+API process) are queued again (their half-written results removed); a job whose worker process
+crashed is run again `retries` times before it fails. Results and the history survive restarts;
+the retention sweep (`retention.sweep`) runs every `sweep_s`. Each step of a job's life is a
+`job_*` event in the log (`job_queued`, `job_started`, `job_retried`, `job_requeued`, `job_done`,
+`job_failed`, `job_cancelled`), with the job id.
 """
 
 from __future__ import annotations
@@ -16,10 +20,8 @@ from __future__ import annotations
 import atexit
 import hashlib
 import logging
-import math
 import os
 import shutil
-import socket
 import sqlite3
 import threading
 import time
@@ -30,67 +32,25 @@ from pathlib import Path
 
 import numpy as np
 
-from service.jobs.pool import Crashed, Outcome, WorkerProcess
+from service.jobs.admission import (DRAIN_WINDOW_S, JobFinished, JobNotFound, ManagerClosed, QueueFull,
+                                    QuotaExceeded, retry_after)
+from service.jobs.pool import HOST, LIVE_OWNERS, Crashed, Outcome, WorkerProcess, owner_alive
+from service.jobs.retention import Retention, sweep
 from service.jobs.store import (ANIMATION_ERROR, CANCELLED, DONE, FAILED, FINISHED, INPUT_LOST, QUEUED, RUNNING,
                                 TIMED_OUT, WORKER_CRASHED, Job, JobError, JobStore, canonical_options,
-                                is_job_id, job_error, job_id)
+                                content_key, is_job_id, job_error, new_job_id)
 from service.jobs.worker import CLIP_LIMITS, InitFailed, Task, WorkDone, WorkFailed
 from service.motion.io.bvh_read import BvhLimits
 from service.settings import DEFAULT_WORK
 
 log = logging.getLogger("service.jobs")
 
-_LIVE: set[str] = set()  # owner tokens of the managers running in this process
-_HOST = socket.gethostname()
 ORPHAN_MARGIN_S = 60.0  # beyond its timeout, a running job's owner must have killed it
 ORPHAN_CHECK_S = 5.0
 
 
-class QueueFull(Exception):
-    """The queue holds `limit` jobs already; retry after `retry_after` seconds."""
-
-    def __init__(self, limit: int, retry_after: int):
-        super().__init__(f"the animation queue is full ({limit} jobs waiting); retry in {retry_after} s")
-        self.limit, self.retry_after = limit, retry_after
-
-
-class JobNotFound(KeyError):
-    pass
-
-
-class JobFinished(Exception):
-    """The job has already finished (done or failed): it can no longer be cancelled."""
-
-    def __init__(self, job: Job):
-        super().__init__(f"job {job.id} has already finished ({job.state})")
-        self.job = job
-
-
-class ManagerClosed(RuntimeError):
-    """The manager has been closed (the server is shutting down)."""
-
-
-def _owner_alive(owner: str | None) -> bool:
-    """Whether the manager that claimed a job still runs (unknown hosts count as alive)."""
-    if not owner:
-        return False
-    host, _, rest = owner.partition(":")
-    pid_text, _, _token = rest.partition(":")
-    if host != _HOST:
-        return True
-    try:
-        pid = int(pid_text)
-    except ValueError:
-        return False
-    if pid == os.getpid():
-        return owner in _LIVE
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def _event(message: str, event: str, jid: str, **fields) -> None:
+    log.info(message, extra={"fields": {"event": event, "job": jid, **fields}})
 
 
 @dataclass
@@ -113,13 +73,16 @@ class JobManager:
 
     def __init__(self, data_dir: str | Path, *, workers: int = 1, max_queued: int = 64,
                  job_timeout_s: float = 600.0, work: Callable | str = DEFAULT_WORK, poll_s: float = 0.25,
-                 clip_limits: BvhLimits = CLIP_LIMITS):
-        if workers < 1 or max_queued < 0 or job_timeout_s <= 0:
-            raise ValueError("workers must be >= 1, max_queued >= 0 and the job timeout > 0")
+                 clip_limits: BvhLimits = CLIP_LIMITS, retries: int = 1, per_client: int = 0,
+                 retention: Retention | None = None, sweep_s: float = 300.0):
+        if workers < 1 or max_queued < 0 or job_timeout_s <= 0 or retries < 0 or per_client < 0:
+            raise ValueError("workers must be >= 1, max_queued, retries and per_client >= 0, the job timeout > 0")
         self.store = JobStore(data_dir)
+        self.retries, self.per_client, self.retention, self.sweep_s = retries, per_client, retention, sweep_s
+        self._last_sweep = 0.0
         self.workers, self.max_queued, self.job_timeout_s = workers, max_queued, job_timeout_s
         self.work, self.poll_s, self.clip_limits = work, poll_s, clip_limits
-        self.owner = f"{_HOST}:{os.getpid()}:{uuid.uuid4().hex[:12]}"
+        self.owner = f"{HOST}:{os.getpid()}:{uuid.uuid4().hex[:12]}"
         self._slots = [_Slot(i, WorkerProcess(work, self._wake, f"animation-worker-{i}")) for i in range(workers)]
         self._cv = threading.Condition()
         self._thread: threading.Thread | None = None
@@ -142,7 +105,7 @@ class JobManager:
                 return self
             if self._closing:
                 raise ManagerClosed("the animation job manager is shut down")
-            _LIVE.add(self.owner)
+            LIVE_OWNERS.add(self.owner)
             atexit.register(self.close)  # runs before multiprocessing's own exit hook: workers are killed first
             if self.store.exists():
                 self.store.init()
@@ -166,7 +129,7 @@ class JobManager:
             self._thread.join(10)
         for slot in self._slots:
             slot.worker.stop()
-        _LIVE.discard(self.owner)
+        LIVE_OWNERS.discard(self.owner)
         atexit.unregister(self.close)
         self._started = False
 
@@ -188,48 +151,85 @@ class JobManager:
         since a live owner would have killed it by then."""
         stale_before = time.time() - self.job_timeout_s - ORPHAN_MARGIN_S
         orphans = [(jid, owner) for jid, owner, started in self.store.running()
-                   if not _owner_alive(owner) or (started or 0) < stale_before]
+                   if not owner_alive(owner) or (started or 0) < stale_before]
         for jid, owner in self.store.requeue(orphans):
-            log.info("job requeued", extra={"fields": {"event": "job_requeued", "job": jid, "previous_owner": owner}})
+            self._remove_partial(jid)
+            _event("job requeued", "job_requeued", jid, previous_owner=owner)
+
+    def _remove_partial(self, jid: str) -> None:
+        """The half-written results of a job whose worker is gone."""
+        for part in self.store.partial.glob(f"{jid}.*.part"):
+            part.unlink(missing_ok=True)
 
     # -- requests
 
-    def submit(self, body_id: str, rig: str, clip: bytes, options: dict,
-               vertices: np.ndarray | Callable[[], np.ndarray], clip_info: dict | None = None) -> tuple[Job, bool]:
-        """The job for this request and whether it was (re)queued now; an existing queued, running or
-        done one is returned as it is. `vertices` may be a function, called only for a new job.
-        Raises QueueFull, ManagerClosed."""
+    def submit(self, body_id: str, rig: str, clip: bytes | Path, options: dict,
+               vertices: np.ndarray | Callable[[], np.ndarray], clip_info: dict | None = None, *,
+               client: str | None = None, clip_sha256: str | None = None) -> tuple[Job, bool]:
+        """`client`'s job for this request and whether it is new: its own queued, running or done
+        one of the same content is returned as it is; another client's done result makes a new job
+        done at once (results are shared by content). `clip` may be a file (a spooled upload, with
+        its `clip_sha256`); `vertices` may be a function, called only when the job must run.
+        Raises QueueFull, QuotaExceeded, ManagerClosed."""
         self.start()
         self.store.init()
         opts = canonical_options(**options)
-        digest = hashlib.sha256(clip).hexdigest()
-        jid = job_id(body_id, digest, opts, rig)
-        existing = self.store.get(jid)
-        if existing is not None and self.store.reusable(existing):
-            return existing, False
+        digest = clip_sha256 or hashlib.sha256(clip if isinstance(clip, bytes) else clip.read_bytes()).hexdigest()
+        content = content_key(body_id, digest, opts, rig)
+        info = {"sha256": digest, "bytes": len(clip) if isinstance(clip, bytes) else clip.stat().st_size,
+                **(clip_info or {})}
+        with self.store.transaction() as con:  # the common cases take no input staging
+            known = self._known(con, body_id, rig, info, opts, client, content)
+            if known is not None:
+                return known
+            self._admit(con, client)
+        jid = new_job_id()
         array = np.asarray(vertices() if callable(vertices) else vertices, dtype=np.float64)
         staged: Path | None = self.store.stage_inputs(jid, clip, array)
         try:
             with self.store.transaction() as con:
-                existing = self.store.get(jid, con)
-                if existing is not None and self.store.reusable(existing):
-                    return existing, False
-                queued = self.store.count(QUEUED, con)
-                if queued >= self.max_queued:
-                    raise QueueFull(self.max_queued, self._retry_after(con, queued))
+                known = self._known(con, body_id, rig, info, opts, client, content)
+                if known is not None:
+                    return known
+                self._admit(con, client)
                 self.store.place_inputs(staged, jid)
                 staged = None
-                info = {"sha256": digest, "bytes": len(clip), **(clip_info or {})}
-                job = self.store.insert(con, jid, body_id, rig, info, opts)
+                job = self.store.insert(con, jid, body_id, rig, info, opts, client, content)
         finally:
             if staged is not None:
                 shutil.rmtree(staged, ignore_errors=True)
+        _event("job queued", "job_queued", jid, client=client, content=content)
         self._wake()
         return job, True
 
-    def _retry_after(self, con: sqlite3.Connection, queued: int) -> int:
-        per_job = self.store.recent_run_s(con) or 5.0
-        return int(min(max(math.ceil(per_job * max(queued, 1) / self.workers), 1), 600))
+    def _known(self, con: sqlite3.Connection, body_id: str, rig: str, info: dict, opts: dict, client: str | None,
+               content: str) -> tuple[Job, bool] | None:
+        """The client's own job of this content, or a new done one sharing a finished result."""
+        mine, done = self.store.find(con, content, client)
+        if mine is not None:
+            return mine, False
+        if done is None:
+            return None
+        path = self.store.result_path(done)
+        if path is not None:
+            os.utime(path)  # retention counts from the last use
+        job = self.store.insert(con, new_job_id(), body_id, rig, info, opts, client, content, done=done)
+        _event("job done", "job_done", job.id, client=client, shared_from=done.id)
+        return job, True
+
+    def _admit(self, con: sqlite3.Connection, client: str | None) -> None:
+        """QueueFull / QuotaExceeded (with the wait the queue's measured pace predicts), else nothing."""
+        queued = self.store.count(QUEUED, con)
+        if queued >= self.max_queued:
+            raise QueueFull(self.max_queued, self._retry_after(con, queued - self.max_queued + 1))
+        if self.per_client:
+            mine = self.store.unfinished_of(con, client)
+            if len(mine) >= self.per_client:
+                ahead = self.store.unfinished_before(con, mine[0]) + len(mine) - self.per_client + 1
+                raise QuotaExceeded(self.per_client, self._retry_after(con, ahead))
+
+    def _retry_after(self, con: sqlite3.Connection, ahead: int) -> int:
+        return retry_after(ahead, self.store.recent_finishes(con, time.time() - DRAIN_WINDOW_S), self.workers)
 
     def get(self, jid: str) -> Job | None:
         return self.store.get(jid) if is_job_id(jid) else None
@@ -249,6 +249,7 @@ class JobManager:
                 now = time.time()
                 self.store.update(con, jid, state=CANCELLED, finished=now, updated=now)
             job = self.store.get(jid, con)
+        _event("job cancelled", "job_cancelled", jid, was=job.state if not was_running else RUNNING)
         if not was_running:
             self.store.remove_inputs(jid)
         else:
@@ -306,6 +307,9 @@ class JobManager:
         if time.monotonic() - self._last_orphan_check > ORPHAN_CHECK_S:
             self._last_orphan_check = time.monotonic()
             self._recover()
+        if self.retention is not None and time.monotonic() - self._last_sweep > self.sweep_s:
+            self._last_sweep = time.monotonic()
+            sweep(self.store, self.retention)
         for slot in self._slots:
             if slot.job is None and not self._closing and not self._dispatch(slot):
                 break
@@ -377,8 +381,9 @@ class JobManager:
         # WorkCancelled: the job stopped being this worker's (its new state is already stored)
 
     def _crashed(self, jid: str, crash: Crashed, stopped: str | None) -> None:
-        for part in self.store.partial.glob(f"{jid}.*.part"):  # a killed worker's half-written result
-            part.unlink(missing_ok=True)
+        self._remove_partial(jid)  # a killed worker's half-written result
+        if stopped is None and self._retry(jid, crash):
+            return
         if stopped == "timeout":
             self._fail(jid, job_error(TIMED_OUT, f"the animation took longer than {self.job_timeout_s:g} s "
                                                  "and was stopped"))
@@ -387,6 +392,16 @@ class JobManager:
                                                       "other jobs were not affected"))
             log.error("worker crashed", extra={"fields": {"event": "worker_crashed", "job": jid, "how": crash.how}})
 
+    def _retry(self, jid: str, crash: Crashed) -> bool:
+        """Queue a crashed job again (keeping its turn) unless it has had its `retries`."""
+        job = self.store.get(jid)
+        if job is None or job.attempts > self.retries or not self.store.requeue([(jid, self.owner)]):
+            return False
+        log.warning("job retried", extra={"fields": {"event": "job_retried", "job": jid, "attempt": job.attempts,
+                                                     "how": crash.how}})
+        self._wake()
+        return True
+
     def _complete(self, jid: str, done: WorkDone) -> None:
         tmp = Path(done.tmp)
         with self.store.transaction() as con:
@@ -394,7 +409,7 @@ class JobManager:
             if job is None or job.state != RUNNING or job.owner != self.owner:
                 tmp.unlink(missing_ok=True)  # cancelled meanwhile: the result is discarded
                 return
-            relative = Path("results") / f"{jid}.{job.format}"
+            relative = Path("results") / f"{job.content or jid}.{job.format}"
             os.replace(tmp, self.store.dir / relative)
             now = time.time()
             self.store.update(con, jid, state=DONE, progress=1.0, result=relative.as_posix(),
@@ -409,6 +424,7 @@ class JobManager:
             now = time.time()
             self.store.update(con, jid, state=FAILED, error=error, finished=now, updated=now)
         self.store.remove_inputs(jid)
+        _event("job failed", "job_failed", jid, kind=error["kind"], detail=error["detail"][:200])
 
     def _stop_job(self, slot: _Slot, why: str) -> None:
         """Kill the slot's worker process; `_finish` then sees it ended and knows why."""
@@ -417,4 +433,4 @@ class JobManager:
             slot.worker.kill()
 
 
-__all__ = ["JobManager", "QueueFull", "JobNotFound", "JobFinished", "ManagerClosed", "ORPHAN_MARGIN_S"]
+__all__ = ["JobManager", "QueueFull", "QuotaExceeded", "JobNotFound", "JobFinished", "ManagerClosed", "ORPHAN_MARGIN_S"]

@@ -9,8 +9,10 @@ process's exit code and can kill it without reaching into an executor.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import pickle
 import signal
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +22,8 @@ from multiprocessing.process import BaseProcess
 from service.jobs.worker import InitFailed, Task, WorkCancelled, WorkDone, WorkFailed, serve
 
 JOIN_S = 5.0
+LIVE_OWNERS: set[str] = set()  # owner tokens of the job managers running in this process
+HOST = socket.gethostname()
 
 
 @dataclass(frozen=True)
@@ -133,4 +137,28 @@ class WorkerProcess:
         self._on_event()
 
 
-__all__ = ["WorkerProcess", "Crashed", "Outcome", "exit_description"]
+def owner_alive(owner: str | None) -> bool:
+    """Whether the manager that claimed a job still runs (unknown hosts count as alive)."""
+    if not owner:
+        return False
+    host, _, rest = owner.partition(":")
+    pid_text, _, _token = rest.partition(":")
+    if host != HOST:
+        return True
+    try:
+        pid = int(pid_text)
+    except ValueError:
+        return False
+    if pid == os.getpid():
+        return owner in LIVE_OWNERS
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+
+__all__ = ["WorkerProcess", "Crashed", "Outcome", "exit_description", "owner_alive", "LIVE_OWNERS", "HOST"]

@@ -5,14 +5,17 @@ Data directory::
     jobs.sqlite3            the job store (shared by every API process on the host)
     inputs/<job id>/        what a queued or running job needs: clip.bvh, vertices.npy
                             (removed when the job finishes, so a restart can re-run it)
-    results/<job id>.<fmt>  finished results (glb or npz), kept across restarts
+    results/<content>.<fmt> finished results (glb or npz), named by their content key, kept across
+                            restarts until the retention sweep (`retention`) removes them
     results/.tmp/           results being written (moved into place atomically when done)
+    uploads/                uploaded clips spooled to disk while they arrive (removed once queued)
 
 States: `queued` -> `running` -> `done` | `failed`; `queued`/`running` -> `cancelled`.
 
-The job id is content-addressed: a hash of (body id, SHA-256 of the clip bytes, the options as
-canonical JSON, rig), so an identical request reuses the finished result or joins the job in
-flight. A failed job keeps its error as a plain record (`JobError`): what went wrong in the
+Job ids are random (a client cannot compute another's id); each job belongs to its `client` (the
+API key's principal, None without keys). The *content key* is a hash of (body id, SHA-256 of the
+clip bytes, the options as canonical JSON, rig): a client's identical request joins its job in
+flight, and a finished result is shared by content with every client (one file per content key). A failed job keeps its error as a plain record (`JobError`): what went wrong in the
 domain's terms; the API decides how to answer it.
 """
 
@@ -21,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import secrets
 import shutil
 import sqlite3
 import threading
@@ -75,9 +79,14 @@ def _canonical_json(value: Any) -> str:
     return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
 
 
-def job_id(body_id: str, clip_sha256: str, options: dict, rig: str) -> str:
+def content_key(body_id: str, clip_sha256: str, options: dict, rig: str) -> str:
+    """The hash of what a job computes (its result's name): equal requests, equal keys."""
     payload = _canonical_json({"b": body_id, "c": clip_sha256, "o": canonical_options(**options), "r": rig})
     return hashlib.sha256(payload.encode()).hexdigest()[:ID_CHARS]
+
+
+def new_job_id() -> str:
+    return secrets.token_hex(ID_CHARS // 2)
 
 
 def is_job_id(value: str) -> bool:
@@ -102,7 +111,10 @@ class Job:
     started: float | None = None
     finished: float | None = None
     attempts: int = 0
-    owner: str | None = None
+    owner: str | None = None  # the manager running it
+    client: str | None = None  # the principal that asked for it
+    content: str | None = None  # content_key
+    expired: float | None = None  # when retention removed its result
 
     @property
     def format(self) -> str:
@@ -110,7 +122,8 @@ class Job:
 
 
 _COLUMNS = ("id", "state", "progress", "body_id", "rig", "clip", "options", "created", "updated", "error",
-            "result", "media_type", "meta", "started", "finished", "attempts", "owner")
+            "result", "media_type", "meta", "started", "finished", "attempts", "owner",
+            "client", "content", "expired")
 _JSON_COLUMNS = {"clip", "options", "error", "meta"}
 
 SCHEMA = """
@@ -132,10 +145,17 @@ CREATE TABLE IF NOT EXISTS jobs (
     finished REAL,
     attempts INTEGER NOT NULL DEFAULT 0,
     owner TEXT,
-    worker_pid INTEGER
+    worker_pid INTEGER,
+    client TEXT,
+    content TEXT,
+    expired REAL
 );
 CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created);
 """
+# columns added after the first release: (name, type), added to older stores at `init`
+ADDED_COLUMNS = (("client", "TEXT"), ("content", "TEXT"), ("expired", "REAL"))
+INDEXES = ("CREATE INDEX IF NOT EXISTS jobs_by_content ON jobs (content, state)",
+           "CREATE INDEX IF NOT EXISTS jobs_by_client ON jobs (client, state)")
 
 
 def _error_record(stored: dict | None) -> JobError | None:
@@ -166,6 +186,17 @@ def connect(path: Path) -> sqlite3.Connection:
     return con
 
 
+def _migrate(con: sqlite3.Connection) -> None:
+    """Add the newer columns to a store made by an older release (its ids were content keys)."""
+    have = {row[1] for row in con.execute("PRAGMA table_info(jobs)")}
+    for name, kind in ADDED_COLUMNS:
+        if name not in have:
+            con.execute(f"ALTER TABLE jobs ADD COLUMN {name} {kind}")
+    con.execute("UPDATE jobs SET content = id WHERE content IS NULL")
+    for statement in INDEXES:
+        con.execute(statement)
+
+
 class JobStore:
     """The jobs table of `<data dir>/jobs.sqlite3` and the files next to it. Nothing is created
     on disk until the first job (`init`), so a server that never animates leaves no data dir."""
@@ -176,6 +207,7 @@ class JobStore:
         self.results = self.dir / "results"
         self.partial = self.results / ".tmp"
         self.inputs = self.dir / "inputs"
+        self.uploads = self.dir / "uploads"
         self._ready = False
         self._lock = threading.Lock()
 
@@ -186,12 +218,13 @@ class JobStore:
         with self._lock:
             if self._ready:
                 return
-            for d in (self.dir, self.results, self.partial, self.inputs):
+            for d in (self.dir, self.results, self.partial, self.inputs, self.uploads):
                 d.mkdir(parents=True, exist_ok=True)
             con = connect(self.db)
             try:
                 con.execute("PRAGMA journal_mode=WAL")
                 con.executescript(SCHEMA)
+                _migrate(con)
             finally:
                 con.close()
             self._ready = True
@@ -285,28 +318,64 @@ class JobStore:
                         "attempts = attempts + 1, worker_pid = NULL WHERE id = ?", (owner, now, now, row["id"]))
             return self.get(row["id"], con)
 
-    def insert(self, con: sqlite3.Connection, jid: str, body_id: str, rig: str, clip: dict, options: dict) -> Job:
-        """A fresh queued job in place of any earlier one with this id (failed, cancelled, result lost)."""
+    def insert(self, con: sqlite3.Connection, jid: str, body_id: str, rig: str, clip: dict, options: dict,
+               client: str | None, content: str, done: Job | None = None) -> Job:
+        """A fresh job: queued, or done at once with the result of `done` (same content)."""
         now = time.time()
-        con.execute("DELETE FROM jobs WHERE id = ?", (jid,))
         con.execute("INSERT INTO jobs (id, state, progress, body_id, rig, clip, options, created, updated, meta, "
-                    "attempts) VALUES (?, 'queued', 0, ?, ?, ?, ?, ?, ?, '{}', 0)",
-                    (jid, body_id, rig, json.dumps(clip), json.dumps(options), now, now))
+                    "attempts, client, content) VALUES (?, 'queued', 0, ?, ?, ?, ?, ?, ?, '{}', 0, ?, ?)",
+                    (jid, body_id, rig, json.dumps(clip), json.dumps(options), now, now, client, content))
+        if done is not None:
+            self.update(con, jid, state=DONE, progress=1.0, result=done.result, media_type=done.media_type,
+                        meta=done.meta, started=now, finished=now)
         job = self.get(jid, con)
         if job is None:
             raise RuntimeError(f"job {jid} vanished right after its insert")
         return job
 
-    def recent_run_s(self, con: sqlite3.Connection) -> float | None:
-        """The mean run time of the last 20 done jobs (None before the first)."""
-        row = con.execute("SELECT AVG(finished - started) FROM (SELECT finished, started FROM jobs WHERE "
-                          "state = 'done' AND started IS NOT NULL ORDER BY finished DESC LIMIT 20)").fetchone()
-        return row[0] if row and row[0] else None
+    def find(self, con: sqlite3.Connection, content: str, client: str | None) -> tuple[Job | None, Job | None]:
+        """(this client's job of this content that a request joins, any client's done one with its file)."""
+        rows = con.execute(f"SELECT {', '.join(_COLUMNS)} FROM jobs WHERE content = ? AND state IN "
+                           "('queued', 'running', 'done') AND expired IS NULL ORDER BY created DESC LIMIT 50",
+                           (content,)).fetchall()
+        jobs = [_row_to_job(row) for row in rows]
+        mine = next((j for j in jobs if j.client == client and self.reusable(j)), None)
+        return mine, next((j for j in jobs if j.state == DONE and self.reusable(j)), None)
+
+    def unfinished_of(self, con: sqlite3.Connection, client: str | None) -> list[float]:
+        """Creation times of this client's queued and running jobs, oldest first."""
+        rows = con.execute("SELECT created FROM jobs WHERE client IS ? AND state IN ('queued', 'running') "
+                           "ORDER BY created", (client,)).fetchall()
+        return [row[0] for row in rows]
+
+    def unfinished_before(self, con: sqlite3.Connection, created: float) -> int:
+        return con.execute("SELECT COUNT(*) FROM jobs WHERE state IN ('queued', 'running') AND created < ?",
+                           (created,)).fetchone()[0]
+
+    def recent_finishes(self, con: sqlite3.Connection, since: float) -> list[tuple[float, float]]:
+        """(started, finished) of the last 21 jobs run to an end since `since`, oldest first."""
+        rows = con.execute("SELECT started, finished FROM jobs WHERE state IN ('done', 'failed') AND started IS NOT "
+                           "NULL AND finished > ? AND finished > started ORDER BY finished DESC LIMIT 21",
+                           (since,)).fetchall()
+        return [(row[0], row[1]) for row in reversed(rows)]
+
+    def unfinished_ids(self) -> set[str]:
+        with self.read() as con:
+            return {row[0] for row in con.execute("SELECT id FROM jobs WHERE state IN ('queued', 'running')")}
+
+    def mark_expired(self, results: list[str], now: float) -> None:
+        """The done jobs whose result file (relative path) retention removed."""
+        if results:
+            with self.transaction() as con:
+                con.executemany("UPDATE jobs SET expired = ? WHERE result = ? AND state = 'done'",
+                                [(now, r) for r in results])
 
     def reusable(self, job: Job) -> bool:
         """Whether a request for this job joins it: unfinished, or done with its result still there."""
         if job.state in UNFINISHED:
             return True
+        if job.expired is not None:
+            return False
         if job.state == DONE:
             path = self.result_path(job)
             return path is not None and path.is_file()
@@ -315,11 +384,15 @@ class JobStore:
     def input_dir(self, jid: str) -> Path:
         return self.inputs / jid
 
-    def stage_inputs(self, jid: str, clip: bytes, vertices: np.ndarray) -> Path:
-        """The job's inputs written to a private folder, for `place_inputs` once the job is queued."""
+    def stage_inputs(self, jid: str, clip: bytes | Path, vertices: np.ndarray) -> Path:
+        """The job's inputs written to a private folder, for `place_inputs` once the job is queued
+        (a clip given as a file, an upload spooled to disk, is copied without reading it whole)."""
         staged = self.inputs / f".{jid}.{uuid.uuid4().hex[:8]}"
         staged.mkdir(parents=True)
-        (staged / "clip.bvh").write_bytes(clip)
+        if isinstance(clip, Path):
+            shutil.copyfile(clip, staged / "clip.bvh")
+        else:
+            (staged / "clip.bvh").write_bytes(clip)
         np.save(staged / "vertices.npy", vertices)
         return staged
 
@@ -336,7 +409,7 @@ class JobStore:
         shutil.rmtree(self.input_dir(jid), ignore_errors=True)
 
 
-__all__ = ["Job", "JobError", "JobStore", "job_error", "canonical_options", "job_id", "is_job_id", "connect",
+__all__ = ["Job", "JobError", "JobStore", "job_error", "canonical_options", "content_key", "new_job_id", "is_job_id", "connect",
            "FORMATS", "STATES", "QUEUED", "RUNNING", "DONE", "FAILED", "CANCELLED", "UNFINISHED", "FINISHED",
            "ERROR_KINDS", "INVALID_BVH", "REFUSED", "ANIMATION_ERROR", "WORKER_CRASHED", "TIMED_OUT",
            "INPUT_LOST"]

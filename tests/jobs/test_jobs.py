@@ -15,7 +15,7 @@ import pytest
 
 from service.errors import InputRejected
 from service.jobs.manager import ORPHAN_MARGIN_S, JobFinished, JobManager, JobNotFound, QueueFull
-from service.jobs.store import CANCELLED, DONE, FAILED, QUEUED, RUNNING, canonical_options, job_id
+from service.jobs.store import CANCELLED, DONE, FAILED, QUEUED, RUNNING, canonical_options, content_key, new_job_id
 from service.motion.io.bvh_read import BvhError, BvhLimits
 
 VERTS = np.arange(12, dtype=float).reshape(4, 3)
@@ -83,13 +83,15 @@ def wait_state(m: JobManager, jid: str, state: str, timeout: float = 20.0):
     raise AssertionError(f"job {jid} is {m.get(jid).state}, not {state}")
 
 
-def test_job_ids_are_content_addressed():
-    a = job_id("b", "0" * 64, {"fps": 30, "format": "glb"}, "mixamo")
-    assert a == job_id("b", "0" * 64, {"fps": 30.0, "format": "glb", "start": None, "in_place": False}, "mixamo")
-    assert len({a, job_id("c", "0" * 64, OPTS, "mixamo"), job_id("b", "1" * 64, OPTS, "mixamo"),
-                job_id("b", "0" * 64, {**OPTS, "in_place": True}, "mixamo"),
-                job_id("b", "0" * 64, {**OPTS, "format": "npz"}, "mixamo"),
-                job_id("b", "0" * 64, OPTS, "game_engine")}) == 6
+def test_content_keys_are_content_addressed_and_job_ids_random():
+    a = content_key("b", "0" * 64, {"fps": 30, "format": "glb"}, "mixamo")
+    assert a == content_key("b", "0" * 64, {"fps": 30.0, "format": "glb", "start": None, "in_place": False}, "mixamo")
+    assert len({a, content_key("c", "0" * 64, OPTS, "mixamo"), content_key("b", "1" * 64, OPTS, "mixamo"),
+                content_key("b", "0" * 64, {**OPTS, "in_place": True}, "mixamo"),
+                content_key("b", "0" * 64, {**OPTS, "format": "npz"}, "mixamo"),
+                content_key("b", "0" * 64, OPTS, "game_engine")}) == 6
+    ids = {new_job_id() for _ in range(100)}
+    assert len(ids) == 100 and all(len(i) == 32 for i in ids) and a not in ids
     with pytest.raises(ValueError):
         canonical_options(format="fbx")
 
@@ -103,7 +105,7 @@ def test_runs_in_a_worker_process_and_dedups(managers):
     done = m.wait(job.id)
     assert done.state == DONE and done.progress == 1.0 and done.error is None
     path = m.result_path(done)
-    assert path == m.data_dir / "results" / f"{job.id}.glb"
+    assert path == m.data_dir / "results" / f"{job.content}.glb" and job.content != job.id
     assert path.read_bytes() == b"ANIMsleep=0.2" + VERTS.tobytes()
     assert done.meta["frames"] == 10 and done.meta["fps"] == 30.0 and done.meta["bytes"] == path.stat().st_size
     assert done.meta["mapping"] == {"Hips": "pelvis", "rig": "game_engine"}
@@ -118,7 +120,7 @@ def test_runs_in_a_worker_process_and_dedups(managers):
     assert reused.id == job.id and not created3 and reused.state == DONE
     other, created4 = submit(m, "sleep=0.2", format="npz")
     assert other.id != job.id and created4
-    assert m.result_path(m.wait(other.id)).name == f"{other.id}.npz"
+    assert m.result_path(m.wait(other.id)).name == f"{other.content}.npz"
     assert m.counts()[DONE] == 2
 
 
@@ -171,8 +173,9 @@ def test_cancellation(managers):
         m.cancel("0" * 32)
     with pytest.raises(JobNotFound):
         m.cancel("not-a-job")
-    again, created = submit(m, "sleep=0;b")  # a cancelled job runs again when asked again
-    assert created and again.id == queued.id and m.wait(again.id).state == DONE
+    again, created = submit(m, "sleep=0;b")  # a cancelled job runs again (as a new job) when asked again
+    assert created and again.id != queued.id and again.content == queued.content
+    assert m.wait(again.id).state == DONE
 
 
 @pytest.mark.slow
@@ -181,13 +184,13 @@ def test_crash_fails_only_its_job(managers):
     slow, _ = submit(m, "sleep=1.5")
     crash, _ = submit(m, "sleep=0.2;exit=3")
     failed = m.wait(crash.id)
-    assert failed.state == FAILED
+    assert failed.state == FAILED and failed.attempts == 2, "retried once, then failed"
     assert failed.error["kind"] == "worker-crashed" and "status 3" in failed.error["detail"]
     assert m.wait(slow.id).state == DONE, "the other worker carried on"
     after, _ = submit(m, "sleep=0")
     assert m.wait(after.id).state == DONE, "the crashed slot got a fresh process"
     retry, created = submit(m, "sleep=0.2;exit=3")  # a failed job runs again when asked again
-    assert created and retry.id == crash.id and m.wait(retry.id).state == FAILED
+    assert created and retry.id != crash.id and m.wait(retry.id).state == FAILED
 
 
 def test_worker_errors_become_error_records(managers):
@@ -286,8 +289,8 @@ def test_lost_result_file_reruns(managers):
     path = m.result_path(m.wait(job.id))
     path.unlink()
     again, created = submit(m, "sleep=0")
-    assert created and again.id == job.id
-    assert m.result_path(m.wait(job.id)).is_file()
+    assert created and again.id != job.id
+    assert m.result_path(m.wait(again.id)).is_file()
 
 
 def test_no_data_dir_until_used(tmp_path):

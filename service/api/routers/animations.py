@@ -9,8 +9,11 @@
                                           409 `animation-not-ready` (+ Retry-After) while queued/running,
                                           409 `animation-unavailable` when the job failed or was cancelled
 
-The job id is also the animation id: a hash of (body id, clip SHA-256, options, rig), so the same
-request gives the same id on any replica sharing the data dir and after restarts.
+The job id is also the animation id: random, and the job belongs to the API key that made it
+(another key gets 404 for it; without keys, anyone holding the id may use it). A key's identical
+request joins its job; results are shared by content (body, clip SHA-256, options, rig) between keys.
+Per-key (or per-address) quotas and a full queue answer 429 with a Retry-After from the queue's
+measured pace; results removed by retention answer 410.
 
 Uploads are checked synchronously before anything is queued: size (over `MAX_UPLOAD_BYTES`: 413),
 then `parse_bvh` with the jobs' `CLIP_LIMITS` (422 `invalid-bvh`, naming the line and the reason),
@@ -25,25 +28,29 @@ import hashlib
 import json
 import re
 from datetime import datetime, timezone
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path as PathParam, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import FileResponse, Response
 
-from service.api.animation_requests import invalid, parse_request
+from service.api.animation_requests import Upload, invalid, parse_request
 from service.api.animation_schemas import (DOCS, MAX_UPLOAD_BYTES, AnimationRequest, JobResponse, form_fields,
                                            id_param)
 from service.api.body_service import BodyService
 from service.api.deps import Bodies, Library, get_jobs
 from service.api.http import IMMUTABLE, JSON, MULTIPART, etag_matches
 from service.api.problems import PROBLEM_TYPES, ProblemError, problem_type
+from service.api.quotas import client_of
 from service.assembly.animate import MAX_NPZ_FRAMES
-from service.jobs.manager import JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull
+from service.jobs.manager import JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull, QuotaExceeded
 from service.jobs.store import (CANCELLED, DONE, FAILED, FORMATS, INVALID_BVH, QUEUED, REFUSED, RUNNING, TIMED_OUT,
                                 Job, canonical_options)
 from service.jobs.worker import CLIP_LIMITS, bvh_error
+from service.motion.anatomy import MatchError, analyse_skeleton
 from service.motion.io.bvh_read import BvhError, parse_bvh
+from service.motion.ops import rest_end_sites, rest_positions
 from service.motion.library import CLIP_ID, ClipLibrary
 
 UPLOAD_PATH = re.compile(r"/bodies/[^/]+/animations")
@@ -119,7 +126,8 @@ def _job_response(job: Job, status: int = 200, headers: dict[str, str] | None = 
 # ----------------------------------------------------------------------------- submitting
 
 def clip_duration(data: bytes, clip_id: str | None) -> float:
-    """The clip's length in seconds; 422 `invalid-bvh` when it cannot be read within CLIP_LIMITS."""
+    """The clip's length in seconds; 422 `invalid-bvh` when it cannot be read within CLIP_LIMITS,
+    422 `animation-refused` when its skeleton is no biped (what the worker would refuse later)."""
     # Keyed by content, not id: `bodies clips import` may replace a clip under the same id.
     key = hashlib.sha256(data).hexdigest() if clip_id is not None else None
     if key is not None and key in _durations:
@@ -129,10 +137,21 @@ def clip_duration(data: bytes, clip_id: str | None) -> float:
     except BvhError as exc:
         error = bvh_error(exc, "file" if clip_id is None else "clip")
         raise ProblemError(422, INVALID_BVH, error["detail"], error["errors"]) from None
+    try:
+        analyse_skeleton(motion.parents, rest_positions(motion), rest_end_sites(motion))
+    except MatchError as exc:
+        field = "file" if clip_id is None else "clip"
+        raise ProblemError(422, REFUSED, f"the clip cannot drive a body: {exc}",
+                           [{"field": field, "reason": f"{type(exc).__name__}: {exc}"}]) from None
     duration = motion.num_frames * motion.frame_time
     if key is not None:
         _durations[key] = duration
     return duration
+
+
+def check_upload(path: Path) -> float:
+    """`clip_duration` of an upload spooled to disk."""
+    return clip_duration(path.read_bytes(), None)
 
 
 def check_range(options: AnimationRequest, duration: float) -> None:
@@ -169,14 +188,15 @@ def _library_clip(library: ClipLibrary, clip: str | None) -> bytes:
 
 
 def prepare(bodies: BodyService, jobs: JobManager, library: ClipLibrary, body_id: str, options: AnimationRequest,
-            upload: bytes | None, filename: str | None) -> tuple[Job, bool]:
+            upload: Upload | None, client: str | None) -> tuple[Job, bool]:
     """Everything synchronous (in a worker thread): body, clip, validation, submission."""
     canon = bodies.canon_of(body_id)
+    sha256 = None
     if upload is not None:
         if options.clip is not None:
             raise invalid("clip", "give either a library `clip` or an uploaded `file`, not both")
-        clip, info = upload, {"source": "upload", "filename": filename}
-        duration = clip_duration(clip, None)
+        clip, info, sha256 = upload.path, {"source": "upload", "filename": upload.filename}, upload.sha256
+        duration = check_upload(upload.path)
     else:
         clip, info = _library_clip(library, options.clip), {"source": "library", "id": options.clip}
         duration = clip_duration(clip, options.clip)
@@ -190,9 +210,13 @@ def prepare(bodies: BodyService, jobs: JobManager, library: ClipLibrary, body_id
         return bodies.require_model().decode(weights)
 
     try:
-        return jobs.submit(body_id, rig, clip, opts, vertices, info)
+        return jobs.submit(body_id, rig, clip, opts, vertices, info, client=client, clip_sha256=sha256)
     except ManagerClosed:
         raise ProblemError(503, "not-ready", "the server is shutting down", headers={"Retry-After": "2"}) from None
+    except QuotaExceeded as exc:
+        raise ProblemError(429, "quota-exceeded", str(exc), [{"field": "Authorization", "reason": "quota",
+                                                              "max": exc.limit}],
+                           headers={"Retry-After": str(exc.retry_after)}) from None
     except QueueFull as exc:
         raise ProblemError(429, "queue-full", str(exc), headers={"Retry-After": str(exc.retry_after)}) from None
 
@@ -232,14 +256,28 @@ async def create_animation(request: Request, bodies: Bodies, jobs: Jobs, library
     """Animate the body with a library clip (JSON) or an uploaded BVH file (multipart `file`, the
     options as form fields). Answers `202` with the job and a `Location` to poll; the BVH is
     validated first (422 with the line). Identical requests share one job and result."""
-    options, upload, filename = await parse_request(request)
-    job, _created = await run_in_threadpool(prepare, bodies, jobs, library, body_id, options, upload, filename)
+    options, upload = await parse_request(request, jobs.store.uploads)
+    try:
+        job, _created = await run_in_threadpool(prepare, bodies, jobs, library, body_id, options, upload,
+                                                client_of(request.scope))
+    finally:
+        if upload is not None:
+            upload.path.unlink(missing_ok=True)
     return _job_response(job, 200 if job.state == DONE else 202,
                          {"Location": f"/jobs/{job.id}", "Cache-Control": "no-store"})
 
 
-def _job_or_404(jobs: JobManager, job_id: str) -> Job:
+def visible_job(request: Request, jobs: JobManager, job_id: str) -> Job | None:
+    """The job when the caller may see it: with keys, only the key that made it does."""
     job = jobs.get(job_id)
+    principal = request.scope.get("principal")
+    if job is None or (principal is not None and job.client != principal):
+        return None
+    return job
+
+
+def _job_or_404(request: Request, jobs: JobManager, job_id: str) -> Job:
+    job = visible_job(request, jobs, job_id)
     if job is None:
         raise ProblemError(404, "job-not-found", f"no job {job_id[:64]}")
     return job
@@ -247,11 +285,11 @@ def _job_or_404(jobs: JobManager, job_id: str) -> Job:
 
 @router.get("/jobs/{job_id}", summary="An animation job", response_model=JobResponse,
             responses={404: DOCS["job404"], 422: DOCS["422path"]})
-def get_job(jobs: Jobs, job_id: str = id_param()):
+def get_job(request: Request, jobs: Jobs, job_id: str = id_param()):
     """Status (`queued`, `running`, `done`, `failed`, `cancelled`), progress, the error of a failed
     job as a problem document, and the result link. While unfinished, `Retry-After` suggests when
     to poll again."""
-    job = _job_or_404(jobs, job_id)
+    job = _job_or_404(request, jobs, job_id)
     headers = {"Cache-Control": "no-store"}
     if job.state in (QUEUED, RUNNING):
         headers["Retry-After"] = POLL_AFTER_S
@@ -261,9 +299,10 @@ def get_job(jobs: Jobs, job_id: str = id_param()):
 @router.delete("/jobs/{job_id}", summary="Cancel a job", status_code=204, response_class=Response,
                responses={204: {"description": "Cancelled (or already cancelled)."}, 404: DOCS["job404"],
                           409: DOCS["job409"], 422: DOCS["422path"]})
-def cancel_job(jobs: Jobs, job_id: str = id_param()):
+def cancel_job(request: Request, jobs: Jobs, job_id: str = id_param()):
     """Cancel a queued job, or stop a running one (its result is discarded). Already cancelled:
     204 again; done or failed: 409."""
+    _job_or_404(request, jobs, job_id)
     try:
         jobs.cancel(job_id)
     except JobNotFound:
@@ -273,9 +312,9 @@ def cancel_job(jobs: Jobs, job_id: str = id_param()):
     return Response(status_code=204)
 
 
-def _finished_job(jobs: JobManager, anim_id: str, fmt: str) -> Job:
-    """The animation's job, done; 404 / 409 problems otherwise."""
-    job = jobs.get(anim_id)
+def _finished_job(request: Request, jobs: JobManager, anim_id: str, fmt: str) -> Job:
+    """The animation's job, done; 404 / 409 / 410 problems otherwise."""
+    job = visible_job(request, jobs, anim_id)
     if job is None:
         raise ProblemError(404, "animation-not-found", f"no animation {anim_id[:64]}")
     if job.format != fmt:
@@ -289,11 +328,14 @@ def _finished_job(jobs: JobManager, anim_id: str, fmt: str) -> Job:
         why = f": {job.error['detail']}" if job.state == FAILED and job.error else ""
         raise ProblemError(409, "animation-unavailable", f"the animation's job {job.state}{why}; see "
                            f"/jobs/{job.id}", [{"field": "status", "reason": job.state}])
+    if job.expired is not None:
+        raise ProblemError(410, "animation-expired", f"the result of animation {anim_id} was removed by the "
+                           f"retention policy at {_iso(job.expired)}; request it again")
     return job
 
 
 def send_result(request: Request, jobs: JobManager, anim_id: str, fmt: str) -> Response:
-    job = _finished_job(jobs, anim_id, fmt)
+    job = _finished_job(request, jobs, anim_id, fmt)
     path = jobs.result_path(job)
     if path is None or not path.is_file():
         raise ProblemError(404, "animation-not-found", f"the result of animation {anim_id} is no longer stored; "
