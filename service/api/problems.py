@@ -94,7 +94,12 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "animation-expired": ("Animation expired",
                           "The animation's result was removed by the retention policy (`BODIES_RESULT_TTL`, "
                           "`BODIES_DATA_MAX_BYTES`); request the animation again to make it anew."),
-    "request-timeout": ("Request timeout", "The client did not send the request body within the server's limit."),
+    "request-timeout": ("Request timeout",
+                        "The client did not send the request's headers (`BODIES_HEADER_TIMEOUT`) or body "
+                        "(`BODIES_BODY_TIMEOUT`) within the server's limit; the connection is closed."),
+    "overloaded": ("Too many connections",
+                   "The server holds as many open connections as it allows (`BODIES_MAX_CONNECTIONS`); retry "
+                   "after the seconds in Retry-After."),
 }
 
 # request fields with a closed set of values: their validation errors list the allowed ones

@@ -15,6 +15,7 @@ from fastapi import FastAPI
 from threadpoolctl import threadpool_limits
 
 from service.api.app import create_app
+from service.api.edge import PROTOCOL
 from service.settings import Settings, export_model_path
 
 FACTORY = "service.api.server:app_factory"
@@ -62,8 +63,11 @@ def serve(host: str, port: int, workers: int, model_path: str | Path) -> int:
         print(f"error: --workers must be at least 1, got {workers}", file=sys.stderr)
         return 2
     export_model_path(model_path)  # read back by each worker's Settings()
+    # The edge protocol adds the header timeout and the connection cap (`edge`); the body timeout
+    # and size limits are the app's.
     uvicorn.run(FACTORY, factory=True, host=host, port=port, workers=workers, access_log=False,
-                log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10)
+                log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10, http=PROTOCOL,
+                timeout_keep_alive=Settings().keep_alive)
     return 0
 
 
