@@ -219,14 +219,14 @@ class JobManager:
 
     def _admit(self, con: sqlite3.Connection, client: str | None) -> None:
         """QueueFull / QuotaExceeded (with the wait the queue's measured pace predicts), else nothing."""
-        queued = self.store.count(QUEUED, con)
-        if queued >= self.max_queued:
-            raise QueueFull(self.max_queued, self._retry_after(con, queued - self.max_queued + 1))
-        if self.per_client:
+        if self.per_client:  # first: a client over its quota would not be helped by a shorter queue
             mine = self.store.unfinished_of(con, client)
             if len(mine) >= self.per_client:
                 ahead = self.store.unfinished_before(con, mine[0]) + len(mine) - self.per_client + 1
                 raise QuotaExceeded(self.per_client, self._retry_after(con, ahead))
+        queued = self.store.count(QUEUED, con)
+        if queued >= self.max_queued:
+            raise QueueFull(self.max_queued, self._retry_after(con, queued - self.max_queued + 1))
 
     def _retry_after(self, con: sqlite3.Connection, ahead: int) -> int:
         return retry_after(ahead, self.store.recent_finishes(con, time.time() - DRAIN_WINDOW_S), self.workers)
