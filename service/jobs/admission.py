@@ -57,8 +57,9 @@ def drain_rate(runs: list[tuple[float, float]], workers: int) -> float:
 
 
 def retry_after(ahead: int, runs: list[tuple[float, float]], workers: int) -> int:
-    """Seconds until `ahead` more jobs have finished at the measured pace (1 to 600)."""
-    return int(min(max(math.ceil(max(ahead, 1) / drain_rate(runs, workers)), 1), 600))
+    """Seconds until `ahead` more jobs have finished at the measured pace, to the nearest second
+    (1 to 600): rounding up would double a 1.1 s wait."""
+    return int(min(max(math.floor(max(ahead, 1) / drain_rate(runs, workers) + 0.5), 1), 600))
 
 
 __all__ = ["QueueFull", "QuotaExceeded", "JobNotFound", "JobFinished", "ManagerClosed", "drain_rate", "retry_after",

@@ -24,9 +24,12 @@ here: its kind is the problem type, and this module gives it its HTTP status.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import hashlib
 import json
 import re
+import sys
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Annotated, Any
@@ -49,13 +52,16 @@ from service.jobs.store import (CANCELLED, DONE, FAILED, FORMATS, INVALID_BVH, Q
                                 Job, canonical_options)
 from service.jobs.worker import CLIP_LIMITS, bvh_error
 from service.motion.anatomy import MatchError, analyse_skeleton
+from service.motion.io.bvh_check import check_bvh_file
 from service.motion.io.bvh_read import BvhError, parse_bvh
 from service.motion.ops import rest_end_sites, rest_positions
 from service.motion.library import CLIP_ID, ClipLibrary
+from service.motion.skeleton import Motion
 
 UPLOAD_PATH = re.compile(r"/bodies/[^/]+/animations")
 POLL_AFTER_S = "1"
 ERROR_STATUS = {INVALID_BVH: 422, REFUSED: 422, TIMED_OUT: 504}  # any other kind of job error: 500
+_LIBC = ctypes.CDLL(ctypes.util.find_library("c")) if sys.platform.startswith("linux") else None
 _durations: dict[str, float] = {}  # library clip content hash -> duration (s); content never changes
 
 
@@ -125,6 +131,13 @@ def _job_response(job: Job, status: int = 200, headers: dict[str, str] | None = 
 
 # ----------------------------------------------------------------------------- submitting
 
+def release_memory() -> None:
+    """Hand freed heap back to the OS after an upload: glibc keeps the freed chunks of each thread's
+    arena, so RSS stayed at its peak (~12 MiB per parallel upload) although Python had freed it."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
+
+
 def clip_duration(data: bytes, clip_id: str | None) -> float:
     """The clip's length in seconds; 422 `invalid-bvh` when it cannot be read within CLIP_LIMITS,
     422 `animation-refused` when its skeleton is no biped (what the worker would refuse later)."""
@@ -137,21 +150,31 @@ def clip_duration(data: bytes, clip_id: str | None) -> float:
     except BvhError as exc:
         error = bvh_error(exc, "file" if clip_id is None else "clip")
         raise ProblemError(422, INVALID_BVH, error["detail"], error["errors"]) from None
-    try:
-        analyse_skeleton(motion.parents, rest_positions(motion), rest_end_sites(motion))
-    except MatchError as exc:
-        field = "file" if clip_id is None else "clip"
-        raise ProblemError(422, REFUSED, f"the clip cannot drive a body: {exc}",
-                           [{"field": field, "reason": f"{type(exc).__name__}: {exc}"}]) from None
+    _check_biped(motion, "file" if clip_id is None else "clip")
     duration = motion.num_frames * motion.frame_time
     if key is not None:
         _durations[key] = duration
     return duration
 
 
+def _check_biped(motion: Motion, field: str) -> None:
+    """422 `animation-refused` for a skeleton the worker's matching would refuse (one joint, no biped)."""
+    try:
+        analyse_skeleton(motion.parents, rest_positions(motion), rest_end_sites(motion))
+    except MatchError as exc:
+        raise ProblemError(422, REFUSED, f"the clip cannot drive a body: {exc}",
+                           [{"field": field, "reason": f"{type(exc).__name__}: {exc}"}]) from None
+
+
 def check_upload(path: Path) -> float:
-    """`clip_duration` of an upload spooled to disk."""
-    return clip_duration(path.read_bytes(), None)
+    """`clip_duration` of an upload spooled to disk, read without decoding its whole motion."""
+    try:
+        motion, duration = check_bvh_file(path, CLIP_LIMITS)
+    except BvhError as exc:
+        error = bvh_error(exc, "file")
+        raise ProblemError(422, INVALID_BVH, error["detail"], error["errors"]) from None
+    _check_biped(motion, "file")
+    return duration
 
 
 def check_range(options: AnimationRequest, duration: float) -> None:
@@ -263,6 +286,7 @@ async def create_animation(request: Request, bodies: Bodies, jobs: Jobs, library
     finally:
         if upload is not None:
             upload.path.unlink(missing_ok=True)
+            release_memory()
     return _job_response(job, 200 if job.state == DONE else 202,
                          {"Location": f"/jobs/{job.id}", "Cache-Control": "no-store"})
 
