@@ -119,18 +119,22 @@ paths:
                   line: 12
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '429':
-          description: 'The queue is full: retry after `Retry-After` seconds.'
+          description: 'This key has too many unfinished jobs (`quota-exceeded`) or the queue is full
+            (`queue-full`): retry after `Retry-After` seconds.'
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
               example:
-                type: /problems/queue-full
-                title: Animation queue full
+                type: /problems/quota-exceeded
+                title: Animation quota exceeded
                 status: 429
-                detail: the animation queue is full (64 jobs waiting); retry in 12 s
+                detail: 8 animation jobs of this client are unfinished; retry in 12 s
                 instance: /bodies/0123456789abeyJtIjp7fX0/animations
-                errors: []
+                errors:
+                - field: Authorization
+                  reason: quota
+                  max: 8
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '503':
           description: The model is not loaded yet.
@@ -471,6 +475,21 @@ paths:
                 - field: status
                   reason: running
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '410':
+          description: 'The result was removed by the retention policy: request the animation again.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-expired
+                title: Animation expired
+                status: 410
+                detail: the result of animation 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a was removed by the retention
+                  policy at 2025-01-08T12:00:00.000Z; request it again
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '422':
           description: Invalid path parameter.
           content:
@@ -550,6 +569,21 @@ paths:
                 errors:
                 - field: status
                   reason: running
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '410':
+          description: 'The result was removed by the retention policy: request the animation again.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-expired
+                title: Animation expired
+                status: 410
+                detail: the result of animation 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a was removed by the retention
+                  policy at 2025-01-08T12:00:00.000Z; request it again
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '422':
           description: Invalid path parameter.

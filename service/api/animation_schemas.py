@@ -144,6 +144,13 @@ DOCS = {
                             "Retry-After), or failed or cancelled (`animation-unavailable`).",
                             f"the animation is still running (42 %); poll /jobs/{EXAMPLE_JOB}", ANIM,
                             [{"field": "status", "reason": "running"}]),
+    "anim410": _problem_doc(410, "animation-expired", "The result was removed by the retention policy: request the "
+                            "animation again.", f"the result of animation {EXAMPLE_JOB} was removed by the retention "
+                            "policy at 2025-01-08T12:00:00.000Z; request it again", ANIM),
+    "429quota": _problem_doc(429, "quota-exceeded", "This key has too many unfinished jobs (`quota-exceeded`) or the "
+                             "queue is full (`queue-full`): retry after `Retry-After` seconds.",
+                             "8 animation jobs of this client are unfinished; retry in 12 s", EXAMPLE_POST,
+                             [{"field": "Authorization", "reason": "quota", "max": 8}]),
     "job409": _problem_doc(409, "job-finished", "The job is done or failed: it cannot be cancelled.",
                            f"job {EXAMPLE_JOB} has already finished (done)"),
     "clip404": _problem_doc(404, "clip-not-found", "No library clip has this id.", "no clip 'moonwalk'",
@@ -162,8 +169,6 @@ DOCS = {
                         EXAMPLE_POST, [{"field": "file", "reason": "BVH line 12: expected a number for OFFSET of "
                                         "'LeftLeg', found 'zero'", "line": 12}]),
     "422path": _problem_doc(422, "invalid-request", "Invalid path parameter.", "job_id: invalid"),
-    "429": _problem_doc(429, "queue-full", "The queue is full: retry after `Retry-After` seconds.",
-                        "the animation queue is full (64 jobs waiting); retry in 12 s", EXAMPLE_POST),
     "503": _problem_doc(503, "not-ready", "The model is not loaded yet.", "the body model is loading",
                         EXAMPLE_POST),
 }

@@ -260,7 +260,7 @@ POST_RESPONSES: dict[int | str, dict[str, Any]] = {
           "headers": {"Location": {"description": "`/jobs/{job_id}`", "schema": {"type": "string"}}}},
     200: {"description": "An identical animation is already done: its job, with the result link.",
           "model": JobResponse},
-    404: DOCS["body404"], 413: DOCS["413"], 415: DOCS["415"], 422: DOCS["422"], 429: DOCS["429"], 503: DOCS["503"]}
+    404: DOCS["body404"], 413: DOCS["413"], 415: DOCS["415"], 422: DOCS["422"], 429: DOCS["429quota"], 503: DOCS["503"]}
 
 
 def _result_responses(description: str, fmt: str) -> dict[int | str, dict[str, Any]]:
@@ -269,7 +269,7 @@ def _result_responses(description: str, fmt: str) -> dict[int | str, dict[str, A
                   "headers": {"ETag": {"description": "Strong validator (hash of the bytes).",
                                        "schema": {"type": "string"}}}},
             304: {"description": "Not modified (`If-None-Match` matched the ETag)."},
-            404: DOCS["anim404"], 409: DOCS["anim409"], 422: DOCS["422path"]}
+            404: DOCS["anim404"], 409: DOCS["anim409"], 410: DOCS["anim410"], 422: DOCS["422path"]}
 
 
 @router.post("/bodies/{body_id}/animations", summary="Animate a body", status_code=202, response_model=JobResponse,
