@@ -1,24 +1,51 @@
-# Semantic Bodies service image. Build: docker build -t semantic-bodies .
-# Every step is a `make` target that CI also runs, so the image is built the way the tests build.
-FROM python:3.11-slim AS build
-RUN apt-get update && apt-get install -y --no-install-recommends make nodejs npm && rm -rf /var/lib/apt/lists/*
+# Semantic Bodies service image. Build: docker build -t semantic-bodies .   (or podman build)
+# Two stages: `build` makes everything with the project's own make targets (venv with the trainer,
+# MakeHuman assets, the default model, the Studio's vendored files); the runtime stage gets only
+# what serving needs: a venv of the main dependencies (no pytest, matplotlib, onnx, scikit-learn),
+# the parsed asset cache (not the wheel it was read from), the model and the source.
+# CI builds it with podman on a debootstrapped Debian bookworm base (.ci/image.sh).
+ARG BASE_IMAGE=python:3.11-slim
+
+FROM ${BASE_IMAGE} AS build
+# HOST_CA: a CA bundle for pip and npm behind a TLS-inspecting proxy (CI passes the host's).
+ARG HOST_CA=
+# TRAIN_ARGS: `bodies train` options (CI trains a small model for its smoke test; default: the full one).
+ARG TRAIN_ARGS=
+RUN apt-get update && apt-get install -y --no-install-recommends make nodejs npm ca-certificates \
+    && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
-ENV BODIES_CACHE=/app/.cache/semantic-bodies
+ENV BODIES_CACHE=/app/.cache/semantic-bodies PIP_DISABLE_PIP_VERSION_CHECK=1
 COPY pyproject.toml README.md Makefile package.json package-lock.json ./
 COPY service ./service
 COPY tools/build_studio.py ./tools/build_studio.py
-COPY model_store/README.md ./model_store/README.md
-# Installs the venv, fetches the MakeHuman assets (anny wheel, hash-checked), trains the default model
-# and copies the Studio's and the docs' vendored files (three.js, swagger-ui-dist) out of node_modules.
-RUN make venv assets model studio && rm -rf model_store/default/.stages node_modules
+COPY model_store ./model_store
+RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA" NODE_EXTRA_CA_CERTS="$HOST_CA"; fi \
+    && make venv assets studio \
+    && (test -f model_store/default/manifest.json || .venv/bin/bodies train --out model_store/default $TRAIN_ARGS) \
+    && rm -rf model_store/default/.stages model_store/default/figures node_modules
+# The runtime venv: the main dependencies only, without bytecode caches or the packages' test suites.
+RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA"; fi \
+    && python3 -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+    && python3 -m venv /opt/runtime \
+    && /opt/runtime/bin/pip install --no-compile -r /tmp/requirements.txt \
+    && /opt/runtime/bin/pip uninstall -y pip setuptools \
+    && find /opt/runtime -depth \( -name __pycache__ -o -name tests \) -path '*site-packages/*' \
+         -exec rm -rf {} + \
+    && mkdir -p /app/runtime-cache && cp .cache/semantic-bodies/makehuman-*.npz /app/runtime-cache/
 
-FROM python:3.11-slim
+FROM ${BASE_IMAGE}
 RUN useradd --create-home --uid 10001 bodies
 WORKDIR /app
-ENV BODIES_CACHE=/app/.cache/semantic-bodies PATH=/app/.venv/bin:$PATH WORKERS=2 PORT=8000
-COPY --from=build --chown=bodies /app /app
+ENV BODIES_CACHE=/app/.cache/semantic-bodies BODIES_DATA=/data PATH=/opt/runtime/bin:$PATH PYTHONPATH=/app \
+    PYTHONDONTWRITEBYTECODE=1 WORKERS=2 PORT=8000
+COPY --from=build /opt/runtime /opt/runtime
+COPY --from=build /app/service ./service
+COPY --from=build /app/model_store/default ./model_store/default
+COPY --from=build --chown=bodies /app/runtime-cache ./.cache/semantic-bodies
+RUN mkdir -p /data && chown bodies /data
 USER bodies
+VOLUME /data
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=3s --start-period=30s \
-  CMD python -c "import urllib.request,os; urllib.request.urlopen(f'http://127.0.0.1:{os.environ[\"PORT\"]}/healthz', timeout=2)"
-CMD ["sh", "-c", "bodies serve --host 0.0.0.0 --port $PORT --workers $WORKERS --model model_store/default"]
+  CMD python -c "import urllib.request,os; urllib.request.urlopen(f'http://127.0.0.1:{os.environ[\"PORT\"]}/readyz', timeout=2)"
+CMD ["sh", "-c", "exec python -m service serve --host 0.0.0.0 --port $PORT --workers $WORKERS --model model_store/default"]

@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# CI: build the service image, start it, smoke-test it, report its size and the time taken.
+#
+# These machines have no Docker daemon, so the image is built with podman on a Debian bookworm
+# base made by debootstrap (python3 + python3-venv), imported into podman once and cached under
+# $SB_CI_CACHE with pip's and npm's caches. `podman run` fails here on cgroups, so the image's
+# entrypoint is started with chroot in a container's mounted root (/proc mounted), as the image's
+# user, and probed with curl: /readyz within 10 s, a body (JSON and GLB), an animation.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+CACHE=${SB_CI_CACHE:-/var/cache/semantic-bodies-ci}
+BASE=localhost/sb-base:bookworm
+IMAGE=localhost/semantic-bodies:ci
+PORT=${SB_CI_PORT:-18123}
+MAX_MB=600
+TRAIN_ARGS=${SB_CI_TRAIN_ARGS:---population 40 --samples 1200 --test-targets 60 --trees 4 --depth 8 --no-report}
+started=$(date +%s)
+say() { echo "image: $* ($(($(date +%s) - started)) s)"; }
+
+if ! command -v podman >/dev/null || ! command -v debootstrap >/dev/null; then
+  [ "$(id -u)" = 0 ] || { echo "image: needs podman and debootstrap (apt-get install -y podman debootstrap)"; exit 1; }
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman debootstrap curl
+fi
+mkdir -p "$CACHE/pip" "$CACHE/npm"
+
+if ! podman image exists "$BASE"; then
+  if [ ! -f "$CACHE/base.tar" ]; then
+    rm -rf "$CACHE/root"
+    debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm "$CACHE/root" \
+      http://deb.debian.org/debian >"$CACHE/debootstrap.log"
+    rm -rf "$CACHE/root/var/cache/apt/archives/"*.deb "$CACHE/root/var/lib/apt/lists/"*
+    tar -C "$CACHE/root" -c . >"$CACHE/base.tar.part" && mv "$CACHE/base.tar.part" "$CACHE/base.tar"
+    rm -rf "$CACHE/root"
+  fi
+  podman import "$CACHE/base.tar" "$BASE" >/dev/null
+  say "base image $BASE ready"
+fi
+
+podman build --isolation=chroot -q -t "$IMAGE" --build-arg BASE_IMAGE="$BASE" \
+  --build-arg HOST_CA=/run/host-ca.crt --build-arg TRAIN_ARGS="$TRAIN_ARGS" \
+  -v /etc/ssl/certs/ca-certificates.crt:/run/host-ca.crt:ro \
+  -v "$CACHE/pip:/root/.cache/pip" -v "$CACHE/npm:/root/.npm" . >/dev/null
+size_mb=$(( $(podman image inspect "$IMAGE" --format '{{.Size}}') / 1000000 ))
+say "built $IMAGE: $size_mb MB"
+
+cid=$(podman create "$IMAGE")
+root=$(podman mount "$cid")
+server=""
+cleanup() {
+  [ -n "$server" ] && kill "$server" 2>/dev/null && wait "$server" 2>/dev/null
+  umount "$root/proc" 2>/dev/null || true
+  podman umount "$cid" >/dev/null 2>&1 || true
+  podman rm -f "$cid" >/dev/null 2>&1 || true
+}
+trap cleanup EXIT
+mount -t proc proc "$root/proc"
+t0=$(date +%s%N)
+chroot --userspec=10001:10001 "$root" /usr/bin/env -i HOME=/home/bodies PATH=/opt/runtime/bin:/usr/bin:/bin \
+  PYTHONPATH=/app PYTHONDONTWRITEBYTECODE=1 BODIES_CACHE=/app/.cache/semantic-bodies BODIES_DATA=/data \
+  sh -c "cd /app && exec python -m service serve --host 127.0.0.1 --port $PORT --workers 1 --model model_store/default" \
+  >"$CACHE/server.log" 2>&1 &
+server=$!
+url=http://127.0.0.1:$PORT
+until curl -sf "$url/readyz" >/dev/null; do
+  kill -0 "$server" 2>/dev/null || { cat "$CACHE/server.log"; echo "image: the server exited"; exit 1; }
+  [ $(( ($(date +%s%N) - t0) / 1000000 )) -gt 60000 ] && { echo "image: not ready after 60 s"; exit 1; }
+  sleep 0.1
+done
+ready_ms=$(( ($(date +%s%N) - t0) / 1000000 ))
+say "ready in ${ready_ms} ms"
+
+body=$(curl -sf -X POST "$url/bodies" -H 'Content-Type: application/json' -d '{"measurements": {"height": 180}}')
+id=$(echo "$body" | python3 -c 'import json, sys; print(json.load(sys.stdin)["id"])')
+curl -sf "$url/bodies/$id.glb" -o "$CACHE/body.glb" && [ "$(head -c 4 "$CACHE/body.glb")" = glTF ]
+job=$(curl -sf -X POST "$url/bodies/$id/animations" -H 'Content-Type: application/json' -d '{"clip": "walk"}' |
+  python3 -c 'import json, sys; print(json.load(sys.stdin)["job_id"])')
+for _ in $(seq 600); do
+  status=$(curl -sf "$url/jobs/$job" | python3 -c 'import json, sys; print(json.load(sys.stdin)["status"])')
+  [ "$status" = done ] || [ "$status" = failed ] && break
+  sleep 0.2
+done
+[ "$status" = done ] || { cat "$CACHE/server.log"; echo "image: animation $status"; exit 1; }
+curl -sf "$url/animations/$job.glb" -o "$CACHE/walk.glb" && [ "$(head -c 4 "$CACHE/walk.glb")" = glTF ]
+say "body $id and animation $job served"
+
+echo "image: size ${size_mb} MB (limit ${MAX_MB}), ready in ${ready_ms} ms (limit 10000), CI step $(($(date +%s) - started)) s"
+[ "$size_mb" -le "$MAX_MB" ] || { echo "image: over ${MAX_MB} MB"; exit 1; }
+[ "$ready_ms" -le 10000 ] || { echo "image: not ready within 10 s"; exit 1; }
