@@ -40,6 +40,8 @@ class Settings(BaseSettings):
     animation_queue: int = Field(64, ge=1, description="queued animation jobs at most; more are answered 429")
     animation_timeout: float = Field(600.0, gt=0, description="seconds one animation job may run before it fails")
     animation_work: str = Field(DEFAULT_WORK, description="`module:function` that computes an animation (tests swap it)")
+    job_store: str = Field("sqlite", description="the job state's database: `sqlite` (`$BODIES_DATA/jobs.sqlite3`, one "
+                           "host) or a `postgresql://` URL (replicas on several hosts)")
     animation_retries: int = Field(1, ge=0, description="times a job whose worker process crashed is run again before it fails")
     api_keys: str = Field("", description="comma-separated API keys; when any key is set (here or in the keys file) "
                           "every route but `/healthz`, `/readyz` and the studio's assets needs `Authorization: Bearer KEY`")

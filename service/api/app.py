@@ -47,7 +47,7 @@ def job_manager(settings: Settings) -> JobManager:
     return JobManager(settings.data, workers=settings.animation_workers, max_queued=settings.animation_queue,
                       job_timeout_s=settings.animation_timeout, work=settings.animation_work,
                       retries=settings.animation_retries, per_client=settings.quota_jobs, retention=retention,
-                      sweep_s=settings.sweep_interval)
+                      sweep_s=settings.sweep_interval, database=settings.job_store)
 
 
 def create_app(settings: Settings | None = None, *, bodies: BodyService | None = None,

@@ -22,7 +22,6 @@ import hashlib
 import logging
 import os
 import shutil
-import sqlite3
 import threading
 import time
 import uuid
@@ -74,10 +73,10 @@ class JobManager:
     def __init__(self, data_dir: str | Path, *, workers: int = 1, max_queued: int = 64,
                  job_timeout_s: float = 600.0, work: Callable | str = DEFAULT_WORK, poll_s: float = 0.25,
                  clip_limits: BvhLimits = CLIP_LIMITS, retries: int = 1, per_client: int = 0,
-                 retention: Retention | None = None, sweep_s: float = 300.0):
+                 retention: Retention | None = None, sweep_s: float = 300.0, database: str | None = None):
         if workers < 1 or max_queued < 0 or job_timeout_s <= 0 or retries < 0 or per_client < 0:
             raise ValueError("workers must be >= 1, max_queued, retries and per_client >= 0, the job timeout > 0")
-        self.store = JobStore(data_dir)
+        self.store = JobStore(data_dir, database)
         self.retries, self.per_client, self.retention, self.sweep_s = retries, per_client, retention, sweep_s
         self._last_sweep = 0.0
         self.workers, self.max_queued, self.job_timeout_s = workers, max_queued, job_timeout_s
@@ -202,7 +201,7 @@ class JobManager:
         self._wake()
         return job, True
 
-    def _known(self, con: sqlite3.Connection, body_id: str, rig: str, info: dict, opts: dict, client: str | None,
+    def _known(self, con, body_id: str, rig: str, info: dict, opts: dict, client: str | None,
                content: str) -> tuple[Job, bool] | None:
         """The client's own job of this content, or a new done one sharing a finished result."""
         mine, done = self.store.find(con, content, client)
@@ -217,7 +216,7 @@ class JobManager:
         _event("job done", "job_done", job.id, client=client, shared_from=done.id)
         return job, True
 
-    def _admit(self, con: sqlite3.Connection, client: str | None) -> None:
+    def _admit(self, con, client: str | None) -> None:
         """QueueFull / QuotaExceeded (with the wait the queue's measured pace predicts), else nothing."""
         if self.per_client:  # first: a client over its quota would not be helped by a shorter queue
             mine = self.store.unfinished_of(con, client)
@@ -228,7 +227,7 @@ class JobManager:
         if queued >= self.max_queued:
             raise QueueFull(self.max_queued, self._retry_after(con, queued - self.max_queued + 1))
 
-    def _retry_after(self, con: sqlite3.Connection, ahead: int) -> int:
+    def _retry_after(self, con, ahead: int) -> int:
         return retry_after(ahead, self.store.recent_finishes(con, time.time() - DRAIN_WINDOW_S), self.workers)
 
     def get(self, jid: str) -> Job | None:
@@ -337,7 +336,7 @@ class JobManager:
             self._fail(job.id, job_error(INPUT_LOST, "the stored input of this job is missing"))
             return True
         tmp = self.store.partial / f"{job.id}.{job.attempts}.{uuid.uuid4().hex[:8]}.part"
-        task = Task(id=job.id, owner=self.owner, db=str(self.store.db), inputs=str(inputs), rig=job.rig,
+        task = Task(id=job.id, owner=self.owner, db=self.store.db.url, inputs=str(inputs), rig=job.rig,
                     options=job.options, tmp=str(tmp), limits=self.clip_limits)
         try:
             slot.worker.run(task)

@@ -1,8 +1,9 @@
-"""The job store: one SQLite table (`<data dir>/jobs.sqlite3`, WAL mode) and the files next to it.
+"""The job store: one table (SQLite in `<data dir>/jobs.sqlite3` by default, or PostgreSQL: `db`)
+and the files next to it.
 
 Data directory::
 
-    jobs.sqlite3            the job store (shared by every API process on the host)
+    jobs.sqlite3            the SQLite job store (shared by every API process on the host)
     inputs/<job id>/        what a queued or running job needs: clip.bvh, vertices.npy
                             (removed when the job finishes, so a restart can re-run it)
     results/<content>.<fmt> finished results (glb or npz), named by their content key, kept across
@@ -26,17 +27,16 @@ import json
 import os
 import secrets
 import shutil
-import sqlite3
 import threading
 import time
 import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypedDict
 
 import numpy as np
+
+from service.jobs.db import Database, open_database
 
 FORMATS = {"glb": "model/gltf-binary", "npz": "application/x-npz"}
 ID_CHARS = 32
@@ -152,10 +152,12 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created);
 """
-# columns added after the first release: (name, type), added to older stores at `init`
+# columns added after the first release: (name, type), added to older stores at `init`; then the
+# statements that need them (an older store's ids were content keys)
 ADDED_COLUMNS = (("client", "TEXT"), ("content", "TEXT"), ("expired", "REAL"))
-INDEXES = ("CREATE INDEX IF NOT EXISTS jobs_by_content ON jobs (content, state)",
-           "CREATE INDEX IF NOT EXISTS jobs_by_client ON jobs (client, state)")
+AFTER_COLUMNS = ("CREATE INDEX IF NOT EXISTS jobs_by_content ON jobs (content, state)",
+                 "CREATE INDEX IF NOT EXISTS jobs_by_client ON jobs (client, state)",
+                 "UPDATE jobs SET content = id WHERE content IS NULL")
 
 
 def _error_record(stored: dict | None) -> JobError | None:
@@ -167,7 +169,7 @@ def _error_record(stored: dict | None) -> JobError | None:
                      stored.get("errors"))
 
 
-def _row_to_job(row: sqlite3.Row) -> Job:
+def _row_to_job(row) -> Job:
     values = {}
     for key in _COLUMNS:
         v = row[key]
@@ -178,32 +180,13 @@ def _row_to_job(row: sqlite3.Row) -> Job:
     return Job(**values)
 
 
-def connect(path: Path) -> sqlite3.Connection:
-    """An autocommit connection (transactions are explicit) that waits up to 30 s for the lock."""
-    con = sqlite3.connect(path, timeout=30.0, isolation_level=None, check_same_thread=False)
-    con.row_factory = sqlite3.Row
-    con.execute("PRAGMA synchronous=NORMAL")
-    return con
-
-
-def _migrate(con: sqlite3.Connection) -> None:
-    """Add the newer columns to a store made by an older release (its ids were content keys)."""
-    have = {row[1] for row in con.execute("PRAGMA table_info(jobs)")}
-    for name, kind in ADDED_COLUMNS:
-        if name not in have:
-            con.execute(f"ALTER TABLE jobs ADD COLUMN {name} {kind}")
-    con.execute("UPDATE jobs SET content = id WHERE content IS NULL")
-    for statement in INDEXES:
-        con.execute(statement)
-
-
 class JobStore:
-    """The jobs table of `<data dir>/jobs.sqlite3` and the files next to it. Nothing is created
+    """The jobs table (`db`: SQLite in the data dir, or PostgreSQL) and the files in the data dir. Nothing is created
     on disk until the first job (`init`), so a server that never animates leaves no data dir."""
 
-    def __init__(self, data_dir: str | Path):
+    def __init__(self, data_dir: str | Path, database: str | None = None):
         self.dir = Path(data_dir)
-        self.db = self.dir / "jobs.sqlite3"
+        self.db: Database = open_database(database, self.dir)
         self.results = self.dir / "results"
         self.partial = self.results / ".tmp"
         self.inputs = self.dir / "inputs"
@@ -212,7 +195,7 @@ class JobStore:
         self._lock = threading.Lock()
 
     def exists(self) -> bool:
-        return self._ready or self.db.is_file()
+        return self._ready or self.db.exists()
 
     def init(self) -> None:
         with self._lock:
@@ -220,39 +203,20 @@ class JobStore:
                 return
             for d in (self.dir, self.results, self.partial, self.inputs, self.uploads):
                 d.mkdir(parents=True, exist_ok=True)
-            con = connect(self.db)
-            try:
-                con.execute("PRAGMA journal_mode=WAL")
-                con.executescript(SCHEMA)
-                _migrate(con)
-            finally:
-                con.close()
+            self.db.create(SCHEMA, ADDED_COLUMNS, AFTER_COLUMNS)
             self._ready = True
 
-    @contextmanager
-    def read(self) -> Iterator[sqlite3.Connection]:
-        con = connect(self.db)
-        try:
-            yield con
-        finally:
-            con.close()
+    def read(self):
+        """A connection for reads (a context manager)."""
+        self.init()
+        return self.db.read()
 
-    @contextmanager
-    def transaction(self) -> Iterator[sqlite3.Connection]:
-        """A write transaction (BEGIN IMMEDIATE: one writer at a time across processes)."""
-        con = connect(self.db)
-        try:
-            con.execute("BEGIN IMMEDIATE")
-            try:
-                yield con
-            except BaseException:
-                con.execute("ROLLBACK")
-                raise
-            con.execute("COMMIT")
-        finally:
-            con.close()
+    def transaction(self):
+        """A write transaction, exclusive across processes (a context manager yielding the connection)."""
+        self.init()
+        return self.db.transaction()
 
-    def get(self, jid: str, con: sqlite3.Connection | None = None) -> Job | None:
+    def get(self, jid: str, con=None) -> Job | None:
         if con is None:
             if not self.exists():
                 return None
@@ -267,13 +231,13 @@ class JobStore:
             marks = ",".join("?" * len(jids))
             return dict(con.execute(f"SELECT id, state FROM jobs WHERE id IN ({marks})", jids).fetchall())
 
-    def update(self, con: sqlite3.Connection, jid: str, **values: Any) -> None:
+    def update(self, con, jid: str, **values: Any) -> None:
         values.setdefault("updated", time.time())
         sets = ", ".join(f"{k} = ?" for k in values)
         args = [json.dumps(v) if k in _JSON_COLUMNS and v is not None else v for k, v in values.items()]
         con.execute(f"UPDATE jobs SET {sets} WHERE id = ?", (*args, jid))
 
-    def count(self, state: str, con: sqlite3.Connection) -> int:
+    def count(self, state: str, con) -> int:
         return con.execute("SELECT COUNT(*) FROM jobs WHERE state = ?", (state,)).fetchone()[0]
 
     def counts(self) -> dict[str, int]:
@@ -318,7 +282,7 @@ class JobStore:
                         "attempts = attempts + 1, worker_pid = NULL WHERE id = ?", (owner, now, now, row["id"]))
             return self.get(row["id"], con)
 
-    def insert(self, con: sqlite3.Connection, jid: str, body_id: str, rig: str, clip: dict, options: dict,
+    def insert(self, con, jid: str, body_id: str, rig: str, clip: dict, options: dict,
                client: str | None, content: str, done: Job | None = None) -> Job:
         """A fresh job: queued, or done at once with the result of `done` (same content)."""
         now = time.time()
@@ -333,7 +297,7 @@ class JobStore:
             raise RuntimeError(f"job {jid} vanished right after its insert")
         return job
 
-    def find(self, con: sqlite3.Connection, content: str, client: str | None) -> tuple[Job | None, Job | None]:
+    def find(self, con, content: str, client: str | None) -> tuple[Job | None, Job | None]:
         """(this client's job of this content that a request joins, any client's done one with its file)."""
         rows = con.execute(f"SELECT {', '.join(_COLUMNS)} FROM jobs WHERE content = ? AND state IN "
                            "('queued', 'running', 'done') AND expired IS NULL ORDER BY created DESC LIMIT 50",
@@ -342,17 +306,17 @@ class JobStore:
         mine = next((j for j in jobs if j.client == client and self.reusable(j)), None)
         return mine, next((j for j in jobs if j.state == DONE and self.reusable(j)), None)
 
-    def unfinished_of(self, con: sqlite3.Connection, client: str | None) -> list[float]:
+    def unfinished_of(self, con, client: str | None) -> list[float]:
         """Creation times of this client's queued and running jobs, oldest first."""
         rows = con.execute("SELECT created FROM jobs WHERE client IS ? AND state IN ('queued', 'running') "
                            "ORDER BY created", (client,)).fetchall()
         return [row[0] for row in rows]
 
-    def unfinished_before(self, con: sqlite3.Connection, created: float) -> int:
+    def unfinished_before(self, con, created: float) -> int:
         return con.execute("SELECT COUNT(*) FROM jobs WHERE state IN ('queued', 'running') AND created < ?",
                            (created,)).fetchone()[0]
 
-    def recent_finishes(self, con: sqlite3.Connection, since: float) -> list[tuple[float, float]]:
+    def recent_finishes(self, con, since: float) -> list[tuple[float, float]]:
         """(started, finished) of the last 21 jobs run to an end since `since`, oldest first."""
         rows = con.execute("SELECT started, finished FROM jobs WHERE state IN ('done', 'failed') AND started IS NOT "
                            "NULL AND finished > ? AND finished > started ORDER BY finished DESC LIMIT 21",
@@ -409,7 +373,7 @@ class JobStore:
         shutil.rmtree(self.input_dir(jid), ignore_errors=True)
 
 
-__all__ = ["Job", "JobError", "JobStore", "job_error", "canonical_options", "content_key", "new_job_id", "is_job_id", "connect",
+__all__ = ["Job", "JobError", "JobStore", "job_error", "canonical_options", "content_key", "new_job_id", "is_job_id",
            "FORMATS", "STATES", "QUEUED", "RUNNING", "DONE", "FAILED", "CANCELLED", "UNFINISHED", "FINISHED",
            "ERROR_KINDS", "INVALID_BVH", "REFUSED", "ANIMATION_ERROR", "WORKER_CRASHED", "TIMED_OUT",
            "INPUT_LOST"]

@@ -19,7 +19,6 @@ import json
 import math
 import os
 import signal
-import sqlite3
 import time
 import traceback
 from collections.abc import Callable
@@ -33,7 +32,8 @@ from threadpoolctl import threadpool_limits
 
 from service.assembly.animate import AnimationOptions
 from service.errors import InputRejected
-from service.jobs.store import ANIMATION_ERROR, FORMATS, INVALID_BVH, REFUSED, JobError, connect, job_error
+from service.jobs.db import open_database
+from service.jobs.store import ANIMATION_ERROR, FORMATS, INVALID_BVH, REFUSED, JobError, job_error
 from service.motion.io.bvh_read import MIB, BvhError, BvhLimits
 
 #: The BVH limits of an animation job: the API enforces them on uploads, the worker on every clip.
@@ -47,7 +47,7 @@ class Task:
 
     id: str
     owner: str  # the manager that claimed it: progress is written only while it still owns the job
-    db: str
+    db: str  # the job store's database: an SQLite file's path or a postgresql:// URL
     inputs: str
     rig: str
     options: dict
@@ -124,11 +124,11 @@ class _Progress:
     def __init__(self, task: Task):
         self.task = task
         self.last, self.value = 0.0, 0.0
-        self.con: sqlite3.Connection | None = None
+        self.con = None
 
     def write(self, value: float | None = None, pid: int | None = None) -> None:
         if self.con is None:
-            self.con = connect(Path(self.task.db))
+            self.con = open_database(self.task.db, Path(self.task.inputs)).connect()
         sets, args = ["updated = ?"], [time.time()]
         if value is not None:
             sets.append("progress = ?")

@@ -215,6 +215,6 @@ def test_the_sweeper_runs_periodically(managers):
     m = managers(retention=Retention(ttl_s=0.5), sweep_s=0.1)
     jid, path = _done_result(m, "sleep=0")
     deadline = time.monotonic() + 10
-    while path.exists() and time.monotonic() < deadline:
+    while m.get(jid).expired is None and time.monotonic() < deadline:  # the file goes first, then the mark
         time.sleep(0.05)
     assert not path.exists() and m.get(jid).expired is not None

@@ -1,0 +1,113 @@
+"""The PostgreSQL job store against a real server started here (Debian's `postgresql` package:
+initdb and pg_ctl in a temporary folder, on a private port, as the `postgres` user when run as
+root): the manager's behaviour as on SQLite, two managers ("replicas") sharing one queue, and a
+worker process reporting progress through its own connection."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+from live_server import free_port
+from test_jobs import OPTS, VERTS, scripted_work, wait_state
+
+from service.jobs.manager import JobManager, QuotaExceeded
+from service.jobs.store import CANCELLED, DONE, FAILED, RUNNING
+
+PG_BIN = next(iter(sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True)), None) \
+    if Path("/usr/lib/postgresql").is_dir() else None
+
+
+def _as_postgres(cmd: list[str]) -> list[str]:
+    return ["runuser", "-u", "postgres", "--", *cmd] if os.geteuid() == 0 else cmd
+
+
+@pytest.fixture(scope="module")
+def pg_url():
+    if PG_BIN is None or not (PG_BIN / "initdb").exists():
+        pytest.skip("PostgreSQL is not installed (make test installs Debian's postgresql)")
+    pytest.importorskip("psycopg")
+    base = Path(tempfile.mkdtemp(prefix="bodies-pg-"))  # not under pytest's root-only folder: postgres reads it
+    data, port = base / "cluster", free_port()
+    if os.geteuid() == 0:
+        shutil.chown(base, "postgres")
+    subprocess.run(_as_postgres([str(PG_BIN / "initdb"), "-D", str(data), "-U", "bodies", "--auth=trust", "-E",
+                                 "UTF8"]), check=True, capture_output=True)
+    subprocess.run(_as_postgres([str(PG_BIN / "pg_ctl"), "-D", str(data), "-w", "-l", str(base / "pg.log"), "-o",
+                                 f"-p {port} -k {base} -h 127.0.0.1", "start"]), check=True, capture_output=True)
+    try:
+        yield f"postgresql://bodies@127.0.0.1:{port}/postgres"
+    finally:
+        subprocess.run(_as_postgres([str(PG_BIN / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]),
+                       capture_output=True)
+        shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.fixture
+def managers(tmp_path, pg_url):
+    import psycopg
+
+    with psycopg.connect(pg_url, autocommit=True) as con:
+        con.execute("DROP TABLE IF EXISTS jobs")
+    made = []
+
+    def make(**kw) -> JobManager:
+        kw.setdefault("work", scripted_work)
+        kw.setdefault("workers", 1)
+        kw.setdefault("poll_s", 0.05)
+        m = JobManager(tmp_path / "data", database=pg_url, **kw).start()
+        made.append(m)
+        return m
+
+    yield make
+    for m in made:
+        m.close()
+
+
+def submit(m: JobManager, script: str, client: str | None = None, **options):
+    return m.submit("body1", "game_engine", script.encode(), {**OPTS, **options}, VERTS, {"source": "upload"},
+                    client=client)
+
+
+def test_jobs_run_dedup_share_and_fail_as_on_sqlite(managers):
+    m = managers()
+    job, created = submit(m, "sleep=0.3", client="alice")
+    assert created and not submit(m, "sleep=0.3", client="alice")[1]
+    done = m.wait(job.id)
+    assert done.state == DONE and done.progress == 1.0 and done.attempts == 1
+    assert m.result_path(done).read_bytes().startswith(b"ANIMsleep=0.3")
+    assert abs(done.created - time.time()) < 60, "timestamps keep their precision (double, not real)"
+    shared, created = submit(m, "sleep=0.3", client="bob")
+    assert created and shared.state == DONE and m.result_path(shared) == m.result_path(done)
+    bad, _ = submit(m, "bvh=4")
+    assert m.wait(bad.id).error["kind"] == "invalid-bvh"
+    crash, _ = submit(m, "exit=3")
+    failed = m.wait(crash.id, timeout=30)
+    assert failed.state == FAILED and failed.attempts == 2 and failed.error["kind"] == "worker-crashed"
+    assert m.counts()[DONE] == 2
+
+
+def test_cancel_and_quota(managers):
+    m = managers(per_client=1)
+    slow, _ = submit(m, "sleep=20", client="alice")
+    wait_state(m, slow.id, RUNNING)
+    assert 0 <= m.get(slow.id).progress < 1
+    with pytest.raises(QuotaExceeded):
+        submit(m, "sleep=0;other", client="alice")
+    assert m.cancel(slow.id).state == CANCELLED
+    assert m.wait(submit(m, "sleep=0;other", client="alice")[0].id).state == DONE
+
+
+def test_two_replicas_share_one_queue(managers):
+    a, b = managers(), managers()  # two API processes on one database and one shared volume
+    jobs = [submit(a if i % 2 else b, f"sleep=0.5;{i}")[0] for i in range(6)]
+    finished = [a.wait(j.id, timeout=60) for j in jobs]
+    assert all(j.state == DONE and j.attempts == 1 for j in finished), "each job claimed exactly once"
+    owners = {j.owner for j in finished}
+    assert owners == {a.owner, b.owner}, "both replicas took work"
+    assert b.get(jobs[0].id).state == DONE, "every replica sees every job"
