@@ -14,7 +14,7 @@ ARG TRAIN_ARGS=
 RUN apt-get update && apt-get install -y --no-install-recommends make nodejs npm ca-certificates \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
-ENV BODIES_CACHE=/app/.cache/semantic-bodies PIP_DISABLE_PIP_VERSION_CHECK=1
+ENV BODIES_CACHE=/app/.cache/semantic-bodies PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_CACHE_DIR=/root/.cache/pip
 COPY pyproject.toml README.md Makefile package.json package-lock.json ./
 COPY service ./service
 COPY tools/build_studio.py ./tools/build_studio.py
@@ -23,21 +23,22 @@ RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA" NODE_EXTRA_CA_CERTS="$
     && make venv assets studio \
     && (test -f model_store/default/manifest.json || .venv/bin/bodies train --out model_store/default $TRAIN_ARGS) \
     && rm -rf model_store/default/.stages model_store/default/figures node_modules
-# The runtime venv: the main dependencies only, without bytecode caches or the packages' test suites.
+# The runtime venv: the main dependencies only, without the packages' test suites; compiled once
+# here, so a container does not compile every module it imports at each start.
 RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA"; fi \
     && python3 -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
     && python3 -m venv /opt/runtime \
     && /opt/runtime/bin/pip install --no-compile -r /tmp/requirements.txt \
     && /opt/runtime/bin/pip uninstall -y pip setuptools \
-    && find /opt/runtime -depth \( -name __pycache__ -o -name tests \) -path '*site-packages/*' \
-         -exec rm -rf {} + \
+    && find /opt/runtime -depth -name tests -path '*site-packages/*' -exec rm -rf {} + \
+    && /opt/runtime/bin/python -m compileall -q -j 0 /opt/runtime service >/dev/null \
     && mkdir -p /app/runtime-cache && cp .cache/semantic-bodies/makehuman-*.npz /app/runtime-cache/
 
 FROM ${BASE_IMAGE}
 RUN useradd --create-home --uid 10001 bodies
 WORKDIR /app
 ENV BODIES_CACHE=/app/.cache/semantic-bodies BODIES_DATA=/data PATH=/opt/runtime/bin:$PATH PYTHONPATH=/app \
-    PYTHONDONTWRITEBYTECODE=1 WORKERS=2 PORT=8000
+    WORKERS=2 PORT=8000
 COPY --from=build /opt/runtime /opt/runtime
 COPY --from=build /app/service ./service
 COPY --from=build /app/model_store/default ./model_store/default

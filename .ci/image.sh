@@ -36,7 +36,7 @@ if ! podman image exists "$BASE"; then
   say "base image $BASE ready"
 fi
 
-podman build --isolation=chroot -q -t "$IMAGE" --build-arg BASE_IMAGE="$BASE" \
+podman build --isolation=chroot --format docker -q -t "$IMAGE" --build-arg BASE_IMAGE="$BASE" \
   --build-arg HOST_CA=/run/host-ca.crt --build-arg TRAIN_ARGS="$TRAIN_ARGS" \
   -v /etc/ssl/certs/ca-certificates.crt:/run/host-ca.crt:ro \
   -v "$CACHE/pip:/root/.cache/pip" -v "$CACHE/npm:/root/.npm" . >/dev/null
@@ -47,16 +47,19 @@ cid=$(podman create "$IMAGE")
 root=$(podman mount "$cid")
 server=""
 cleanup() {
-  [ -n "$server" ] && kill "$server" 2>/dev/null && wait "$server" 2>/dev/null
+  local rc=$?
+  if [ -n "$server" ]; then kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true; fi
   umount "$root/proc" 2>/dev/null || true
   podman umount "$cid" >/dev/null 2>&1 || true
   podman rm -f "$cid" >/dev/null 2>&1 || true
+  podman image prune -f >/dev/null 2>&1 || true  # the build stage's layers
+  exit "$rc"
 }
 trap cleanup EXIT
 mount -t proc proc "$root/proc"
 t0=$(date +%s%N)
 chroot --userspec=10001:10001 "$root" /usr/bin/env -i HOME=/home/bodies PATH=/opt/runtime/bin:/usr/bin:/bin \
-  PYTHONPATH=/app PYTHONDONTWRITEBYTECODE=1 BODIES_CACHE=/app/.cache/semantic-bodies BODIES_DATA=/data \
+  PYTHONPATH=/app BODIES_CACHE=/app/.cache/semantic-bodies BODIES_DATA=/data \
   sh -c "cd /app && exec python -m service serve --host 127.0.0.1 --port $PORT --workers 1 --model model_store/default" \
   >"$CACHE/server.log" 2>&1 &
 server=$!
