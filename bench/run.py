@@ -295,6 +295,7 @@ def main() -> int:
     sections = {"population": lambda: bench_population(), "in_process": lambda: bench_in_process(args.model),
                 "http": lambda: bench_http(args.model), "motion": lambda: bench_motion(args.model)}
     sections["uploads"] = lambda: __import__("bench.uploads", fromlist=["run"]).run(args.model, MOCAP)
+    sections["deploy"] = lambda: __import__("bench.deploy", fromlist=["run"]).run(args.model)
     for name in args.only:
         print(f"running {name} ...", flush=True)
         results[name] = sections[name]()

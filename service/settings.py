@@ -44,7 +44,8 @@ class Settings(BaseSettings):
                            "host) or a `postgresql://` URL (replicas on several hosts)")
     animation_retries: int = Field(1, ge=0, description="times a job whose worker process crashed is run again before it fails")
     api_keys: str = Field("", description="comma-separated API keys; when any key is set (here or in the keys file) "
-                          "every route but `/healthz`, `/readyz` and the studio's assets needs `Authorization: Bearer KEY`")
+                          "every route but `/healthz`, `/readyz`, the studio page with its assets and the API docs "
+                          "needs `Authorization: Bearer KEY`")
     api_keys_file: Path | None = Field(None, description="file of `name:sha256-hex-of-key` lines (hashed keys, `#` comments)")
     metrics_key: str | None = Field(None, description="the key `/metrics` needs (instead of an API key) when set")
     cors_origins: str = Field("", description="comma-separated origins browsers may call the API from (`*`: any); "
