@@ -3,6 +3,7 @@
 # MakeHuman assets, the default model, the Studio's vendored files); the runtime stage gets only
 # what serving needs: a venv of the main dependencies (no pytest, matplotlib, onnx, scikit-learn),
 # the parsed asset cache (not the wheel it was read from), the model and the source.
+# The dependency layers come before the sources, so a rebuild after a code change reuses them.
 # CI builds it with podman on a debootstrapped Debian bookworm base (.ci/image.sh).
 ARG BASE_IMAGE=python:3.11-slim
 
@@ -14,23 +15,30 @@ ARG TRAIN_ARGS=
 RUN apt-get update && apt-get install -y --no-install-recommends make nodejs npm ca-certificates \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
-ENV BODIES_CACHE=/app/.cache/semantic-bodies PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_CACHE_DIR=/root/.cache/pip
-COPY pyproject.toml README.md Makefile package.json package-lock.json ./
+ENV BODIES_CACHE=/app/.cache/semantic-bodies PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY pyproject.toml ./
+# The dependencies: the trainer's venv (main + train extras) and the runtime venv (main only).
+RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA"; fi \
+    && python3 -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+open('/tmp/main.txt', 'w').write('\n'.join(p['dependencies'])); \
+open('/tmp/train.txt', 'w').write('\n'.join(p['optional-dependencies']['train']))" \
+    && python3 -m venv .venv && .venv/bin/pip install -q -r /tmp/main.txt -r /tmp/train.txt \
+    && python3 -m venv /opt/runtime && /opt/runtime/bin/pip install -q --no-compile -r /tmp/main.txt \
+    && /opt/runtime/bin/pip uninstall -y -q pip setuptools \
+    && find /opt/runtime -depth -name tests -path '*site-packages/*' -exec rm -rf {} +
+COPY package.json package-lock.json ./
+RUN if [ -n "$HOST_CA" ]; then export NODE_EXTRA_CA_CERTS="$HOST_CA"; fi \
+    && npm install --no-audit --no-fund --silent && touch node_modules/.installed
+COPY README.md Makefile ./
 COPY service ./service
 COPY tools/build_studio.py ./tools/build_studio.py
 COPY model_store ./model_store
-RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA" NODE_EXTRA_CA_CERTS="$HOST_CA"; fi \
-    && make venv assets studio \
-    && (test -f model_store/default/manifest.json || .venv/bin/bodies train --out model_store/default $TRAIN_ARGS) \
-    && rm -rf model_store/default/.stages model_store/default/figures node_modules
-# The runtime venv: the main dependencies only, without the packages' test suites; compiled once
-# here, so a container does not compile every module it imports at each start.
+# The project itself (deps already in), the assets, the Studio's files, the model unless given.
 RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA"; fi \
-    && python3 -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
-    && python3 -m venv /opt/runtime \
-    && /opt/runtime/bin/pip install --no-compile -r /tmp/requirements.txt \
-    && /opt/runtime/bin/pip uninstall -y pip setuptools \
-    && find /opt/runtime -depth -name tests -path '*site-packages/*' -exec rm -rf {} + \
+    && .venv/bin/pip install -q --no-deps -e . && touch .venv/.installed \
+    && make assets studio \
+    && (test -f model_store/default/manifest.json || .venv/bin/bodies train --out model_store/default $TRAIN_ARGS) \
+    && rm -rf model_store/default/.stages model_store/default/figures \
     && /opt/runtime/bin/python -m compileall -q -j 0 /opt/runtime service >/dev/null \
     && mkdir -p /app/runtime-cache && cp .cache/semantic-bodies/makehuman-*.npz /app/runtime-cache/
 

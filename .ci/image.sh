@@ -3,7 +3,8 @@
 #
 # These machines have no Docker daemon, so the image is built with podman on a Debian bookworm
 # base made by debootstrap (python3 + python3-venv), imported into podman once and cached under
-# $SB_CI_CACHE with pip's and npm's caches. `podman run` fails here on cgroups, so the image's
+# $SB_CI_CACHE with pip's, npm's and the MakeHuman assets' caches; podman's layer cache keeps the
+# dependency layers between runs (the Dockerfile installs them before copying the sources). `podman run` fails here on cgroups, so the image's
 # entrypoint is started with chroot in a container's mounted root (/proc mounted), as the image's
 # user, and probed with curl: /readyz within 10 s, a body (JSON and GLB), an animation.
 set -euo pipefail
@@ -21,14 +22,15 @@ if ! command -v podman >/dev/null || ! command -v debootstrap >/dev/null; then
   [ "$(id -u)" = 0 ] || { echo "image: needs podman and debootstrap (apt-get install -y podman debootstrap)"; exit 1; }
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman debootstrap curl
 fi
-mkdir -p "$CACHE/pip" "$CACHE/npm"
+mkdir -p "$CACHE/pip" "$CACHE/npm" "$CACHE/assets"
 
 if ! podman image exists "$BASE"; then
   if [ ! -f "$CACHE/base.tar" ]; then
     rm -rf "$CACHE/root"
     debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm "$CACHE/root" \
       http://deb.debian.org/debian >"$CACHE/debootstrap.log"
-    rm -rf "$CACHE/root/var/cache/apt/archives/"*.deb "$CACHE/root/var/lib/apt/lists/"*
+    rm -rf "$CACHE/root/var/cache/apt/archives/"*.deb "$CACHE/root/var/lib/apt/lists/"* \
+      "$CACHE/root/usr/share/"{doc,man,info,locale}/*  # 48 MB nobody reads in a container
     tar -C "$CACHE/root" -c . >"$CACHE/base.tar.part" && mv "$CACHE/base.tar.part" "$CACHE/base.tar"
     rm -rf "$CACHE/root"
   fi
@@ -39,7 +41,8 @@ fi
 podman build --isolation=chroot --format docker -q -t "$IMAGE" --build-arg BASE_IMAGE="$BASE" \
   --build-arg HOST_CA=/run/host-ca.crt --build-arg TRAIN_ARGS="$TRAIN_ARGS" \
   -v /etc/ssl/certs/ca-certificates.crt:/run/host-ca.crt:ro \
-  -v "$CACHE/pip:/root/.cache/pip" -v "$CACHE/npm:/root/.npm" . >/dev/null
+  -v "$CACHE/pip:/root/.cache/pip" -v "$CACHE/npm:/root/.npm" -v "$CACHE/assets:/app/.cache/semantic-bodies" . \
+  >/dev/null
 size_mb=$(( $(podman image inspect "$IMAGE" --format '{{.Size}}') / 1000000 ))
 say "built $IMAGE: $size_mb MB"
 
