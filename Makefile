@@ -8,7 +8,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 WORKERS ?= 1
 
-.PHONY: venv install assets model studio chromium run test test-fast bench readme openapi clean
+.PHONY: venv install assets model studio chromium postgresql blender image run test test-fast bench readme openapi clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -48,10 +48,29 @@ chromium:
 	@command -v chromium >/dev/null 2>&1 || { echo "make test needs Chromium for the browser tests" \
 		"(tests/studio): install Debian's package as root (apt-get install -y chromium), then rerun"; exit 1; }
 
+# The PostgreSQL job store's tests start a real server from Debian's package.
+postgresql:
+	@command -v /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || [ "$$(id -u)" != 0 ] || \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql; }
+
+# Blender as a Python module for the engine-client test (tests/deploy/test_blender.py), in a venv of
+# its own: bpy pins numpy < 2, which the service's dependencies do not allow.
+BLENDER_VENV := .venv-blender
+$(BLENDER_VENV)/.installed:
+	test -x $(BLENDER_VENV)/bin/python || $(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/pip install --quiet 'bpy>=4.2'
+	touch $@
+
+blender: $(BLENDER_VENV)/.installed
+
+# The service image, built and smoke-tested as CI does it (podman + debootstrap, as root).
+image:
+	.ci/image.sh
+
 run: venv model studio
 	$(BODIES) serve --host $(HOST) --port $(PORT) --workers $(WORKERS) --model $(MODEL)
 
-test: install studio chromium
+test: install studio chromium postgresql blender
 	$(BODIES) assets
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
@@ -75,4 +94,4 @@ openapi: venv
 	$(PY) tools/export_openapi.py
 
 clean:
-	rm -rf $(VENV) node_modules .pytest_cache service/api/studio/vendor
+	rm -rf $(VENV) $(BLENDER_VENV) node_modules .pytest_cache service/api/studio/vendor
