@@ -202,12 +202,12 @@ class RequestContext:
             await send(message)
 
         try:
-            await self._answer(scope, receive, send_wrapper, headers, request_id, state)
+            await self._answer(scope, receive, send_wrapper, request_id, state)
         finally:
             self.metrics.in_flight -= 1
             self._record(scope, method, state["status"], time.perf_counter() - start, request_id)
 
-    async def _answer(self, scope, receive, send, headers: Headers, request_id: str, state: dict) -> None:
+    async def _answer(self, scope, receive, send, request_id: str, state: dict) -> None:
         """Run the app; an unexpected error becomes a logged 500."""
         path = scope.get("path", "")
         try:
