@@ -10,6 +10,7 @@ with keep-alive (what a Python client pays). Each figure: median, p90, p99 and n
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -45,8 +46,9 @@ def _free_port() -> int:
 
 def start_server(model_path: str, workers: int) -> tuple[subprocess.Popen, int]:
     port = _free_port()
+    env = {**os.environ, "BODIES_QUOTA_RATE": "0"}  # the service's speed, not the per-client rate limit
     proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--port", str(port), "--workers", str(workers),
-                             "--model", model_path], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--model", model_path], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     deadline = time.time() + 60
     while time.time() < deadline:
         try:
