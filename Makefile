@@ -8,7 +8,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 WORKERS ?= 1
 
-.PHONY: venv install assets model studio chromium run test test-fast bench readme openapi clean
+.PHONY: venv install assets model studio chromium egl run test test-fast bench readme openapi clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -48,10 +48,18 @@ chromium:
 	@command -v chromium >/dev/null 2>&1 || { echo "make test needs Chromium for the browser tests" \
 		"(tests/studio): install Debian's package as root (apt-get install -y chromium), then rerun"; exit 1; }
 
+# Dataset renders (service/render) use moderngl on EGL: Mesa's surfaceless platform and llvmpipe on CPU.
+EGL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1
+egl:
+	@ldconfig -p | grep -q 'libEGL_mesa.so.0' || [ "$$(id -u)" != 0 ] || \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(EGL_PACKAGES); }
+	@ldconfig -p | grep -q 'libEGL_mesa.so.0' || { echo "make test needs Mesa EGL for the dataset renders" \
+		"(tests/datasets): install as root: apt-get install -y $(EGL_PACKAGES), then rerun"; exit 1; }
+
 run: venv model studio
 	$(BODIES) serve --host $(HOST) --port $(PORT) --workers $(WORKERS) --model $(MODEL)
 
-test: install studio chromium
+test: install studio chromium egl
 	$(BODIES) assets
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q

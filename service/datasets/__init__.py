@@ -1,0 +1,1 @@
+"""Synthetic annotated datasets: spec, deterministic sampling, per-shard work, writers, executors."""

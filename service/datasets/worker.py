@@ -1,0 +1,106 @@
+"""One shard's work: bodies, retargeted windows, skinning, projection, renders, encoding.
+
+`compute_shard(plan, shard, out_dir)` is the whole task a local process or a Dask worker runs. It
+is a pure function of (plan, shard) up to the bytes it writes: draws come from `sampling`, BLAS
+runs on one thread (the summation order cannot depend on the worker), and the shard is written
+to a temporary name, fsynced and renamed, so a killed worker leaves no partial shard under the
+final name and a retried task writes the same bytes again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+import uuid
+from collections import defaultdict
+from pathlib import Path
+
+from threadpoolctl import threadpool_limits
+
+from service.datasets.frames import Context, SequenceFrames, sequence_frames
+from service.datasets.sampling import Plan
+from service.datasets.encode import TarWriter
+from service.datasets.samples import encode_sample
+
+TMP_PREFIX = ".tmp-"
+
+
+class _HashingFile:
+    """A write-only file that hashes what passes through it (no second read of the shard)."""
+
+    def __init__(self, f):
+        self.f, self.sha, self.size = f, hashlib.sha256(), 0
+
+    def write(self, data) -> int:
+        self.sha.update(data)
+        self.size += len(data)
+        return self.f.write(data)
+
+    def tell(self) -> int:
+        return self.size
+
+
+_CONTEXTS: dict[str, Context] = {}  # per process: the plan it last worked on
+
+
+def _context(plan: Plan) -> Context:
+    key = plan.key
+    if key not in _CONTEXTS:
+        _CONTEXTS.clear()
+        _CONTEXTS[key] = Context.load(plan)
+    return _CONTEXTS[key]
+
+
+def _by_sequence(plan: Plan, shard: int) -> dict[int, list[int]]:
+    window = plan.spec.motions.window
+    groups: dict[int, list[int]] = defaultdict(list)
+    for i in plan.shard_samples(shard):
+        groups[i // window].append(i % window)
+    return groups
+
+
+def compute_shard(plan: Plan, shard: int, out_dir: str) -> dict:
+    """Compute and write shard `shard` of `plan` into `out_dir`; its manifest record."""
+    timings: dict[str, float] = defaultdict(float)
+    out = Path(out_dir)
+    final = out / plan.shard_name(shard)
+    tmp = out / f"{TMP_PREFIX}{final.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+    count = 0
+    with threadpool_limits(1), open(tmp, "wb") as raw:
+        try:
+            ctx = _context(plan)
+            sink = _HashingFile(raw)
+            tar = TarWriter(sink)
+            for sequence, frames in _by_sequence(plan, shard).items():
+                block: SequenceFrames = sequence_frames(ctx, plan, sequence, frames, timings)
+                for row, frame in enumerate(frames):
+                    t0 = time.perf_counter()
+                    members = encode_sample(ctx, plan, block, row, timings)
+                    t1 = time.perf_counter()
+                    for name, data in members:
+                        tar.add(name, data)
+                    timings["write"] += time.perf_counter() - t1
+                    timings["encode"] += t1 - t0
+                    count += 1
+            tar.close()
+            t1 = time.perf_counter()
+            raw.flush()
+            os.fsync(raw.fileno())
+            timings["write"] += time.perf_counter() - t1
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    os.replace(tmp, final)
+    return {"name": final.name, "index": shard, "sha256": sink.sha.hexdigest(), "bytes": sink.size,
+            "samples": count, "first": plan.shard_samples(shard).start, "timings": dict(timings),
+            "worker_pid": os.getpid(), "peak_rss_mb": _peak_rss_mb()}
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kilobytes
+
+
+__all__ = ["compute_shard", "TMP_PREFIX"]
