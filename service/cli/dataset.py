@@ -33,6 +33,14 @@ def add_dataset_commands(sub) -> None:
         p = actions.add_parser(name, help=text)
         p.add_argument("dir")
         p.set_defaults(fn=fn)
+    actions.add_parser("schema", help="print the spec's JSON Schema").set_defaults(fn=cmd_schema)
+
+
+def cmd_schema(args) -> int:
+    from service.datasets.spec import spec_schema
+
+    print(json.dumps(spec_schema(), indent=2))
+    return 0
 
 
 def _plan(args):

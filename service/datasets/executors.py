@@ -32,16 +32,17 @@ def run_local(plan: Plan, shards: list[int], out_dir: str, workers: int) -> Iter
                 future.cancel()
 
 
-def run_dask(plan: Plan, shards: list[int], out_dir: str, scheduler: str) -> Iterator[dict]:
+def run_dask(plan: Plan, shards: list[int], out_dir: str, scheduler: str,
+             workers: list[str] | None = None) -> Iterator[dict]:
     """Shards as tasks on the cluster at `scheduler` (tcp://host:port); `out_dir` must be a path
-    every worker can write (shared storage)."""
+    every worker can write (shared storage). `workers` (addresses) restricts the tasks to those."""
     if not shards:
         return
     from distributed import Client, as_completed as dask_completed  # only a cluster run needs it
 
     with Client(scheduler, timeout="30s") as client:
         futures = [client.submit(compute_shard, plan, k, out_dir, key=f"shard-{plan.key[:16]}-{k}",
-                                 pure=False, retries=DASK_RETRIES) for k in shards]
+                                 pure=False, retries=DASK_RETRIES, workers=workers) for k in shards]
         try:
             for future in dask_completed(futures):
                 yield future.result()

@@ -24,15 +24,15 @@ from service.motion.anatomy import analyse_skeleton
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
 from service.motion.retarget import RetargetOptions, retarget
-from service.motion.skeleton import Motion
+from service.motion.skeleton import Motion, ancestors
 from service.rig.rig import Rig, load_rig
 
 SKIN_ALBEDO = (0.80, 0.62, 0.52)  # linear RGB of the shaded render
 NEAR_M = 0.05
 #: A joint counts as visible when the rendered surface on its pixel is at most this far in front
-#: of it, as a multiple of the joint's rest depth inside its part (the 75th percentile of the
-#: distances from the joint to its part's vertices), plus a floor.
-_VISIBLE_SCALE, _VISIBLE_FLOOR_M = 1.0, 0.03
+#: of it: a multiple of the joint's depth under the skin (the median distance to its 32 nearest
+#: vertices on the mean body), plus a floor.
+_VISIBLE_SCALE, _VISIBLE_FLOOR_M, _NEAREST = 1.5, 0.02, 32
 
 
 @dataclass
@@ -68,8 +68,9 @@ class Context:
         target = target_from_body(mean, rig)
         parts = part_map(target, joints, weights)
         hips = analyse_skeleton(target.parents, target.rest, dict(enumerate(target.tails))).hips
-        return cls(plan, model, rig, joints, weights, motions, parts, hips,
-                   _tolerance(target.rest, mean[:BODY_VERTEX_COUNT], parts))
+        tolerance = _tolerance(target.rest, mean[:BODY_VERTEX_COUNT])
+        tolerance[[a for a in ancestors(target.parents, hips) if a != hips]] = -1.0  # a floor root is never seen
+        return cls(plan, model, rig, joints, weights, motions, parts, hips, tolerance)
 
     @property
     def rasterizer(self):
@@ -87,13 +88,12 @@ class Context:
         return self.bodies[index]
 
 
-def _tolerance(heads: np.ndarray, body: np.ndarray, parts: PartMap) -> np.ndarray:
-    out = np.empty(len(heads))
-    for j, head in enumerate(heads):
-        members = body[parts.vertex_parts == parts.joint_parts[j]]
-        dist = np.linalg.norm(members - head, axis=1) if len(members) else np.zeros(1)
-        out[j] = _VISIBLE_SCALE * np.percentile(dist, 75) + _VISIBLE_FLOOR_M
-    return out
+def _tolerance(heads: np.ndarray, body: np.ndarray) -> np.ndarray:
+    """[J] metres: how far in front of a joint the visible surface may be (see _VISIBLE_SCALE)."""
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(body).query(heads, k=_NEAREST)
+    return _VISIBLE_SCALE * np.median(dist, axis=1) + _VISIBLE_FLOOR_M
 
 
 def make_body(model: BodyModel, rig: Rig, draw) -> Body:

@@ -43,8 +43,9 @@ _ARRAYS = {
     "vertices": "  - `vertices` [13380, 3] {dtype}, metres, world: the skinned body surface (MakeHuman hm08 order).",
     "parts": "  - `parts` [13380] uint8: the part label of every vertex (table below).",
 }
-_VISIBLE = ("; `visible` [C, J] bool: in frame and not hidden, i.e. the rendered surface on the\n"
-            "    joint's pixel is at most the joint's depth inside its part in front of it")
+_VISIBLE = ("; `visible` [C, J] bool: in frame and not hidden: the rendered surface on the joint's\n"
+            "    pixel is at most 1.5 x the joint's depth under the skin + 2 cm in front of it (the rig's\n"
+            "    floor root is never visible)")
 _RENDERS = {
     "depth": "- `<key>.cam<c>.depth.png`: 16-bit grey PNG, depth along the camera's z axis in **millimetres**, 0 = no surface.",
     "segmentation": "- `<key>.cam<c>.seg.png`: 8-bit grey PNG, the part label of each pixel (0 = background).",

@@ -26,7 +26,7 @@ LABEL = {name: i for i, name in enumerate(PARTS)}
 class PartMap:
     joint_parts: np.ndarray  # [J] uint8 label of each rig joint
     vertex_parts: np.ndarray  # [V] uint8 label of each body vertex
-    neighbours: tuple[frozenset[int], ...]  # per joint: its part, its parent's and its children's
+    neighbours: tuple[frozenset[int], ...]  # per joint: the parts of the joints at most two bones away
 
 
 def joint_parts(target: TargetSkeleton) -> np.ndarray:
@@ -56,11 +56,12 @@ def vertex_parts(skin_joints: np.ndarray, skin_weights: np.ndarray, parts_of_joi
 
 def part_map(target: TargetSkeleton, skin_joints: np.ndarray, skin_weights: np.ndarray) -> PartMap:
     parts = joint_parts(target)
-    neighbours = [{int(parts[j])} for j in range(len(parts))]
+    near = [{j} for j in range(len(parts))]  # joints one bone away
     for j, p in enumerate(target.parents):
         if p >= 0:
-            neighbours[j].add(int(parts[p]))
-            neighbours[p].add(int(parts[j]))
+            near[j].add(int(p))
+            near[p].add(j)
+    neighbours = [{int(parts[k]) for i in near[j] for k in near[i]} for j in range(len(parts))]
     return PartMap(parts, vertex_parts(skin_joints, skin_weights, parts), tuple(frozenset(n) for n in neighbours))
 
 

@@ -76,10 +76,12 @@ def _prepare(plan: Plan, out: Path) -> dict:
 
 
 def run_dataset(plan: Plan, out: str | Path, workers: int = 1, scheduler: str | None = None,
-                progress: Callable[[int, int], None] | None = None, records: list | None = None) -> dict:
+                progress: Callable[[int, int], None] | None = None, records: list | None = None,
+                dask_workers: list[str] | None = None) -> dict:
     """Compute every shard not yet in the manifest; the final manifest. `progress(done, total)`
     is called in samples after each shard; `records` (if given) collects each new shard's full
-    record, with its per-stage timings and the worker's peak RSS."""
+    record, with its per-stage timings and the worker's peak RSS. `dask_workers` restricts a
+    cluster run to those worker addresses."""
     out = Path(out).resolve()
     manifest = _prepare(plan, out)
     done = {s["index"] for s in manifest["shards"]}
@@ -87,7 +89,7 @@ def run_dataset(plan: Plan, out: str | Path, workers: int = 1, scheduler: str | 
     finished = sum(s["samples"] for s in manifest["shards"])
     report = progress or (lambda done_, total: None)
     report(finished, plan.samples)
-    shard_records = run_dask(plan, todo, str(out), scheduler) if scheduler else run_local(plan, todo, str(out), workers)
+    shard_records = run_dask(plan, todo, str(out), scheduler, dask_workers) if scheduler else run_local(plan, todo, str(out), workers)
     for record in shard_records:
         if records is not None:
             records.append(record)

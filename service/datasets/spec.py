@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from service.body.assets import RIG_NAMES
 from service.body.prior import AGE_RANGE, SEXES
@@ -38,6 +38,10 @@ def _ordered(value: Range, lo: float | None = None, hi: float | None = None) -> 
     return value
 
 
+#: A [min, max] measurement range (cm, kg): validated per key, so an error names the measurement.
+MeasurementRange = Annotated[Range, AfterValidator(lambda r: _ordered(r, 0.0))]
+
+
 class Bodies(_Strict):
     """Who is in the dataset: `count` bodies drawn from the model's population (per sex and age),
     or meeting measurements drawn uniformly from `measurements` ranges, or rows of a CSV."""
@@ -47,7 +51,7 @@ class Bodies(_Strict):
     sex: dict[Literal[SEXES], float] = Field(  # type: ignore[valid-type]
         default_factory=lambda: {"female": 0.5, "male": 0.5}, description="sex -> weight (drawn per body)")
     age: Range = Field(AGE_RANGE, description="years, drawn uniformly per body")
-    measurements: dict[str, Range] = Field(default_factory=dict, description="name -> [min, max] (cm, kg)")
+    measurements: dict[str, MeasurementRange] = Field(default_factory=dict, description="name -> [min, max] (cm, kg)")
     csv: Path | None = Field(None, description="CSV with a header of measurement names (optional `sex`, `age`)")
 
     @field_validator("sex")
@@ -61,11 +65,6 @@ class Bodies(_Strict):
     @classmethod
     def _age(cls, value: Range) -> Range:
         return _ordered(value, *AGE_RANGE)
-
-    @field_validator("measurements")
-    @classmethod
-    def _ranges(cls, value: dict[str, Range]) -> dict[str, Range]:
-        return {name: _ordered(r, 0.0) for name, r in value.items()}
 
     @model_validator(mode="after")
     def _one_source(self) -> "Bodies":

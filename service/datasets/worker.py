@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 import time
 import uuid
 from collections import defaultdict
@@ -24,6 +25,7 @@ from service.datasets.encode import TarWriter
 from service.datasets.samples import encode_sample
 
 TMP_PREFIX = ".tmp-"
+_ONE_AT_A_TIME = threading.Lock()  # a Dask worker with several threads still renders one shard at a time
 
 
 class _HashingFile:
@@ -67,7 +69,7 @@ def compute_shard(plan: Plan, shard: int, out_dir: str) -> dict:
     final = out / plan.shard_name(shard)
     tmp = out / f"{TMP_PREFIX}{final.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
     count = 0
-    with threadpool_limits(1), open(tmp, "wb") as raw:
+    with _ONE_AT_A_TIME, threadpool_limits(1), open(tmp, "wb") as raw:
         try:
             ctx = _context(plan)
             sink = _HashingFile(raw)
