@@ -58,6 +58,12 @@ def write_manifest(out: Path, manifest: dict) -> None:
     _atomic_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
 
 
+def _remove_partial(out: Path) -> None:
+    """Delete the temporary files of shards whose worker died while writing them."""
+    for stale in out.glob(f"{TMP_PREFIX}*"):
+        stale.unlink(missing_ok=True)
+
+
 def _prepare(plan: Plan, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(out)
@@ -66,8 +72,7 @@ def _prepare(plan: Plan, out: Path) -> dict:
                             "model or clips); choose an empty folder")
     if manifest is None:
         manifest = new_manifest(plan)
-    for stale in out.glob(f"{TMP_PREFIX}*"):  # a killed worker's unfinished shard
-        stale.unlink(missing_ok=True)
+    _remove_partial(out)
     kept = [s for s in manifest["shards"] if (out / s["name"]).is_file() and (out / s["name"]).stat().st_size == s["bytes"]]
     manifest["shards"] = kept
     _atomic_text(out / "README.md", output_readme(plan))
@@ -99,6 +104,8 @@ def run_dataset(plan: Plan, out: str | Path, workers: int = 1, scheduler: str | 
         report(finished, plan.samples)
     manifest["complete"] = len(manifest["shards"]) == plan.shards
     write_manifest(out, manifest)
+    if manifest["complete"]:
+        _remove_partial(out)
     return manifest
 
 
