@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-from service.assembly.animate import skin_vertices
 from service.assembly.targets import target_from_body
 from service.body.assets import BODY_VERTEX_COUNT
 from service.body.model import BodyModel
@@ -20,6 +19,7 @@ from service.body.template import load_template
 from service.datasets.cameras import extrinsics, in_frame, intrinsics, project
 from service.datasets.parts import PartMap, part_map
 from service.datasets.sampling import Plan, draw_body, draw_sequence
+from service.datasets.skinning import rest_matrix, skin
 from service.motion.anatomy import analyse_skeleton
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
@@ -41,6 +41,7 @@ class Body:
     draw: object
     achieved: dict[str, float]
     target: object  # TargetSkeleton
+    skin_matrix: object  # scipy.sparse [V, 4 J], see service.datasets.skinning
 
 
 @dataclass
@@ -84,7 +85,8 @@ class Context:
     def body(self, index: int) -> Body:
         """Body `index` (kept for the shard: its sequences are consecutive)."""
         if index not in self.bodies:
-            self.bodies = {index: make_body(self.model, self.rig, draw_body(self.plan, index))}
+            self.bodies = {index: make_body(self.model, self.rig, draw_body(self.plan, index),
+                                            self.skin_joints, self.skin_weights)}
         return self.bodies[index]
 
 
@@ -96,7 +98,7 @@ def _tolerance(heads: np.ndarray, body: np.ndarray) -> np.ndarray:
     return _VISIBLE_SCALE * np.median(dist, axis=1) + _VISIBLE_FLOOR_M
 
 
-def make_body(model: BodyModel, rig: Rig, draw) -> Body:
+def make_body(model: BodyModel, rig: Rig, draw, skin_joints: np.ndarray, skin_weights: np.ndarray) -> Body:
     """The drawn body: meeting its measurement targets, or a population draw from the prior
     (projected onto the plausible ball like the solver's bodies)."""
     if draw.targets:
@@ -110,7 +112,9 @@ def make_body(model: BodyModel, rig: Rig, draw) -> Body:
         weights = plausible.prior.colour(u)
     vertices = model.decode(weights)
     achieved = model.measurements.evaluate_dict(vertices)
-    return Body(vertices, draw, achieved, target_from_body(vertices, rig))
+    target = target_from_body(vertices, rig)
+    a = rest_matrix(vertices[:BODY_VERTEX_COUNT], skin_joints, skin_weights, len(target.parents))
+    return Body(vertices, draw, achieved, target, a)
 
 
 @dataclass
@@ -120,7 +124,7 @@ class SequenceFrames:
     body: Body
     frames: list[int]  # frame indices inside the window
     joints: np.ndarray  # [F, J, 3] float32 world metres
-    vertices: np.ndarray  # [F, V, 3] float32
+    vertices: np.ndarray | None  # [F, V, 3] in the spec's vertices dtype (when an output)
     k: np.ndarray  # [3, 3]
     rotations: np.ndarray  # [C, 3, 3]
     translations: np.ndarray  # [F, C, 3]
@@ -152,8 +156,13 @@ def sequence_frames(ctx: Context, plan: Plan, sequence: int, frames: list[int], 
     positions, world = _retarget(ctx, body, seq)
     positions, world = positions[frames], world[frames]
     t1 = time.perf_counter()
-    vertices = skin_vertices(body.vertices[:BODY_VERTEX_COUNT], ctx.skin_joints, ctx.skin_weights,
-                             body.target.rest, world, positions) if _needs_vertices(plan) else None
+    skinned = vertices = None
+    if plan.spec.renders:
+        skinned = skin(body.skin_matrix, body.target.rest, world, positions)  # [F, V, 3] float32
+    if "vertices" in plan.spec.outputs:
+        dtype = plan.spec.vertices_dtype
+        vertices = skinned.astype(dtype) if skinned is not None else skin(
+            body.skin_matrix, body.target.rest, world, positions, dtype)
     t2 = time.perf_counter()
     cams = plan.spec.cameras
     w, h = cams.resolution
@@ -164,7 +173,7 @@ def sequence_frames(ctx: Context, plan: Plan, sequence: int, frames: list[int], 
     t3 = time.perf_counter()
     renders = visible = None
     if plan.spec.renders:
-        renders = [ctx.rasterizer.render(vertices[f], [(k, rotations[c], translations[f, c]) for c in range(cams.count)])
+        renders = [ctx.rasterizer.render(skinned[f], [(k, rotations[c], translations[f, c]) for c in range(cams.count)])
                    for f in range(len(frames))]
         visible = _visible(uv, z, inside, renders, ctx.tolerance)
     t4 = time.perf_counter()
@@ -172,10 +181,6 @@ def sequence_frames(ctx: Context, plan: Plan, sequence: int, frames: list[int], 
         timings[stage] += dt
     return SequenceFrames(sequence, seq, body, frames, positions.astype(np.float32), vertices, k, rotations,
                           translations, uv.astype(np.float32), inside, visible, renders)
-
-
-def _needs_vertices(plan: Plan) -> bool:
-    return "vertices" in plan.spec.outputs or bool(plan.spec.renders)
 
 
 def _visible(uv: np.ndarray, z: np.ndarray, inside: np.ndarray, renders: list[list], tolerance: np.ndarray) -> np.ndarray:

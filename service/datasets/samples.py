@@ -51,7 +51,7 @@ def _arrays(ctx: Context, plan: Plan, block: SequenceFrames, row: int) -> dict[s
         if block.visible is not None:
             arrays["visible"] = block.visible[row]
     if "vertices" in outputs:
-        arrays["vertices"] = block.vertices[row].astype(plan.spec.vertices_dtype)
+        arrays["vertices"] = block.vertices[row]
     if "parts" in outputs:
         arrays["parts"] = ctx.parts.vertex_parts
     return arrays

@@ -1,0 +1,47 @@
+"""The datasets' one-product skinning agrees with the service's linear blend skinning."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.assembly.animate import skin_vertices
+from service.body.assets import BODY_VERTEX_COUNT
+from service.datasets.encode import npz, png
+from service.datasets.skinning import rest_matrix, skin
+from service.rig.rig import load_rig
+
+
+def test_skin_matches_the_service_skinning():
+    rig = load_rig("game_engine")
+    rng = np.random.default_rng(3)
+    joints = np.asarray(rig.skin_joints[:BODY_VERTEX_COUNT])
+    weights = np.asarray(rig.skin_weights[:BODY_VERTEX_COUNT])
+    rest = rng.uniform(-1, 1, (BODY_VERTEX_COUNT, 3))
+    heads = rng.uniform(-1, 1, (rig.joint_count, 3))
+    frames = 37  # not a multiple of the chunk
+    quats = rng.standard_normal((frames, rig.joint_count, 4))
+    quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
+    positions = rng.uniform(-1, 1, (frames, rig.joint_count, 3))
+    expected = skin_vertices(rest, joints, weights, heads, quats, positions)
+    got = skin(rest_matrix(rest, joints, weights, rig.joint_count), heads, quats, positions)
+    assert got.shape == expected.shape == (frames, BODY_VERTEX_COUNT, 3)
+    np.testing.assert_allclose(got, expected, atol=2e-5)
+    half = skin(rest_matrix(rest, joints, weights, rig.joint_count), heads, quats, positions, "float16")
+    assert half.dtype == np.float16 and np.abs(half - expected).max() < 2e-3
+
+
+def test_npz_and_png_encoders_round_trip():
+    import io
+
+    from PIL import Image
+
+    arrays = {"a": np.arange(12, dtype=np.float32).reshape(4, 3), "b": np.array([True, False]),
+              "c": np.ones((2, 2, 2), np.float16), "d": np.arange(7, dtype=np.uint8)}
+    with np.load(io.BytesIO(npz(arrays))) as z:
+        for name, value in arrays.items():
+            assert z[name].dtype == value.dtype and np.array_equal(z[name], value)
+    assert npz(arrays) == npz(arrays)
+    rng = np.random.default_rng(0)
+    for image in (rng.integers(0, 65535, (5, 7), dtype=np.uint16), rng.integers(0, 255, (5, 7), dtype=np.uint8),
+                  rng.integers(0, 255, (5, 7, 3), dtype=np.uint8)):
+        assert np.array_equal(np.array(Image.open(io.BytesIO(png(image)))), image)
