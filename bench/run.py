@@ -288,12 +288,13 @@ def _table(results: dict) -> str:
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--model", default="model_store/default")
-    p.add_argument("--only", nargs="*", default=["population", "in_process", "http", "motion"])
+    p.add_argument("--only", nargs="*", default=["population", "in_process", "http", "motion", "dataset"])
     args = p.parse_args()
     os.chdir(ROOT)
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     sections = {"population": lambda: bench_population(), "in_process": lambda: bench_in_process(args.model),
-                "http": lambda: bench_http(args.model), "motion": lambda: bench_motion(args.model)}
+                "http": lambda: bench_http(args.model), "motion": lambda: bench_motion(args.model),
+                "dataset": lambda: __import__("bench.dataset", fromlist=["run"]).run(args.model)}
     for name in args.only:
         print(f"running {name} ...", flush=True)
         results[name] = sections[name]()

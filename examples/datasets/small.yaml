@@ -23,10 +23,10 @@ motions:
   stride: 6                # window starts every 6 frames
 cameras:
   count: 2
-  distance: [2.5, 3.5]     # metres from the hips
+  distance: [3.0, 4.0]     # metres from the hips
   elevation: [0, 20]       # degrees above the horizon
   azimuth: [-180, 180]     # degrees, 0 = in front of the body
-  focal_mm: 50             # full-frame equivalent
+  focal_mm: 35             # full-frame equivalent
   resolution: [320, 240]
 outputs: [joints3d, keypoints2d, vertices, measurements, parts, depth, segmentation, rgb]
 vertices_dtype: float16

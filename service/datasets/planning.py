@@ -12,10 +12,10 @@ from service.errors import InputRejected
 # Measured on one core of the development machine (bench section `dataset`, shared 2-core box):
 # seconds per frame for the geometry (retarget amortised over a window, skinning, projection,
 # encoding) and per camera render at 320 x 240; bytes of each output per frame.
-_SECONDS_GEOMETRY = 0.0015
-_SECONDS_RENDER_PER_MPIXEL = 0.09
+_SECONDS_GEOMETRY = 0.0007
+_SECONDS_RENDER_PER_MPIXEL = 0.11  # per camera: rasterise, read back, PNG-encode the three renders
 _BYTES = {"joints3d": 12, "keypoints2d": 9, "vertices": 6 * 13380, "parts": 13380, "measurements": 400}
-_RENDER_BYTES_PER_PIXEL = {"depth": 0.35, "segmentation": 0.03, "rgb": 1.3}
+_RENDER_BYTES_PER_PIXEL = {"depth": 0.21, "segmentation": 0.03, "rgb": 0.24}
 
 
 def _check_measurements(spec: DatasetSpec, model: BodyModel) -> None:
