@@ -39,7 +39,8 @@ class Settings(BaseSettings):
                                    description="animation worker processes per API process")
     animation_queue: int = Field(64, ge=1, description="queued animation jobs at most; more are answered 429")
     animation_timeout: float = Field(600.0, gt=0, description="seconds one animation job may run before it fails")
-    scheduler: str | None = Field(None, description="Dask scheduler address (tcp://host:8786) `bodies dataset run` uses; "
+    scheduler: str | None = Field(None, description="Dask scheduler address (tcp://host:8786): `bodies dataset run` and "
+                                  "the API's animation jobs run on that cluster (the data folder must be shared); "
                                   "unset: local processes")
     animation_work: str = Field(DEFAULT_WORK, description="`module:function` that computes an animation (tests swap it)")
 

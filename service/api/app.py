@@ -52,7 +52,7 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     app.state.metrics = app.state.bodies.metrics
     app.state.jobs = jobs if jobs is not None else JobManager(
         settings.data, workers=settings.animation_workers, max_queued=settings.animation_queue,
-        job_timeout_s=settings.animation_timeout, work=settings.animation_work)
+        job_timeout_s=settings.animation_timeout, work=settings.animation_work, scheduler=settings.scheduler)
     app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     install_handlers(app)

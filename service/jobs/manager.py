@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from service.jobs.dask_pool import slot_factory as dask_slot_factory
 from service.jobs.pool import Crashed, Outcome, WorkerProcess
 from service.jobs.store import (ANIMATION_ERROR, CANCELLED, DONE, FAILED, FINISHED, INPUT_LOST, QUEUED, RUNNING,
                                 TIMED_OUT, WORKER_CRASHED, Job, JobError, JobStore, canonical_options,
@@ -108,19 +109,21 @@ class JobManager:
     `work(vertices, rig, bvh_bytes, options, progress=callback)` returns an object (or dict) with
     `data` (bytes), `media_type`, `frames`, `fps`, `duration_s`, `mapping`; it must be picklable
     by reference (a module-level function) or a "module:function" string. `clip_limits` bound
-    every clip a worker reads (the API enforces the same ones on uploads).
+    every clip a worker reads (the API enforces the same ones on uploads). With `scheduler` (a
+    Dask address) each slot runs its jobs on that cluster (`service.jobs.dask_pool`).
     """
 
     def __init__(self, data_dir: str | Path, *, workers: int = 1, max_queued: int = 64,
                  job_timeout_s: float = 600.0, work: Callable | str = DEFAULT_WORK, poll_s: float = 0.25,
-                 clip_limits: BvhLimits = CLIP_LIMITS):
+                 clip_limits: BvhLimits = CLIP_LIMITS, scheduler: str | None = None):
         if workers < 1 or max_queued < 0 or job_timeout_s <= 0:
             raise ValueError("workers must be >= 1, max_queued >= 0 and the job timeout > 0")
         self.store = JobStore(data_dir)
         self.workers, self.max_queued, self.job_timeout_s = workers, max_queued, job_timeout_s
         self.work, self.poll_s, self.clip_limits = work, poll_s, clip_limits
         self.owner = f"{_HOST}:{os.getpid()}:{uuid.uuid4().hex[:12]}"
-        self._slots = [_Slot(i, WorkerProcess(work, self._wake, f"animation-worker-{i}")) for i in range(workers)]
+        slot = WorkerProcess if scheduler is None else dask_slot_factory(scheduler)  # scheduler: slots on Dask
+        self._slots = [_Slot(i, slot(work, self._wake, f"animation-worker-{i}")) for i in range(workers)]
         self._cv = threading.Condition()
         self._thread: threading.Thread | None = None
         self._started = False
