@@ -186,12 +186,10 @@ def sequence_frames(ctx: Context, plan: Plan, sequence: int, frames: list[int], 
 def _visible(uv: np.ndarray, z: np.ndarray, inside: np.ndarray, renders: list[list], tolerance: np.ndarray) -> np.ndarray:
     """[F, C, J]: in the frame and not hidden: the rendered surface on the joint's pixel is at
     most `tolerance` in front of the joint (joints lie inside the body)."""
-    depth = np.stack([np.stack([r.depth for r in row]) for row in renders])  # [F, C, H, W]
-    f, c, j = inside.shape
-    h, w = depth.shape[2:]
-    px = np.clip(np.rint(np.nan_to_num(uv)).astype(np.int64), 0, [w - 1, h - 1])
-    fi, ci = np.meshgrid(np.arange(f), np.arange(c), indexing="ij")
-    surface = depth[fi[..., None], ci[..., None], px[..., 1], px[..., 0]]
+    h, w = renders[0][0].depth.shape
+    px = np.clip(np.rint(np.nan_to_num(uv)).astype(np.int64), 0, [w - 1, h - 1])  # [F, C, J, 2]
+    surface = np.array([[r.depth[px[f, c, :, 1], px[f, c, :, 0]] for c, r in enumerate(row)]
+                        for f, row in enumerate(renders)])
     return inside & (surface > 0) & (z - surface <= tolerance)
 
 

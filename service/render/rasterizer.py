@@ -71,7 +71,11 @@ class Rasterizer:
 
         self.width, self.height = int(width), int(height)
         self.ctx = moderngl.create_standalone_context(backend=backend)
-        self.ctx.enable(moderngl.DEPTH_TEST)
+        # Back faces of the closed body are never seen: culling them skips about half the
+        # rasterisation (identical images). The image's top row is the framebuffer's first, which
+        # mirrors the picture vertically, so the outward (counter-clockwise) faces arrive clockwise.
+        self.ctx.enable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        self.ctx.front_face = "cw"
         self.program = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         self.program["albedo"].value = tuple(float(a) for a in albedo)
         self.program["size"].value = (float(width), float(height))
