@@ -66,8 +66,8 @@ def cmd_plan(args) -> int:
 class ProgressBar:
     """`[#####.....] 96/192 samples  41.3 samples/s  ETA 2s` on stderr, redrawn in place."""
 
-    def __init__(self, stream=sys.stderr, width: int = 30):
-        self.stream, self.width = stream, width
+    def __init__(self, stream=None, width: int = 30):
+        self.stream, self.width = stream or sys.stderr, width
         self.start, self.first = time.monotonic(), None
 
     def __call__(self, done: int, total: int) -> None:

@@ -14,7 +14,7 @@ import zlib
 
 import numpy as np
 
-PNG_LEVEL = 3  # zlib level: ~2x faster than the default 6 on these images, a few % larger
+PNG_LEVEL = 1  # zlib level: 40 % faster than level 3 on these images (mostly background), 2-10 % larger
 _DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, the zip format's earliest date
 
 
