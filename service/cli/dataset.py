@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -84,11 +85,19 @@ class ProgressBar:
         self.stream.flush()
 
 
+def _cores() -> int:
+    """The CPUs this process may run on (a container's share, not the host's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
 def cmd_run(args) -> int:
     from service.datasets.runner import run_dataset
 
     scheduler = args.scheduler or args.settings.scheduler
-    workers = args.workers or args.settings.animation_workers
+    workers = args.workers or _cores()
     try:
         plan = _plan(args)
         manifest = run_dataset(plan, args.out, workers=workers, scheduler=scheduler,

@@ -83,3 +83,25 @@ def test_plan_errors_name_the_field(small_model_dir, clip_library):
 def test_the_published_schema_is_current():
     published = json.loads((REPO / "docs" / "dataset-spec.schema.json").read_text())
     assert published == spec_schema(), "regenerate: bodies dataset schema > docs/dataset-spec.schema.json"
+
+
+def test_csv_bodies_meet_their_rows(small_model_dir, clip_library, tmp_path):
+    """Bodies from a CSV of measurement vectors (with sex and age columns), relative to the spec."""
+    from service.datasets.frames import Context
+    from service.datasets.planning import make_plan
+    from service.datasets.sampling import draw_body
+
+    (tmp_path / "people.csv").write_text("height,weight,sex,age\n170,65,female,30\n185,90,male,45\n")
+    data = _small()
+    data["bodies"] = {"count": 3, "csv": "people.csv"}
+    (tmp_path / "spec.yaml").write_text(yaml.safe_dump(data))
+    plan = make_plan(load_spec(tmp_path / "spec.yaml"), small_model_dir, clip_library)
+    draws = [draw_body(plan, i) for i in range(3)]
+    assert [(d.sex, d.age, d.targets) for d in draws[:2]] == [("female", 30.0, {"height": 170.0, "weight": 65.0}),
+                                                              ("male", 45.0, {"height": 185.0, "weight": 90.0})]
+    assert draws[2].targets == draws[0].targets  # rows repeat when there are more bodies than rows
+    body = Context.load(plan).body(1)
+    assert abs(body.achieved["height"] - 185.0) < 0.5 and abs(body.achieved["weight"] - 90.0) < 0.5
+    (tmp_path / "people.csv").write_text("height,wingspan\n170,180\n")
+    with pytest.raises(InputRejected, match=r"bodies\.csv: unknown column\(s\) \['wingspan'\]"):
+        make_plan(load_spec(tmp_path / "spec.yaml"), small_model_dir, clip_library)
