@@ -105,6 +105,10 @@ def cmd_run(args) -> int:
     except InputRejected as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the finished shards are recorded in {args.out}/manifest.json; "
+              "run the same command again to resume", file=sys.stderr)
+        return 130
     where = f"Dask at {scheduler}" if scheduler else f"{workers} local process(es)"
     print(f"{len(manifest['shards'])}/{manifest['shard_count']} shards, {manifest['samples']} samples in {args.out} ({where})")
     return 0 if manifest["complete"] else 1
