@@ -102,3 +102,22 @@ def test_another_spec_is_refused_in_the_same_folder(local_run, small_plan, tmp_p
     other = replace(small_plan, spec=small_plan.spec.model_copy(update={"seed": 8}))
     with pytest.raises(InputRejected, match="holds another dataset"):
         run_dataset(other, out, workers=1)
+
+
+def test_an_interrupted_run_resumes_without_redoing_finished_shards(local_run, small_plan, tmp_path):
+    out = tmp_path / "interrupted"
+
+    def interrupt_after_the_first_shard(done: int, total: int) -> None:
+        if done > 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_dataset(small_plan, out, workers=1, progress=interrupt_after_the_first_shard)
+    finished = [s["index"] for s in read_manifest(out)["shards"]]
+    assert len(finished) == 1 and not read_manifest(out)["complete"]
+    records: list = []
+    final = run_dataset(small_plan, out, workers=2, records=records)
+    assert sorted(r["index"] for r in records) == sorted(set(range(4)) - set(finished))
+    assert final["complete"] and verify_dataset(out) == []
+    assert {p.name: sha256_file(p) for p in out.glob("small-*.tar")} == \
+        {p.name: sha256_file(p) for p in local_run.glob("small-*.tar")}
