@@ -74,7 +74,8 @@ def _single_core(plan, shards: list[int], out: Path) -> dict:
         for stage, seconds in record["timings"].items():
             stages[stage] += seconds
     name = plan.shard_name(shards[-1])
-    return {"frames_per_s_per_core": round(float(np.median(rates)), 1), "runs": [round(r, 1) for r in rates],
+    return {"frames_per_s_per_core": round(float(np.median(rates)), 1), "best_frames_per_s_per_core": round(max(rates), 1),
+            "runs": [round(r, 1) for r in rates],
             "ms_per_frame": {s: round(v * 1e3 / frames, 4) for s, v in stages.items()},
             "bytes_per_frame": _bytes_per_output(out / name, record["samples"])}
 
