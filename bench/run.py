@@ -118,13 +118,14 @@ def _add_http_overhead(results: dict) -> None:
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--model", default="model_store/default")
-    p.add_argument("--only", nargs="*", default=["population", "in_process", "http", "motion", "retarget"])
+    p.add_argument("--only", nargs="*", default=["population", "in_process", "http", "motion", "retarget", "dataset"])
     args = p.parse_args()
     os.chdir(ROOT)
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     sections = {"population": lambda: bench_population(), "in_process": lambda: bench_in_process(args.model),
                 "http": lambda: bench_http(args.model), "motion": lambda: bench_motion(args.model),
-                "retarget": lambda: __import__("bench.retarget").retarget.run(args.model, MOCAP)}
+                "retarget": lambda: __import__("bench.retarget").retarget.run(args.model, MOCAP),
+                "dataset": lambda: __import__("bench.dataset", fromlist=["run"]).run(args.model)}
     sections["uploads"] = lambda: __import__("bench.uploads", fromlist=["run"]).run(args.model, MOCAP)
     sections["deploy"] = lambda: __import__("bench.deploy", fromlist=["run"]).run(args.model)
     for name in args.only:

@@ -39,6 +39,10 @@ class Prior:
     def whiten(self, w: np.ndarray) -> np.ndarray:
         return w.copy() if self.identity else solve_triangular(self.chol, w - self.mean, lower=True)
 
+    def colour(self, u: np.ndarray) -> np.ndarray:
+        """Weights [K] of whitened coordinates u [K]: a draw u ~ N(0, I) is a draw of the prior."""
+        return u.copy() if self.identity else self.mean + self.chol @ u
+
     def mahalanobis(self, w: np.ndarray) -> float:
         return float(np.linalg.norm(self.whiten(w)))
 

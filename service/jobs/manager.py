@@ -35,6 +35,7 @@ from service.jobs.admission import (DRAIN_WINDOW_S, JobFinished, JobNotFound, Ma
                                     QuotaExceeded, retry_after)
 from service.jobs.pool import HOST, LIVE_OWNERS, Crashed, Outcome, WorkerProcess, owner_alive
 from service.jobs.retention import Retention, sweep
+from service.jobs.dask_pool import slot_factory as dask_slot_factory
 from service.jobs.store import (ANIMATION_ERROR, CANCELLED, DONE, FAILED, FINISHED, INPUT_LOST, QUEUED, RUNNING,
                                 TIMED_OUT, WORKER_CRASHED, Job, JobError, JobStore, canonical_options,
                                 content_key, is_job_id, job_error, new_job_id)
@@ -67,13 +68,15 @@ class JobManager:
     `work(vertices, rig, bvh_bytes, options, progress=callback)` returns an object (or dict) with
     `data` (bytes), `media_type`, `frames`, `fps`, `duration_s`, `mapping`; it must be picklable
     by reference (a module-level function) or a "module:function" string. `clip_limits` bound
-    every clip a worker reads (the API enforces the same ones on uploads).
+    every clip a worker reads (the API enforces the same ones on uploads). With `scheduler` (a
+    Dask address) each slot runs its jobs on that cluster (`service.jobs.dask_pool`).
     """
 
     def __init__(self, data_dir: str | Path, *, workers: int = 1, max_queued: int = 64,
                  job_timeout_s: float = 600.0, work: Callable | str = DEFAULT_WORK, poll_s: float = 0.25,
                  clip_limits: BvhLimits = CLIP_LIMITS, retries: int = 1, per_client: int = 0,
-                 retention: Retention | None = None, sweep_s: float = 300.0, database: str | None = None):
+                 retention: Retention | None = None, sweep_s: float = 300.0, database: str | None = None,
+                 scheduler: str | None = None):
         if workers < 1 or max_queued < 0 or job_timeout_s <= 0 or retries < 0 or per_client < 0:
             raise ValueError("workers must be >= 1, max_queued, retries and per_client >= 0, the job timeout > 0")
         self.store = JobStore(data_dir, database)
@@ -82,7 +85,8 @@ class JobManager:
         self.workers, self.max_queued, self.job_timeout_s = workers, max_queued, job_timeout_s
         self.work, self.poll_s, self.clip_limits = work, poll_s, clip_limits
         self.owner = f"{HOST}:{os.getpid()}:{uuid.uuid4().hex[:12]}"
-        self._slots = [_Slot(i, WorkerProcess(work, self._wake, f"animation-worker-{i}")) for i in range(workers)]
+        slot = WorkerProcess if scheduler is None else dask_slot_factory(scheduler)  # scheduler: slots on Dask
+        self._slots = [_Slot(i, slot(work, self._wake, f"animation-worker-{i}")) for i in range(workers)]
         self._cv = threading.Condition()
         self._thread: threading.Thread | None = None
         self._started = False
