@@ -1,0 +1,99 @@
+"""Meshes of any topology, auto-rigged: the rig placed and skinned, a GLB, an animation.
+
+`rig_mesh` runs the auto-rigger (`service.rig.autorig`) for one of our rigs; `rigged_glb` writes
+the result with the same glTF writer as generated bodies, and `animate_rigged` plays a BVH clip on
+it through the same matcher and retargeter (`service.assembly.animate` does it for hm08 bodies).
+Failures caused by the mesh (no interior, not a humanoid) are `InputRejected`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.assembly.animate import GLB_MEDIA_TYPE, NPZ_MEDIA_TYPE, AnimationOptions, AnimationResult, skin_vertices
+from service.assembly.body_glb import vertex_normals
+from service.assembly.targets import _sole_candidates
+from service.errors import InputRejected
+from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
+from service.motion.io.bvh_read import parse_bvh
+from service.motion.match import match_skeleton
+from service.motion.retarget import RetargetOptions, TargetSkeleton, retarget
+from service.rig.autorig import AutoRig, NoInterior, NotHumanoid, autorig
+from service.rig.autorig.specs import AUTORIG_RIGS, rig_spec
+
+__all__ = ["AUTORIG_RIGS", "rig_mesh", "rigged_mesh", "rigged_glb", "animate_rigged", "rigged_target"]
+
+
+def rig_mesh(vertices: np.ndarray, faces: np.ndarray, rig: str = "game_engine") -> AutoRig:
+    """Auto-rig a mesh (metres, Y up, facing +Z, [V, 3] and triangles [F, 3]) with rig `rig`."""
+    if rig not in AUTORIG_RIGS:
+        raise InputRejected(f"rig must be one of {AUTORIG_RIGS}, got {rig!r}")
+    try:
+        return autorig(vertices, faces, rig_spec(rig))
+    except (NoInterior, NotHumanoid) as exc:
+        raise InputRejected(str(exc)) from exc
+
+
+def rigged_mesh(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, uvs: np.ndarray | None = None,
+                name: str = "body") -> SkinnedMesh:
+    """The skinned mesh of an auto-rigged mesh (UVs zero when the input had none)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    return SkinnedMesh(
+        positions=vertices.astype(np.float32),
+        normals=vertex_normals(vertices, faces).astype(np.float32),
+        uvs=np.zeros((len(vertices), 2), np.float32) if uvs is None else np.asarray(uvs, np.float32),
+        indices=np.asarray(faces, dtype=np.int64),
+        joint_names=list(rigged.bones),
+        parents=np.asarray(rigged.parents),
+        joint_positions=rigged.heads,
+        skin_joints=rigged.skin_joints,
+        skin_weights=rigged.skin_weights,
+        base_color=SKIN_TONE,
+        name=name,
+    )
+
+
+def rigged_glb(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, uvs: np.ndarray | None = None,
+               extras: dict | None = None, animation: Animation | None = None) -> bytes:
+    """GLB bytes of the auto-rigged mesh (optionally animated)."""
+    return write_glb(rigged_mesh(vertices, faces, rigged, uvs), animation=animation, extras=extras)
+
+
+def rigged_target(vertices: np.ndarray, rigged: AutoRig) -> TargetSkeleton:
+    """The retarget's target for an auto-rigged mesh: its joints and the feet's support points."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    parents = np.asarray(rigged.parents, dtype=np.int64)
+    sole, weights = _sole_candidates(vertices, rigged, parents, rigged.heads, rigged.tails)
+    return TargetSkeleton(list(rigged.bones), parents, rigged.heads, rigged.tails, sole, weights)
+
+
+def animate_rigged(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, bvh: bytes,
+                   options: AnimationOptions = AnimationOptions(), uvs: np.ndarray | None = None) -> AnimationResult:
+    """The auto-rigged mesh playing the BVH clip: GLB, or NPZ (`vertices` [F, V, 3], `joints`,
+    `times`, `joint_names`, `parents`) as `service.assembly.animate.animate_body` writes them."""
+    fmt = options.format.lower()
+    if fmt not in ("glb", "npz"):
+        raise InputRejected(f"format must be glb or npz, got {options.format!r}")
+    motion = parse_bvh(bvh)
+    target = rigged_target(vertices, rigged)
+    mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
+    clip = retarget(motion, mapping, target, RetargetOptions(fps=options.fps, start=options.start, end=options.end,
+                                                             in_place=options.in_place))
+    if fmt == "glb":
+        animation = Animation(times=clip.times, rotations=clip.rotations, root_translation=clip.root_translation,
+                              animated=clip.animated, name="clip")
+        extras = {"animation": {"frames": len(clip.times), "duration_s": float(clip.times[-1]),
+                                "mapping": {t: s for t, s in mapping.joints.items() if s is not None}}}
+        data, media = rigged_glb(vertices, faces, rigged, uvs, extras, animation), GLB_MEDIA_TYPE
+    else:
+        import io
+
+        skinned = skin_vertices(np.asarray(vertices, dtype=np.float64), rigged.skin_joints, rigged.skin_weights,
+                                target.rest, clip.world_rotations, clip.positions)
+        buffer = io.BytesIO()
+        np.savez(buffer, vertices=skinned, joints=clip.positions.astype(np.float32), times=clip.times,
+                 joint_names=np.asarray(target.names), parents=target.parents.astype(np.int32))
+        data, media = buffer.getvalue(), NPZ_MEDIA_TYPE
+    fps = options.fps if options.fps is not None else 1.0 / motion.frame_time
+    return AnimationResult(data=data, media_type=media, frames=len(clip.times), fps=float(fps),
+                           duration_s=float(clip.times[-1]), mapping=dict(mapping.joints))

@@ -1,0 +1,151 @@
+"""Continuous refinement of the embedded joints (Pinocchio's third step, in closed form).
+
+Pinocchio refines the discrete embedding by minimising its penalties over continuous joint
+positions. Here the terms that matter for an artist-like placement are solved directly:
+
+* the hips height from a landmark of the volume (the crotch), which the medial graph's branch
+  node only roughly finds (3-4 cm apart between bodies);
+* leaves (head top, hand and toe tips) move from their sphere centre (the graph stops where the
+  grid cannot resolve fingers and toes) to the mesh: the surface point farthest along the chain's
+  last direction among the vertices owned by the chain's last third, pulled back by `TIP_INSET`;
+* degree-2 joints are re-placed along the chain's path extended to the moved leaf, at the
+  skeleton's arc-length proportions (a smoothed path, so the zig-zag between spheres does not
+  stretch one bone more than another);
+* limb joints (elbows, wrists, knees, ankles) are centred in the mesh's cross-section across the
+  limb (segments of the plane section within `SECTION_RADIUS` sphere radii of the joint), and
+  midline joints (hips to head) moved sideways to the centre of the trunk's horizontal section:
+  the embedding's branch nodes sit anywhere on the trunk's medial surface, the section's centre is
+  on the symmetry plane (front-back, the section's centre depends on belly and buttocks: kept).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from service.rig.autorig.embed import Embedding, Frame, along
+from service.rig.autorig.medial import InteriorGraph
+from service.rig.autorig.skeleton import Skeleton, compressed
+from service.rig.autorig.volume import Volume
+
+__all__ = ["refine_joints", "CENTRED", "landmarks"]
+
+# Skeleton metres from the crotch up to the pelvis joint (8.7-9.2 cm on 6 population bodies).
+CROTCH_TO_HIPS = 0.09
+
+TIP_INSET = {"head_top": 0.009, "hand_tip": 0.012, "toe": 0.02}  # skeleton metres inside the surface
+CENTRED = ("elbow", "wrist", "knee", "ankle")
+MIDLINE = ("hips", "spine1", "spine2", "spine3", "shoulders", "neck", "head")
+SECTION_RADIUS = 2.5
+_SMOOTHING = 3
+
+
+def _leaves(skeleton: Skeleton) -> set[int]:
+    """Leaf joints (no children)."""
+    return set(range(len(skeleton.names))) - set(skeleton.parents.tolist())
+
+
+def _smooth(polyline: np.ndarray, iterations: int = _SMOOTHING) -> np.ndarray:
+    p = polyline.copy()
+    for _ in range(iterations):
+        if len(p) > 2:
+            p[1:-1] = 0.25 * p[:-2] + 0.5 * p[1:-1] + 0.25 * p[2:]
+    return p
+
+
+def _tip(vertices: np.ndarray, owner: np.ndarray, path: np.ndarray, graph: InteriorGraph, inset: float) -> np.ndarray:
+    """The leaf on the surface: farthest owned vertex along the last direction, less `inset`."""
+    tail = path[-max(2, len(path) // 3):]
+    base = graph.nodes[tail[0]]
+    direction = graph.nodes[path[-1]] - base
+    direction /= max(np.linalg.norm(direction), 1e-12)
+    mine = np.isin(owner, tail)
+    if not mine.any():
+        return graph.nodes[path[-1]]
+    pts = vertices[mine]
+    reach = (pts - base) @ direction
+    far = pts[reach >= reach.max() - 0.25 * inset]
+    return far.mean(axis=0) - inset * direction
+
+
+def _centre(point: np.ndarray, normal: np.ndarray, radius: float, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Centroid of the plane section (length-weighted segment midpoints) near `point`."""
+    tri = vertices[faces]
+    d = (tri - point) @ normal  # [F, 3]
+    near = np.all(np.linalg.norm(tri - point, axis=2) < 2 * radius, axis=1)
+    crosses = near & (d.min(axis=1) < 0) & (d.max(axis=1) > 0)
+    if crosses.sum() < 3:
+        return point
+    t, dd = tri[crosses], d[crosses]
+    mids, lengths = [], []
+    ends = []
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        cut = (dd[:, a] * dd[:, b]) < 0
+        s = dd[:, a] / np.where(cut, dd[:, a] - dd[:, b], 1.0)
+        ends.append((cut, t[:, a] + s[:, None] * (t[:, b] - t[:, a])))
+    # Each crossing triangle has exactly two cut edges: its segment joins them.
+    cuts = np.stack([c for c, _ in ends], axis=1)
+    pts = np.stack([p for _, p in ends], axis=1)
+    two = cuts.sum(axis=1) == 2
+    first = np.argmax(cuts, axis=1)
+    last = 2 - np.argmax(cuts[:, ::-1], axis=1)
+    rows = np.flatnonzero(two)
+    p0, p1 = pts[rows, first[rows]], pts[rows, last[rows]]
+    mids, lengths = 0.5 * (p0 + p1), np.linalg.norm(p1 - p0, axis=1)
+    keep = np.linalg.norm(mids - point, axis=1) < radius
+    if lengths[keep].sum() <= 0:
+        return point
+    centre = (mids[keep] * lengths[keep, None]).sum(axis=0) / lengths[keep].sum()
+    return centre - ((centre - point) @ normal) * normal
+
+
+def landmarks(volume: Volume, frame: Frame) -> dict[str, float]:
+    """The crotch height (lowest trunk cell on the symmetry plane above a fifth of the body's
+    height), when the legs are apart below it (else the plane is inside down to the feet)."""
+    height = frame.scale * 1.666
+    ys = volume.origin[1] + volume.spacing * np.arange(volume.distance.shape[1])
+    xs = volume.origin[0] + volume.spacing * np.arange(volume.distance.shape[0])
+    column = (volume.distance[int(np.argmin(np.abs(xs - frame.centre_x)))] > 0).any(axis=1)
+    low = column & (ys > frame.floor + 0.2 * height)
+    shins = (ys > frame.floor + 0.1 * height) & (ys < frame.floor + 0.2 * height)
+    if low.any() and not column[shins].all():
+        return {"crotch": float(ys[np.argmax(low)])}
+    return {}
+
+
+def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, skeleton: Skeleton,
+                  frame: Frame, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Refined joint positions [J, 3] (see the module docstring)."""
+    positions = embedding.positions.copy()
+    owner = cKDTree(graph.nodes).query(vertices)[1]
+    kept, chains = compressed(skeleton)
+    marks = landmarks(volume, frame)
+    if "crotch" in marks:
+        positions[skeleton.index("hips"), 1] = marks["crotch"] + CROTCH_TO_HIPS * frame.scale
+    for chain in chains:
+        leaf = chain[-1]
+        path = embedding.paths[leaf]
+        name = skeleton.names[leaf]
+        key = name[:-2] if name[-2:] in ("_l", "_r") else name
+        polyline = _smooth(graph.nodes[path])
+        polyline[0] = positions[skeleton.parents[chain[0]]]
+        if leaf in kept and leaf not in _leaves(skeleton):
+            polyline[-1] = positions[leaf]
+        if key in TIP_INSET:
+            positions[leaf] = _tip(vertices, owner, path, graph, TIP_INSET[key] * frame.scale)
+            polyline = np.vstack([polyline, positions[leaf]])
+        ref = skeleton.positions[[skeleton.parents[chain[0]]] + chain]
+        fractions = np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))
+        positions[chain[:-1]] = along(polyline, fractions[:-1] / fractions[-1])
+    up = np.array([0.0, 1.0, 0.0])
+    for j, name in enumerate(skeleton.names):
+        if name in MIDLINE:
+            radius = SECTION_RADIUS * max(float(volume.sample(positions[j][None])[0]), volume.spacing)
+            positions[j, 0] = _centre(positions[j], up, radius, vertices, faces)[0]
+        elif name[:-2] in CENTRED:
+            parent, child = skeleton.parents[j], list(skeleton.parents).index(j)
+            axis = positions[child] - positions[parent]
+            axis /= max(np.linalg.norm(axis), 1e-12)
+            radius = SECTION_RADIUS * max(float(volume.sample(positions[j][None])[0]), volume.spacing)
+            positions[j] = _centre(positions[j], axis, radius, vertices, faces)
+    return positions
