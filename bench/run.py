@@ -293,7 +293,8 @@ def main() -> int:
     os.chdir(ROOT)
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     sections = {"population": lambda: bench_population(), "in_process": lambda: bench_in_process(args.model),
-                "http": lambda: bench_http(args.model), "motion": lambda: bench_motion(args.model)}
+                "http": lambda: bench_http(args.model), "motion": lambda: bench_motion(args.model),
+                "autorig": lambda: __import__("bench.autorig", fromlist=["run"]).run()}
     for name in args.only:
         print(f"running {name} ...", flush=True)
         results[name] = sections[name]()

@@ -1,5 +1,5 @@
 """`bodies`: the command-line edge of the project (assets, population, measure, train, make, serve,
-match, clips). Defaults come from `Settings` (the environment), flags override them."""
+match, clips, rig). Defaults come from `Settings` (the environment), flags override them."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from service.body.assets import RIG_NAMES
 from service.body.model import SOLVERS
 from service.body.prior import AGE_RANGE, SEXES
 from service.cli import body, motion
+from service.cli.rig import add_rig_command
 from service.settings import Settings
 
 DEFAULT_RIG = "game_engine"
@@ -97,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_serve(sub)
     _add_motion_commands(sub)
+    add_rig_command(sub)
     return p
 
 

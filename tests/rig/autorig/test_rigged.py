@@ -1,0 +1,128 @@
+"""Auto-rigged meshes through our rigs, the GLB writer, the retargeter and the mesh loader."""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+from gltf_validator import assert_valid
+
+from service.assembly.animate import AnimationOptions
+from service.assembly.autorig_eval import remeshed
+from service.assembly.autorigged import AUTORIG_RIGS, animate_rigged, rig_mesh, rigged_glb
+from service.assembly.mesh_input import MAX_TRIANGLES, load_mesh
+from service.body.assets import BODY_VERTEX_COUNT, load_assets
+from service.body.template import load_template
+from service.errors import InputRejected
+from service.rig.autorig.skeleton import HUMAN
+from service.rig.autorig.specs import load_transfers, rig_spec
+from service.rig.rig import load_rig
+
+
+@pytest.fixture(scope="module")
+def base():
+    return load_assets().standing_base_vertices()[:BODY_VERTEX_COUNT], load_template().triangles
+
+
+@pytest.fixture(scope="module")
+def small(base):
+    """The template remeshed to ~8k vertices: another topology."""
+    return remeshed(*base, 8_000)
+
+
+def test_transfers_match_skeleton_and_rigs():
+    data = load_transfers()
+    assert tuple(data["skeleton"]) == HUMAN.names
+    for name in AUTORIG_RIGS:
+        assert tuple(data["rigs"][name]["bones"]) == load_rig(name).bones
+        spec = rig_spec(name)
+        assert spec.skinned.sum() >= 16 and not spec.skinned[0]
+
+
+@pytest.mark.parametrize("rig", AUTORIG_RIGS)
+def test_every_rig_on_the_base_mesh_is_valid_gltf(base, rig):
+    vertices, faces = base
+    rigged = rig_mesh(vertices, faces, rig)
+    artist = load_rig(rig)
+    assert rigged.bones == artist.bones and np.array_equal(rigged.parents, artist.parents)
+    np.testing.assert_allclose(rigged.skin_weights.sum(axis=1), 1.0, atol=1e-9)
+    assert rigged.heads[0, 1] == pytest.approx(0.0)  # floor root
+    # Not fitted on this mesh (population bodies were): its joints still land near the artist's.
+    error = np.linalg.norm(rigged.heads - artist.heads(load_assets().standing_base_vertices()), axis=1)
+    assert np.median(error[rig_spec(rig).skinned]) < 0.04
+    assert_valid(rigged_glb(vertices, faces, rigged))
+
+
+def test_remeshed_template_rigged_animated_valid(small, mocap_dir):
+    vertices, faces = small
+    assert 7_500 < len(vertices) < 8_500
+    rigged = rig_mesh(vertices, faces, "game_engine")
+    clip = animate_rigged(vertices, faces, rigged, (mocap_dir / "cmu_01_01.bvh").read_bytes(), AnimationOptions(end=2.0))
+    assert clip.frames == 61 and clip.mapping["upperarm_l"] == "LeftArm"
+    report = assert_valid(clip.data)
+    assert report["info"]["animationCount"] == 1
+    poses = animate_rigged(vertices, faces, rigged, (mocap_dir / "cmu_01_01.bvh").read_bytes(),
+                           AnimationOptions(end=1.0, format="npz"))
+    frames = np.load(io.BytesIO(poses.data))["vertices"]
+    assert frames.shape == (31, len(vertices), 3) and np.all(np.isfinite(frames))
+    assert frames[:, :, 1].min() > -0.03  # the feet stay on the floor
+
+
+def test_not_a_humanoid_is_rejected():
+    box = trimesh.creation.box((0.4, 1.7, 0.3))
+    with pytest.raises(InputRejected, match="no embedding of the 26-joint human skeleton"):
+        rig_mesh(box.vertices - [0, -0.85, 0], box.faces)
+    with pytest.raises(InputRejected, match="rig must be one of"):
+        rig_mesh(box.vertices, box.faces, "default")
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply", "glb"])
+@pytest.mark.parametrize("scale, units", [(1.0, "m"), (100.0, "cm"), (1000.0, "mm")])
+def test_mesh_input_detects_units_and_axes(base, fmt, scale, units):
+    vertices, faces = base
+    z_up_facing_x = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # new = R @ old
+    data = trimesh.Trimesh(vertices @ z_up_facing_x.T * scale, faces, process=False).export(file_type=fmt)
+    mesh = load_mesh(data.encode() if isinstance(data, str) else data, fmt)
+    assert (mesh.units, mesh.up, mesh.front) == (units, "+z", "+x")
+    expected = vertices - [vertices[:, 0].mean(), 0.0, vertices[:, 2].mean()]
+    np.testing.assert_allclose(np.sort(mesh.vertices, axis=0), np.sort(expected, axis=0), atol=1e-5)
+
+
+def test_mesh_input_errors(base):
+    vertices, faces = base
+    obj = trimesh.Trimesh(vertices * 2.4, faces, process=False).export(file_type="obj").encode()  # 4 units tall
+    with pytest.raises(InputRejected, match="cannot tell the units"):
+        load_mesh(obj, "obj")
+    assert load_mesh(obj, "obj", units="dm").units == "dm"
+    with pytest.raises(InputRejected, match="mesh format must be one of"):
+        load_mesh(obj, "stl")
+    with pytest.raises(InputRejected, match="cannot read|holds no triangle"):
+        load_mesh(b"solid nonsense", "ply")
+    with pytest.raises(InputRejected, match="must be different axes"):
+        load_mesh(obj, "obj", units="dm", up="+y", front="-y")
+    many = trimesh.creation.icosphere(subdivisions=8)  # 655,360 triangles
+    assert len(many.faces) > MAX_TRIANGLES
+    with pytest.raises(InputRejected, match="over the limit of 500,000"):
+        load_mesh(many.export(file_type="ply"), "ply")
+
+
+@pytest.mark.slow
+def test_cli_rig(tmp_path, small):
+    vertices, faces = small
+    src = tmp_path / "scan.obj"
+    src.write_text(trimesh.Trimesh(vertices * 100, faces, process=False).export(file_type="obj"))
+    out = tmp_path / "rigged.glb"
+    run = subprocess.run([sys.executable, "-m", "service", "rig", str(src), "--rig", "mixamo", "-o", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout)
+    assert summary["units"] == "cm" and set(summary["stages_s"]) >= {"embedding", "skinning"}
+    assert_valid(out.read_bytes())
+    bad = subprocess.run([sys.executable, "-m", "service", "rig", str(tmp_path / "none.obj"), "-o", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no such file" in bad.stderr
