@@ -3,19 +3,22 @@
 Pinocchio refines the discrete embedding by minimising its penalties over continuous joint
 positions. Here the terms that matter for an artist-like placement are solved directly:
 
-* the hips height from a landmark of the volume (the crotch), which the medial graph's branch
-  node only roughly finds (3-4 cm apart between bodies);
+* the hips, hip-joint and shoulders heights from landmarks of the volume (the crotch, the top of
+  the shoulders), which the medial graph's branch nodes and leg paths only roughly find (3-4 cm
+  apart between bodies);
 * leaves (head top, hand and toe tips) move from their sphere centre (the graph stops where the
   grid cannot resolve fingers and toes) to the mesh: the surface point farthest along the chain's
   last direction among the vertices owned by the chain's last third, pulled back by `TIP_INSET`;
 * degree-2 joints are re-placed along the chain's path extended to the moved leaf, at the
   skeleton's arc-length proportions (a smoothed path, so the zig-zag between spheres does not
-  stretch one bone more than another);
+  stretch one bone more than another); the spine and the neck on the straight line between their
+  ends: the trunk's medial surface is wide, and a path across it tilts the short spine bones by
+  20 degrees and more from one body to the next, which a retargeted clip turns into a lean;
 * limb joints (elbows, wrists, knees, ankles) are centred in the mesh's cross-section across the
   limb (segments of the plane section within `SECTION_RADIUS` sphere radii of the joint), and
-  midline joints (hips to head) moved sideways to the centre of the trunk's horizontal section:
-  the embedding's branch nodes sit anywhere on the trunk's medial surface, the section's centre is
-  on the symmetry plane (front-back, the section's centre depends on belly and buttocks: kept).
+  midline joints (hips to head) moved sideways onto the symmetry plane (the embedding's branch
+  nodes sit anywhere on the trunk's wide medial surface; a trunk section's centre is pulled by
+  the hanging arms).
 """
 
 from __future__ import annotations
@@ -30,11 +33,19 @@ from service.rig.autorig.volume import Volume
 
 __all__ = ["refine_joints", "CENTRED", "landmarks"]
 
-# Skeleton metres from the crotch up to the pelvis joint (8.7-9.2 cm on 6 population bodies).
+# Skeleton metres from the crotch up to the pelvis joint (8.7-9.2 cm on 6 population bodies) and
+# to the hip joints (7.2-8.3 cm on 8 bodies, where the path through the leg's top varies by 3 cm).
 CROTCH_TO_HIPS = 0.09
+CROTCH_TO_THIGHS = 0.078
+# From the top of the shoulders (highest interior cell 9-11% of the height off the symmetry plane,
+# outside the neck, above the hanging arms) down to the shoulders joint (the clavicles' and the
+# neck's heights from it vary by about 1 cm between bodies, the branch node's by 2.6 cm).
+SHOULDER_TOP_TO_SHOULDERS = -0.04
+_SHOULDER_BAND = (0.09, 0.11)
 
 TIP_INSET = {"head_top": 0.009, "hand_tip": 0.012, "toe": 0.02}  # skeleton metres inside the surface
 CENTRED = ("elbow", "wrist", "knee", "ankle")
+STRAIGHT = ("shoulders", "head_top")  # chains placed on the straight line between their ends
 MIDLINE = ("hips", "spine1", "spine2", "spine3", "shoulders", "neck", "head")
 SECTION_RADIUS = 2.5
 _SMOOTHING = 3
@@ -101,16 +112,23 @@ def _centre(point: np.ndarray, normal: np.ndarray, radius: float, vertices: np.n
 
 def landmarks(volume: Volume, frame: Frame) -> dict[str, float]:
     """The crotch height (lowest trunk cell on the symmetry plane above a fifth of the body's
-    height), when the legs are apart below it (else the plane is inside down to the feet)."""
+    height), when the legs are apart below it (else the plane is inside down to the feet), and the
+    top of the shoulders."""
     height = frame.scale * 1.666
     ys = volume.origin[1] + volume.spacing * np.arange(volume.distance.shape[1])
     xs = volume.origin[0] + volume.spacing * np.arange(volume.distance.shape[0])
+    found = {}
     column = (volume.distance[int(np.argmin(np.abs(xs - frame.centre_x)))] > 0).any(axis=1)
     low = column & (ys > frame.floor + 0.2 * height)
     shins = (ys > frame.floor + 0.1 * height) & (ys < frame.floor + 0.2 * height)
     if low.any() and not column[shins].all():
-        return {"crotch": float(ys[np.argmax(low)])}
-    return {}
+        found["crotch"] = float(ys[np.argmax(low)])
+    side = np.abs(xs - frame.centre_x)
+    band = (side > _SHOULDER_BAND[0] * height) & (side < _SHOULDER_BAND[1] * height)
+    rows = np.flatnonzero((volume.distance[band] > 0).any(axis=(0, 2)))
+    if len(rows):
+        found["shoulder_top"] = float(ys[rows.max()])
+    return found
 
 
 def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, skeleton: Skeleton,
@@ -122,6 +140,8 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
     marks = landmarks(volume, frame)
     if "crotch" in marks:
         positions[skeleton.index("hips"), 1] = marks["crotch"] + CROTCH_TO_HIPS * frame.scale
+    if "shoulder_top" in marks:
+        positions[skeleton.index("shoulders"), 1] = marks["shoulder_top"] + SHOULDER_TOP_TO_SHOULDERS * frame.scale
     for chain in chains:
         leaf = chain[-1]
         path = embedding.paths[leaf]
@@ -129,6 +149,8 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
         key = name[:-2] if name[-2:] in ("_l", "_r") else name
         polyline = _smooth(graph.nodes[path])
         polyline[0] = positions[skeleton.parents[chain[0]]]
+        if name in STRAIGHT:
+            polyline = polyline[[0, -1]]
         if leaf in kept and leaf not in _leaves(skeleton):
             polyline[-1] = positions[leaf]
         if key in TIP_INSET:
@@ -137,11 +159,12 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
         ref = skeleton.positions[[skeleton.parents[chain[0]]] + chain]
         fractions = np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))
         positions[chain[:-1]] = along(polyline, fractions[:-1] / fractions[-1])
-    up = np.array([0.0, 1.0, 0.0])
+    if "crotch" in marks:
+        for thigh in ("thigh_l", "thigh_r"):
+            positions[skeleton.index(thigh), 1] = marks["crotch"] + CROTCH_TO_THIGHS * frame.scale
     for j, name in enumerate(skeleton.names):
         if name in MIDLINE:
-            radius = SECTION_RADIUS * max(float(volume.sample(positions[j][None])[0]), volume.spacing)
-            positions[j, 0] = _centre(positions[j], up, radius, vertices, faces)[0]
+            positions[j, 0] = frame.centre_x
         elif name[:-2] in CENTRED:
             parent, child = skeleton.parents[j], list(skeleton.parents).index(j)
             axis = positions[child] - positions[parent]

@@ -19,7 +19,7 @@ __all__ = ["Volume", "signed_volume"]
 
 @dataclass(frozen=True)
 class Volume:
-    """Distance to the surface on a grid, positive inside: `distance[i, j, k]` at
+    """Distance to the surface on a grid, positive inside (outside: -spacing): `distance[i, j, k]` at
     `origin + spacing * (i, j, k)`; `shape` (nx, ny, nz)."""
 
     origin: np.ndarray  # [3]
@@ -100,7 +100,8 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> Vo
     """Signed distance (positive inside) of the mesh vertices [V, 3], triangles [F, 3] on a grid of
     `spacing` metres padded by two cells. Inside: the majority of three crossing-parity votes (along
     x, y and z), so a hole or a stray sheet misleads at most one of them; distance: Euclidean distance
-    transform of the inside mask, less half a cell (the surface lies between cell centres)."""
+    transform of the inside mask, less half a cell (the surface lies between cell centres); outside
+    cells hold -spacing."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     # A tiny irrational shift keeps grid lines off mesh vertices and edges (double crossings).
@@ -109,6 +110,6 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> Vo
     votes = sum(_crossing_parity(vertices, faces, origin, spacing, shape, axis).astype(np.int8) for axis in range(3))
     inside = votes >= 2
     depth = distance_transform_edt(inside) * spacing - 0.5 * spacing
-    outside = distance_transform_edt(~inside) * spacing - 0.5 * spacing
-    signed = np.where(inside, depth, -outside).astype(np.float32)
+    # Outside, only the sign is ever used: one cell's depth saves the second distance transform.
+    signed = np.where(inside, depth, -spacing).astype(np.float32)
     return Volume(origin=origin, spacing=float(spacing), distance=signed)
