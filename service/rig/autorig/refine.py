@@ -16,9 +16,9 @@ positions. Here the terms that matter for an artist-like placement are solved di
   20 degrees and more from one body to the next, which a retargeted clip turns into a lean;
 * limb joints (elbows, wrists, knees, ankles) are centred in the mesh's cross-section across the
   limb (segments of the plane section within `SECTION_RADIUS` sphere radii of the joint), and
-  midline joints (hips to head) moved sideways onto the symmetry plane (the embedding's branch
-  nodes sit anywhere on the trunk's wide medial surface; a trunk section's centre is pulled by
-  the hanging arms).
+  midline joints (hips to head) moved onto the symmetry plane, midway between the body's front
+  and back there (the embedding's branch nodes sit anywhere on the trunk's wide medial surface;
+  a whole trunk section's centre is pulled by the hanging arms).
 """
 
 from __future__ import annotations
@@ -131,6 +131,18 @@ def landmarks(volume: Volume, frame: Frame) -> dict[str, float]:
     return found
 
 
+def _midline_depth(volume: Volume, x: float, point: np.ndarray) -> float:
+    """Middle between the front and the back of the body on the symmetry plane at the point's height
+    (the point's own depth where the plane is outside there)."""
+    i, j = np.rint((np.array([x, point[1]]) - volume.origin[:2]) / volume.spacing).astype(int)
+    if not (0 <= i < volume.distance.shape[0] and 0 <= j < volume.distance.shape[1]):
+        return float(point[2])
+    inside = np.flatnonzero(volume.distance[i, j] > 0)
+    if len(inside) == 0:
+        return float(point[2])
+    return float(volume.origin[2] + volume.spacing * 0.5 * (inside.min() + inside.max()))
+
+
 def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, skeleton: Skeleton,
                   frame: Frame, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Refined joint positions [J, 3] (see the module docstring)."""
@@ -165,6 +177,7 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
     for j, name in enumerate(skeleton.names):
         if name in MIDLINE:
             positions[j, 0] = frame.centre_x
+            positions[j, 2] = _midline_depth(volume, frame.centre_x, positions[j])
         elif name[:-2] in CENTRED:
             parent, child = skeleton.parents[j], list(skeleton.parents).index(j)
             axis = positions[child] - positions[parent]
