@@ -125,7 +125,8 @@ def main() -> int:
     sections = {"population": lambda: bench_population(), "in_process": lambda: bench_in_process(args.model),
                 "http": lambda: bench_http(args.model), "motion": lambda: bench_motion(args.model),
                 "retarget": lambda: __import__("bench.retarget").retarget.run(args.model, MOCAP),
-                "dataset": lambda: __import__("bench.dataset", fromlist=["run"]).run(args.model)}
+                "dataset": lambda: __import__("bench.dataset", fromlist=["run"]).run(args.model),
+                "autorig": lambda: __import__("bench.autorig", fromlist=["run"]).run()}
     sections["uploads"] = lambda: __import__("bench.uploads", fromlist=["run"]).run(args.model, MOCAP)
     sections["deploy"] = lambda: __import__("bench.deploy", fromlist=["run"]).run(args.model)
     for name in args.only:

@@ -1,5 +1,5 @@
 """`bodies`: the command-line edge of the project (assets, population, measure, train, make, serve,
-match, clips, dataset). Defaults come from `Settings` (the environment), flags override them."""
+match, clips, dataset, rig). Defaults come from `Settings` (the environment), flags override them."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from service.body.model import SOLVERS
 from service.body.prior import AGE_RANGE, SEXES
 from service.cli import body, motion
 from service.cli.dataset import add_dataset_commands
+from service.cli.rig import add_rig_command
 from service.settings import Settings
 
 DEFAULT_RIG = "game_engine"
@@ -99,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_serve(sub)
     _add_motion_commands(sub)
     add_dataset_commands(sub)
+    add_rig_command(sub)
     return p
 
 
