@@ -19,6 +19,7 @@ from test_jobs import OPTS, VERTS, scripted_work, wait_state
 from service.jobs.manager import JobManager, QuotaExceeded
 from service.jobs.store import CANCELLED, DONE, FAILED, RUNNING
 
+pytestmark = pytest.mark.slow  # starts a PostgreSQL server
 PG_BIN = next(iter(sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True)), None) \
     if Path("/usr/lib/postgresql").is_dir() else None
 
