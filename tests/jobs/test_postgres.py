@@ -1,52 +1,25 @@
-"""The PostgreSQL job store against a real server started here (Debian's `postgresql` package:
-initdb and pg_ctl in a temporary folder, on a private port, as the `postgres` user when run as
-root): the manager's behaviour as on SQLite, two managers ("replicas") sharing one queue, and a
-worker process reporting progress through its own connection."""
+"""The PostgreSQL job store against a real server started here (`postgres_server`): the manager's
+behaviour as on SQLite, two managers ("replicas") sharing one queue, and a worker process
+reporting progress through its own connection."""
 
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
-import tempfile
 import time
-from pathlib import Path
 
 import pytest
-from live_server import free_port
+from postgres_server import postgres
 from test_jobs import OPTS, VERTS, scripted_work, wait_state
 
 from service.jobs.manager import JobManager, QuotaExceeded
 from service.jobs.store import CANCELLED, DONE, FAILED, RUNNING
 
 pytestmark = pytest.mark.slow  # starts a PostgreSQL server
-PG_BIN = next(iter(sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True)), None) \
-    if Path("/usr/lib/postgresql").is_dir() else None
-
-
-def _as_postgres(cmd: list[str]) -> list[str]:
-    return ["runuser", "-u", "postgres", "--", *cmd] if os.geteuid() == 0 else cmd
 
 
 @pytest.fixture(scope="module")
 def pg_url():
-    if PG_BIN is None or not (PG_BIN / "initdb").exists():
-        pytest.skip("PostgreSQL is not installed (make test installs Debian's postgresql)")
-    pytest.importorskip("psycopg")
-    base = Path(tempfile.mkdtemp(prefix="bodies-pg-"))  # not under pytest's root-only folder: postgres reads it
-    data, port = base / "cluster", free_port()
-    if os.geteuid() == 0:
-        shutil.chown(base, "postgres")
-    subprocess.run(_as_postgres([str(PG_BIN / "initdb"), "-D", str(data), "-U", "bodies", "--auth=trust", "-E",
-                                 "UTF8"]), check=True, capture_output=True)
-    subprocess.run(_as_postgres([str(PG_BIN / "pg_ctl"), "-D", str(data), "-w", "-l", str(base / "pg.log"), "-o",
-                                 f"-p {port} -k {base} -h 127.0.0.1", "start"]), check=True, capture_output=True)
-    try:
-        yield f"postgresql://bodies@127.0.0.1:{port}/postgres"
-    finally:
-        subprocess.run(_as_postgres([str(PG_BIN / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]),
-                       capture_output=True)
-        shutil.rmtree(base, ignore_errors=True)
+    with postgres() as url:
+        yield url
 
 
 @pytest.fixture

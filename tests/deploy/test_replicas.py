@@ -1,0 +1,41 @@
+"""The compose stack's shape on loopback: two `bodies serve` replicas sharing one PostgreSQL job
+store and one data folder, with API keys. A job made through one replica is seen, owned and
+served through the other (each replica's workers claim from the one queue)."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import pytest
+from live_server import LiveServer
+from postgres_server import postgres
+
+KEY, OTHER = "replica-key-a", "replica-key-b"
+
+
+@pytest.mark.slow
+def test_two_replicas_share_jobs_and_results(small_model_dir, tmp_path):
+    with postgres() as url:
+        env = {"BODIES_JOB_STORE": url, "BODIES_DATA": str(tmp_path / "shared"), "BODIES_API_KEYS": f"{KEY},{OTHER}",
+               "BODIES_ANIMATION_WORKERS": "1"}
+        with LiveServer(small_model_dir, tmp_path / "a.log", cli=True, env=env) as a, \
+                LiveServer(small_model_dir, tmp_path / "b.log", cli=True, env=env) as b:
+            mine, theirs = {"Authorization": f"Bearer {KEY}"}, {"Authorization": f"Bearer {OTHER}"}
+            body = a.client.post("/bodies", json={"measurements": {"height": 172}}, headers=mine).json()["id"]
+            jobs = [a.client.post(f"/bodies/{body}/animations", json={"clip": clip}, headers=mine).json()["job_id"]
+                    for clip in ("walk", "idle")]
+            deadline = time.monotonic() + 120
+            states = {}
+            while time.monotonic() < deadline:
+                states = {j: b.client.get(f"/jobs/{j}", headers=mine).json()["status"] for j in jobs}
+                if all(s in ("done", "failed") for s in states.values()):
+                    break
+                time.sleep(0.2)
+            assert set(states.values()) == {"done"}, states
+            for replica in (a, b):
+                r = replica.client.get(f"/animations/{jobs[0]}.glb", headers=mine)
+                assert r.status_code == 200 and r.content[:4] == b"glTF"
+                assert replica.client.get(f"/jobs/{jobs[0]}", headers=theirs).status_code == 404
+            logs = (tmp_path / "a.log").read_text() + (tmp_path / "b.log").read_text()
+            assert logs.count('"event": "job_done"') == 2
