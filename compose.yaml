@@ -11,7 +11,7 @@ x-api: &api
     BODIES_API_KEYS_FILE: /run/secrets/api-keys
     BODIES_CORS_ORIGINS: ${BODIES_CORS_ORIGINS:-}
     BODIES_ANIMATION_WORKERS: "2"
-    BODIES_DASK_SCHEDULER: tcp://dask-scheduler:8786
+    BODIES_SCHEDULER: tcp://dask-scheduler:8786
     WORKERS: "2"
   volumes:
     - bodies-data:/data
@@ -44,7 +44,7 @@ services:
       retries: 30
     restart: unless-stopped
 
-  # Dataset execution (the dataset issue's Dask backend): the same image, its `dask` extra installed.
+  # Dataset runs and animation jobs on Dask (BODIES_SCHEDULER above): the same image (dask is a main dependency).
   dask-scheduler:
     image: semantic-bodies:latest
     command: ["dask", "scheduler", "--port", "8786"]
