@@ -71,19 +71,23 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
         skinned = [skin_points(p, w, target.rest, clip.world_rotations, clip.positions) for p, w in feet]
         figures[name] = {(k[:-2] + "_mm" if k.endswith("_m") else k): (v * 1e3 if k.endswith("_m") else v)
                          for k, v in footing(skinned, on.contacts).items()}
-    legs = []
-    for side in ("l", "r"):
-        for role in (f"thigh_{side}", f"shin_{side}"):
+    def moved(roles: tuple[str, ...], a_clip, b_clip) -> np.ndarray:  # bone direction change, degrees
+        out = []
+        for role in (f"{r}_{s}" for r in roles for s in ("l", "r")):
             a, b = mapping.target.chains[role].joints[0], mapping.target.chains[role].joints[-1]
-            d_on, d_off = (c.positions[:, b] - c.positions[:, a] for c in (on, off))
-            cos = np.sum(d_on * d_off, -1) / np.linalg.norm(d_on, axis=-1) / np.linalg.norm(d_off, axis=-1)
-            legs.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
-    legs = np.concatenate(legs)
+            d_a, d_b = (c.positions[:, b] - c.positions[:, a] for c in (a_clip, b_clip))
+            cos = np.sum(d_a * d_b, -1) / np.linalg.norm(d_a, axis=-1) / np.linalg.norm(d_b, axis=-1)
+            out.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        return np.concatenate(out)
+
+    legs, arms = moved(("thigh", "shin"), on, off), moved(("upperarm", "forearm"), full, on)
     frames = len(on.times)
     return {"output_frames": frames, "contact_on_frames_per_s": frames / on_s, "contact_off_frames_per_s": frames / off_s,
             "contact_and_penetration_on_frames_per_s": frames / full_s,
             **figures, "leg_bones_moved_by_ik_mean_deg": float(legs.mean()),
             "leg_bones_moved_by_ik_p99_deg": float(np.percentile(legs, 99)),
+            "arm_bones_moved_out_of_the_body_mean_deg": float(arms.mean()),
+            "arm_bones_moved_out_of_the_body_p99_deg": float(np.percentile(arms, 99)),
             **_penetration(vertices, rig, target, off, full)}
 
 

@@ -32,6 +32,9 @@ __all__ = ["Solid", "solid_of", "depths", "limit_penetration"]
 
 _SLICES, _ANGLES = 20, 36
 _PASSES = 8
+# The checked points (support points of forearm and hand) are kept this far outside: the vertices
+# between them, not checked, then stay out too.
+_CLEARANCE = 0.01
 _EASE_S = 0.15  # the correction spreads over this many seconds either side of a penetration
 
 
@@ -102,14 +105,14 @@ def depths(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: n
 
 
 def _deepest(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: np.ndarray,
-             solids: list[Solid]) -> tuple[np.ndarray, np.ndarray]:
+             solids: list[Solid], margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Deepest penetration [F, N] and which solid it is in [F, N] (index into `solids`)."""
     depth = np.zeros(points.shape[:2])
     which = np.zeros(points.shape[:2], dtype=np.int64)
     for i, solid in enumerate(solids):
         b = solid.bone
         r = quat.to_matrix(world[:, b])  # local = R^T (p - pos) + rest, as row vectors (p - pos) R
-        d = solid.depth(np.matmul(points - positions[:, b, None], r) + rest[b])
+        d = solid.depth(np.matmul(points - positions[:, b, None], r) + rest[b], margin)
         deeper = d > depth
         depth = np.where(deeper, d, depth)
         which = np.where(deeper, i, which)
@@ -189,7 +192,7 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
                 break
             w, p = world[frames], positions[frames]
             skinned = skin_points(points, weights, rest, w, p)
-            depth, which = _deepest(skinned, w, p, rest, solids)
+            depth, which = _deepest(skinned, w, p, rest, solids, _CLEARANCE)
             k = np.argmax(depth, axis=1)
             rows = np.arange(len(frames))
             worst = depth[rows, k]
