@@ -82,7 +82,8 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
 
     legs, arms = moved(("thigh", "shin"), on, off), moved(("upperarm", "forearm"), full, on)
     frames = len(on.times)
-    return {"output_frames": frames, "contact_on_frames_per_s": frames / on_s, "contact_off_frames_per_s": frames / off_s,
+    return {"output_frames": frames, "contact_on_frames_per_s": frames / on_s,
+            "contact_off_frames_per_s": frames / off_s,
             "contact_and_penetration_on_frames_per_s": frames / full_s,
             **figures, "leg_bones_moved_by_ik_mean_deg": float(legs.mean()),
             "leg_bones_moved_by_ik_p99_deg": float(np.percentile(legs, 99)),
@@ -118,7 +119,8 @@ def _conventions(motion, clip: str, vertices: np.ndarray) -> dict:
         text = write_bvh(convert(motion, clip, conv, frames), order=conv.order, units=conv.units, up=conv.up)
         converted = parse_bvh(text)
         angles = direction_errors(converted, name, vertices)
-        out[name] = {"bone_angle_mean_deg": float(angles.mean()), "bone_angle_p99_deg": float(np.percentile(angles, 99)),
+        out[name] = {"bone_angle_mean_deg": float(angles.mean()),
+                     "bone_angle_p99_deg": float(np.percentile(angles, 99)),
                      "reference_frame": converted.reference_frame}
     return out
 

@@ -24,7 +24,8 @@ def main() -> None:
     vertices = load_assets().standing_base_vertices()
     rest = vertices[:BODY_VERTEX_COUNT]
     head = rig.heads(vertices)[rig.index("upperarm_l")]
-    box = (np.abs(rest[:, 0] - head[0] + 0.05) < 0.22) & (np.abs(rest[:, 1] - head[1] + 0.05) < 0.22) & (rest[:, 2] > -0.02)
+    box = (np.abs(rest[:, 0] - head[0] + 0.05) < 0.22) & (np.abs(rest[:, 1] - head[1] + 0.05) < 0.22)
+    box &= rest[:, 2] > -0.02  # the front half
     fixed = corrected_weights(rig)
     fig, axes = plt.subplots(1, 2, figsize=(10, 5.4), sharey=True)
     for ax, (title, (j, w)) in zip(axes, (("MakeHuman weights", (rig.skin_joints, rig.skin_weights)),

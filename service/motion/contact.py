@@ -97,7 +97,8 @@ def _foot_tracks(soles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _corrections(mask: np.ndarray, height: np.ndarray, slide: np.ndarray, blend: float) -> np.ndarray:
-    """Per frame [F, 3]: the ankle displacement that pins a planted foot (faded out around contacts)."""
+    """Per frame [F, 3]: the ankle displacement that pins a planted foot (faded out around contacts);
+    a zero `slide` pins the height only."""
     held = mask & np.concatenate([[False], mask[:-1]])  # both this frame and the previous in contact
     cumulative = -np.cumsum(np.where(held[:, None], slide, 0.0), axis=0)
     starts = mask & ~np.concatenate([[False], mask[:-1]])
@@ -184,11 +185,13 @@ def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, leg: _
 
 def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np.ndarray, rest: np.ndarray,
                   parents: np.ndarray, anatomy: Anatomy, sole_points: np.ndarray, sole_weights: np.ndarray,
-                  fps: float, settings: ContactSettings = ContactSettings()) -> Contacts:
+                  fps: float, settings: ContactSettings = ContactSettings(), pin_slide: bool = True) -> Contacts:
     """Contacts, root heights and leg IK on a retargeted clip, in place (see module doc).
 
     `world` [F, J, 4] and `positions` [F, J, 3] are the rig's world rotations and joint heads,
-    `root_translation` [F, 3] the root joint's translation, `rest` [J, 3] the bind pose."""
+    `root_translation` [F, 3] the root joint's translation, `rest` [J, 3] the bind pose. Without
+    `pin_slide` (a clip played in place, whose feet must glide back under a fixed root) planted
+    feet are held on the floor but not against sliding."""
     kids = children(parents)
     side_of = np.sign(sole_points[:, 0] - rest[anatomy.hips][0])
     soles = skin_points(sole_points, sole_weights, rest, world, positions)
@@ -216,7 +219,8 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
             heights = np.stack([t[0] for t in tracks])
         short = np.zeros(len(offset))
         for i, leg in enumerate(legs):
-            pin = _corrections(masks[i], heights[i], tracks[i][1], settings.blend_s * fps)
+            slide = tracks[i][1] if pin_slide else np.zeros_like(tracks[i][1])
+            pin = _corrections(masks[i], heights[i], slide, settings.blend_s * fps)
             frames = np.flatnonzero(np.abs(pin).max(axis=1) > 1e-6)
             if len(frames):
                 target = positions[frames, leg.ankle] + pin[frames]

@@ -10,10 +10,10 @@ frame closest to standing instead; `rebase` then rewrites the motion so that fra
 downstream (axis detection, matching, retargeting relative to the rest) is unchanged.
 
 Standing, measured on a pose with an up direction `u`: each leg's foot lies below the pelvis by
-nearly its chain length (`(pelvis - foot) . u / length` near 1) and the torso's leaves lie above
-the pelvis (its highest leaf, the head, above the pelvis). The rest is standing when, with `u` the coordinate axis nearest to the direction from
-the feet to the torso leaves, the legs score at least `_STANDING_LEGS` (CMU rests: 0.82, the toes point forwards) and the
-torso lies above.
+nearly its chain length (`(pelvis - foot) . u / length` near 1) and the torso's highest leaf (the
+head) lies above the pelvis. The rest is standing when, with `u` the coordinate axis nearest to the
+direction from the feet to the torso leaves, the legs score at least `_STANDING_LEGS` (CMU rests:
+0.82, the toes point forwards) and the torso lies above.
 """
 
 from __future__ import annotations

@@ -343,7 +343,7 @@ def retarget(
     contacts, fps = None, 1.0 / float(times[1] - times[0]) if len(times) > 1 else 30.0
     if options.contact and target.sole_points is not None and len(times) > 1:
         contacts = apply_contact(world, positions, root_translation, rest, parents, mapping.target,
-                                 target.sole_points, target.sole_weights, fps).mask
+                                 target.sole_points, target.sole_weights, fps, pin_slide=not options.in_place).mask
     if options.penetration and target.solids:
         limit_penetration(world, positions, rest, parents, mapping.target, list(target.arms), list(target.solids), fps)
     local = np.empty_like(world)

@@ -86,7 +86,8 @@ def hump(rig: Rig, joints: np.ndarray, weights: np.ndarray, vertices: np.ndarray
     return out
 
 
-def shoulder_weights(rig: Rig, joints: np.ndarray, weights: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def shoulder_weights(rig: Rig, joints: np.ndarray, weights: np.ndarray,
+                     vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Skin `joints`/`weights` [V, 4] with the shoulder fix (see module doc) on rest `vertices`."""
     joints, weights = np.array(joints), np.array(weights, dtype=np.float64)
     body = vertices[:BODY_VERTEX_COUNT]
@@ -143,6 +144,7 @@ def lowered(rig: Rig, joints: np.ndarray, weights: np.ndarray, vertices: np.ndar
     body = vertices[:BODY_VERTEX_COUNT]
     _, arm, head, direction = _shoulders(rig, vertices)[side]
     down = np.array([0.0, -1.0, 0.0])
-    q = quat.from_axis_angle(quat.unit(np.cross(direction, down)), np.array(np.arccos(np.clip(direction @ down, -1, 1))))
+    angle = np.array(np.arccos(np.clip(direction @ down, -1, 1)))
+    q = quat.from_axis_angle(quat.unit(np.cross(direction, down)), angle)
     w = _arm_weight(joints[:BODY_VERTEX_COUNT], weights[:BODY_VERTEX_COUNT], arm)
     return body + w[:, None] * (head + quat.rotate(q, body - head) - body)

@@ -88,8 +88,9 @@ def _lafan() -> Convention:
 
 def _rigify() -> Convention:
     legs = [("DEF-thigh.{S}", "DEF-spine", "thigh_{s}"), ("DEF-thigh.{S}.001", "DEF-thigh.{S}", "thigh_{s}|shin_{s}"),
-            ("DEF-shin.{S}", "DEF-thigh.{S}.001", "shin_{s}"), ("DEF-shin.{S}.001", "DEF-shin.{S}", "shin_{s}|foot_{s}"),
-            ("DEF-foot.{S}", "DEF-shin.{S}.001", "foot_{s}"), ("DEF-toe.{S}", "DEF-foot.{S}", "toe_{s}", None, "toetip_{s}"),
+            ("DEF-shin.{S}", "DEF-thigh.{S}.001", "shin_{s}"),
+            ("DEF-shin.{S}.001", "DEF-shin.{S}", "shin_{s}|foot_{s}"), ("DEF-foot.{S}", "DEF-shin.{S}.001", "foot_{s}"),
+            ("DEF-toe.{S}", "DEF-foot.{S}", "toe_{s}", None, "toetip_{s}"),
             ("DEF-pelvis.{S}", "DEF-spine", "hips", "hips", "hips+0.11,0.09,0.07")]
     arms = [("DEF-shoulder.{S}", "DEF-spine.003", "clav_{s}"),
             ("DEF-upper_arm.{S}", "DEF-shoulder.{S}", "upperarm_{s}"),
@@ -140,13 +141,15 @@ def _mixamo() -> Convention:
 def _max() -> Convention:
     b = "Bip01 "
     legs = [(b + "{S} Thigh", b + "Spine", "thigh_{s}"), (b + "{S} Calf", b + "{S} Thigh", "shin_{s}"),
-            (b + "{S} Foot", b + "{S} Calf", "foot_{s}"), (b + "{S} Toe0", b + "{S} Foot", "toe_{s}", None, "toetip_{s}")]
+            (b + "{S} Foot", b + "{S} Calf", "foot_{s}"),
+            (b + "{S} Toe0", b + "{S} Foot", "toe_{s}", None, "toetip_{s}")]
     arms = [(b + "{S} Clavicle", b + "Neck", "clav_{s}"), (b + "{S} UpperArm", b + "{S} Clavicle", "upperarm_{s}"),
             (b + "{S} Forearm", b + "{S} UpperArm", "forearm_{s}"), (b + "{S} Hand", b + "{S} Forearm", "hand_{s}"),
             (b + "{S} Finger0", b + "{S} Hand", "hand_{s}+0.03,-0.015,0.035", "hand_{s}", "hand_{s}+0.07,-0.02,0.05"),
             (b + "{S} Finger1", b + "{S} Hand", "hand_{s}+0.09,0.0,0.01", "hand_{s}", "hand_{s}+0.18,0.0,0.01")]
     joints = [J("Bip01", None, "hips"), J(b + "Pelvis", "Bip01", "hips"), J(b + "Spine", b + "Pelvis", "spine0"),
-              *_sided(legs, "L"), *_sided(legs, "R"), J(b + "Spine1", b + "Spine", "spine1"), J(b + "Spine2", b + "Spine1", "chest"),
+              *_sided(legs, "L"), *_sided(legs, "R"), J(b + "Spine1", b + "Spine", "spine1"),
+              J(b + "Spine2", b + "Spine1", "chest"),
               J(b + "Neck", b + "Spine2", "neck"), J(b + "Head", b + "Neck", "head", None, "headtop"),
               *_sided(arms, "L"), *_sided(arms, "R")]
     bones = {("upperarm", "lowerarm"): (b + "{S} UpperArm", b + "{S} Forearm"),

@@ -115,3 +115,22 @@ def test_contact_option_in_the_glb(mocap_dir, bodies):
     assert sum(auto["extras"]["animation"]["contact_frames"]) > 0
     with pytest.raises(ValueError):
         animate_body(bodies["152/48"], "game_engine", clip, AnimationOptions(contact="on"))
+
+
+@pytest.mark.slow
+def test_in_place_feet_stay_on_the_floor_without_fighting_the_fixed_root(mocap_dir, bodies):
+    """In place the root does not travel, so planted feet glide back: only their height is held."""
+    motion = parse_bvh((mocap_dir / "cmu_131_01.bvh").read_bytes())
+    rig = load_rig("game_engine")
+    target = target_from_body(bodies["170/115"], rig)
+    mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
+    options = RetargetOptions(in_place=True, penetration=False)
+    result = retarget(motion, mapping, target, options)
+    off = retarget(motion, mapping, target, RetargetOptions(in_place=True, contact=False, penetration=False))
+    feet = [skin_points(p, w, target.rest, result.world_rotations, result.positions)
+            for p, w in foot_vertices(bodies["170/115"], rig, target, mapping.target)]
+    figures = footing(feet, result.contacts)
+    assert abs(figures["contact_median_lowest_m"]) <= MEDIAN_LIMIT_M and figures["lowest_m"] >= BELOW_LIMIT_M
+    assert np.abs(np.diff(result.root_translation[:, [0, 2]], axis=0)).max() < 1e-9
+    hips = mapping.target.hips  # the hips keep the source's height path up to the floor offset
+    assert np.abs(result.positions[:, hips, [0, 2]] - off.positions[:, hips, [0, 2]]).max() < 1e-9
