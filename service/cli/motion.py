@@ -38,7 +38,7 @@ def reference_line(motion) -> str:
     """Which pose the skeleton's geometry was read from (`service.motion.reference`)."""
     if motion.reference_frame is None:
         return "reference pose: the file's rest pose"
-    return f"reference pose: frame {motion.reference_frame} ({motion.reference_reason}; the most standing frame)"
+    return f"reference pose: frame {motion.reference_frame}, the most standing one ({motion.reference_reason})"
 
 
 def _print_list(lib: ClipLibrary, out: TextIO) -> None:

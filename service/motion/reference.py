@@ -112,7 +112,7 @@ def standing_reference(motion: Motion, bones: np.ndarray) -> Reference:
     best = int(np.argmax(scores))
     if scores[best] <= score:
         return Reference(None)
-    return Reference(int(frames[best]), f"the rest pose is not standing (legs {score:+.2f} of straight down)")
+    return Reference(int(frames[best]), f"the rest pose is not standing: legs {score:+.2f}, 1 = straight down")
 
 
 def rebase(motion: Motion, frame: int) -> Motion:
