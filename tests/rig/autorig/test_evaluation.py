@@ -28,20 +28,16 @@ def figures(mocap_dir):
     return summarise([score_body(v, bvh if i < 5 else None) for i, v in enumerate(bodies)])
 
 
-def test_elbows_and_knees_within_3_cm(figures):
-    assert figures["elbow_mean_cm"] <= 3.0  # issue: at most 3 cm (met: 2.8 when written)
+def test_joint_positions_meet_the_issue(figures):
+    assert figures["joint_mean_cm"] <= 2.0  # issue: at most 2 cm (met: 1.95 when written)
+    assert figures["elbow_mean_cm"] <= 3.0  # issue: at most 3 cm (met: 2.7 when written)
     assert figures["knee_mean_cm"] <= 3.0  # issue: at most 3 cm (met: 2.8 when written)
-
-
-def test_mean_joint_error(figures):
-    # Issue: at most 2 cm. NOT met: 2.7 cm when written (trunk joints 3.5-3.9 cm, hips 3.6 cm).
-    assert figures["joint_mean_cm"] <= 3.0
 
 
 def test_weights_and_clip_distance(figures):
     # Per-vertex L1 of the weights (0..2): 0.6 when written; no figure in the issue.
     assert figures["weight_l1_mean"] <= 0.75
-    # Issue: p95 at most 2 cm. NOT met: 6-7 cm when written; the artist's joints with the auto-rig's
-    # weights give 2.7-2.8 cm, so the joints (through the retargeted rotations) are what is missing.
-    assert figures["clip_vertex_p95_cm"] <= 12.0
+    # Issue: p95 at most 2 cm. NOT met (8.3 cm over 20 bodies when written); the artist's joints with the
+    # auto-rig's weights give 2.7-2.8 cm: the joints (through the retargeted rotations) are what is missing.
+    assert figures["clip_vertex_p95_cm"] <= 10.0
     assert np.isfinite(figures["clip_vertex_median_cm"])
