@@ -12,6 +12,7 @@ triangles, nothing else) is auto-rigged, and compared with the rig placed on it 
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,17 +75,11 @@ def score_body(vertices: np.ndarray, bvh: bytes | None = None, clip_end_s: float
     distance = None
     if bvh is not None:
         options = AnimationOptions(format="npz", end=clip_end_s)
-        a = np.load(_bytes(animate_body(vertices, "game_engine", bvh, options).data))["vertices"]
-        b = np.load(_bytes(animate_rigged(body, faces, rigged, bvh, options).data))["vertices"]
+        a = np.load(io.BytesIO(animate_body(vertices, "game_engine", bvh, options).data))["vertices"]
+        b = np.load(io.BytesIO(animate_rigged(body, faces, rigged, bvh, options).data))["vertices"]
         distance = np.linalg.norm(a - b, axis=2).ravel()
     return BodyScore([rig.bones[j] for j in compared], error, np.abs(auto - artist).sum(axis=1), distance,
                      rigged.timings, rigged)
-
-
-def _bytes(data: bytes):
-    import io
-
-    return io.BytesIO(data)
 
 
 def summarise(scores: list[BodyScore]) -> dict:

@@ -8,6 +8,8 @@ Failures caused by the mesh (no interior, not a humanoid) are `InputRejected`.
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 
 from service.assembly.animate import GLB_MEDIA_TYPE, NPZ_MEDIA_TYPE, AnimationOptions, AnimationResult, skin_vertices
@@ -86,8 +88,6 @@ def animate_rigged(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, bvh
                                 "mapping": {t: s for t, s in mapping.joints.items() if s is not None}}}
         data, media = rigged_glb(vertices, faces, rigged, uvs, extras, animation), GLB_MEDIA_TYPE
     else:
-        import io
-
         skinned = skin_vertices(np.asarray(vertices, dtype=np.float64), rigged.skin_joints, rigged.skin_weights,
                                 target.rest, clip.world_rotations, clip.positions)
         buffer = io.BytesIO()

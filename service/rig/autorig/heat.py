@@ -91,7 +91,7 @@ def bone_heat(vertices: np.ndarray, faces: np.ndarray, heads: np.ndarray, tails:
     if is_manifold(faces):
         lap, mass = cotangent_laplacian(vertices, faces)
     else:
-        import robust_laplacian  # optional dependency, only for non-manifold input
+        import robust_laplacian  # imported only when needed: most meshes take the cotangent path
 
         lap, mass = robust_laplacian.mesh_laplacian(vertices, faces)
     best, mask, dist = _nearest_visible(vertices, heads, tails, volume)

@@ -126,3 +126,19 @@ def test_cli_rig(tmp_path, small):
     bad = subprocess.run([sys.executable, "-m", "service", "rig", str(tmp_path / "none.obj"), "-o", str(out)],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no such file" in bad.stderr
+
+
+def test_non_manifold_mesh_takes_robust_laplacian(base):
+    """A fin (a third triangle on one edge) makes the surface non-manifold: the skin still comes out."""
+    from service.rig.autorig.heat import is_manifold
+
+    vertices, faces = base
+    a, b = faces[0, 0], faces[0, 1]
+    fin_vertex = vertices[[a, b]].mean(axis=0) + [0.0, 0.0, 0.02]
+    v = np.vstack([vertices, fin_vertex])
+    f = np.vstack([faces, [[a, b, len(vertices)]]])
+    assert not is_manifold(f)
+    rigged = rig_mesh(v, f, "game_engine")
+    np.testing.assert_allclose(rigged.skin_weights.sum(axis=1), 1.0, atol=1e-9)
+    assert np.isfinite(rigged.skin_weights).all()
+    assert_valid(rigged_glb(v, f, rigged))
