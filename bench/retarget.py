@@ -35,22 +35,6 @@ def _best(fn, repeats: int) -> tuple[float, object]:
     return best, out
 
 
-def _foot_vertices(vertices: np.ndarray, rig, target, anatomy) -> list[tuple[np.ndarray, np.ndarray]]:
-    from service.body.assets import BODY_VERTEX_COUNT
-    from service.motion.skeleton import children, subtree
-
-    kids = children(target.parents)
-    joints = np.asarray(rig.skin_joints[:BODY_VERTEX_COUNT])
-    weights = np.asarray(rig.skin_weights[:BODY_VERTEX_COUNT])
-    out = []
-    for side in ("l", "r"):
-        idx = np.flatnonzero(np.isin(joints, subtree(kids, anatomy.chains[f"foot_{side}"].joints[0])).any(axis=1))
-        dense = np.zeros((len(idx), len(target.parents)))
-        np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
-        out.append((vertices[:BODY_VERTEX_COUNT][idx], dense / dense.sum(axis=1, keepdims=True)))
-    return out
-
-
 def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     from service.assembly.targets import target_from_body
     from service.motion.contact import footing, skin_points
@@ -65,7 +49,10 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     on_s, on = _best(lambda: retarget(motion, mapping, target, RetargetOptions(penetration=False)), repeats)
     off_s, off = _best(lambda: retarget(motion, mapping, target, RetargetOptions(contact=False, penetration=False)),
                        repeats)
-    feet = _foot_vertices(vertices, rig, target, mapping.target)
+    sys.path.insert(0, str(ROOT / "tests"))
+    from motion.test_contact import foot_vertices  # the contact tests' measure, so both report the same
+
+    feet = foot_vertices(vertices, rig, target, mapping.target)
     figures = {}
     for name, clip in (("contact_on", on), ("contact_off", off)):
         skinned = [skin_points(p, w, target.rest, clip.world_rotations, clip.positions) for p, w in feet]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_jobs import OPTS, VERTS, scripted_work, wait_state
+from test_jobs import OPTS, VERTS, managers, scripted_work, wait_state  # noqa: F401 (managers: a fixture)
 
 from service.jobs.admission import drain_rate
 from service.jobs.manager import JobManager, QueueFull, QuotaExceeded
@@ -29,23 +29,6 @@ def crash_once(vertices, rig, bvh, options, progress=None):
         marker.write_text("crashed once")
         os._exit(9)
     return scripted_work(vertices, rig, b"", options, progress)
-
-
-@pytest.fixture
-def managers(tmp_path):
-    made = []
-
-    def make(**kw) -> JobManager:
-        kw.setdefault("work", scripted_work)
-        kw.setdefault("workers", 1)
-        kw.setdefault("poll_s", 0.05)
-        m = JobManager(tmp_path / "data", **kw).start()
-        made.append(m)
-        return m
-
-    yield make
-    for m in made:
-        m.close()
 
 
 def submit(m: JobManager, script: str | bytes, client: str | None = None, **options):
