@@ -622,6 +622,547 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+  /rigs:
+    post:
+      tags:
+      - rigs
+      summary: Auto-rig a mesh
+      description: 'Auto-rig a humanoid mesh with one of our rigs, as a job: poll `/jobs/{job_id}`; once
+        `done`,
+
+        `rig_id` (the job id) names the rigged GLB `/rigs/{rig_id}.glb`. Meshes refused are 422
+
+        `rig-refused` problems saying why (before queuing when cheap to tell, else the failed job''s error).'
+      operationId: create_rig_rigs_post
+      requestBody:
+        content:
+          multipart/form-data:
+            schema:
+              properties:
+                file:
+                  type: string
+                  format: binary
+                  description: An OBJ, PLY or GLB humanoid mesh, any topology (at most 67108864 bytes,
+                    500k triangles).
+                rig:
+                  type: string
+                  enum:
+                  - game_engine
+                  - mixamo
+                  - cmu_mb
+                  default: game_engine
+                units:
+                  type: string
+                  enum:
+                  - m
+                  - dm
+                  - cm
+                  - mm
+                  - in
+                  description: 'Default: from the height.'
+                up:
+                  type: string
+                  enum:
+                  - +x
+                  - -x
+                  - +y
+                  - -y
+                  - +z
+                  - -z
+                  description: 'Default: detected.'
+                front:
+                  type: string
+                  enum:
+                  - +x
+                  - -x
+                  - +y
+                  - -y
+                  - +z
+                  - -z
+                  description: 'Default: detected.'
+              type: object
+              required:
+              - file
+        required: true
+      responses:
+        '202':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobResponse'
+        '200':
+          description: An identical rig is already done.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobResponse'
+        '413':
+          description: Upload over 16777216 bytes.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/payload-too-large
+                title: Request body too large
+                status: 413
+                detail: file exceeds the limit of 16777216 bytes
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: file
+                  reason: too large
+                  max: 16777216
+                  unit: bytes
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '415':
+          description: Neither JSON nor multipart/form-data.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/unsupported-media-type
+                title: Unsupported media type
+                status: 415
+                detail: request body must be application/json (with a library `clip`) or multipart/form-data
+                  (with a BVH `file`), got text/plain
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: Content-Type
+                  reason: unsupported media type
+                  allowed:
+                  - application/json
+                  - multipart/form-data
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: 'Invalid options or unknown clip (`invalid-request`, naming the field), or a BVH
+            file that cannot be read (`invalid-bvh`: `errors[0].line` is the 1-based line).'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-bvh
+                title: Invalid BVH file
+                status: 422
+                detail: 'BVH line 12: expected a number for OFFSET of ''LeftLeg'', found ''zero'''
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: file
+                  reason: 'BVH line 12: expected a number for OFFSET of ''LeftLeg'', found ''zero'''
+                  line: 12
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          description: 'This key has too many unfinished jobs (`quota-exceeded`) or the queue is full
+            (`queue-full`): retry after `Retry-After` seconds.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/quota-exceeded
+                title: Animation quota exceeded
+                status: 429
+                detail: 8 animation jobs of this client are unfinished; retry in 12 s
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: Authorization
+                  reason: quota
+                  max: 8
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '503':
+          description: The model is not loaded yet.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/not-ready
+                title: Service not ready
+                status: 503
+                detail: the body model is loading
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+  /rigs/{rig_id}.glb:
+    get:
+      tags:
+      - rigs
+      summary: A rigged mesh as GLB
+      description: The rigged mesh (immutable; `If-None-Match` -> 304). 409 while its job is unfinished.
+      operationId: get_rig_glb_rigs__rig_id__glb_get
+      parameters:
+      - name: rig_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: A rig id (`POST /rigs`).
+          title: Rig Id
+        description: A rig id (`POST /rigs`).
+      responses:
+        '200':
+          description: The auto-rigged, skinned mesh.
+          content:
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+        '304':
+          description: Not modified.
+        '404':
+          description: No such rig.
+          content:
+            application/problem+json: {}
+        '409':
+          description: Not finished yet (`animation-not-ready`, with Retry-After), or failed or cancelled
+            (`animation-unavailable`).
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-not-ready
+                title: Animation not ready
+                status: 409
+                detail: the animation is still running (42 %); poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors:
+                - field: status
+                  reason: running
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '410':
+          description: 'The result was removed by the retention policy: request the animation again.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-expired
+                title: Animation expired
+                status: 410
+                detail: the result of animation 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a was removed by the retention
+                  policy at 2025-01-08T12:00:00.000Z; request it again
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: Validation Error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/HTTPValidationError'
+              example:
+                type: /problems/invalid-request
+                title: Invalid body request
+                status: 422
+                detail: 'measurements.height: 250.0 cm is outside the valid range'
+                instance: /bodies
+                errors:
+                - field: measurements.height
+                  reason: 250.0 cm is outside the valid range
+                  min: 148.96
+                  max: 190.01
+                  unit: cm
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+  /rigs/{rig_id}/animations:
+    post:
+      tags:
+      - rigs
+      summary: Animate a rig
+      description: 'Animate an auto-rigged mesh exactly as `POST /bodies/{body_id}/animations` animates
+        a body
+
+        (the same options, library clips or BVH uploads, job and result links).'
+      operationId: create_rig_animation_rigs__rig_id__animations_post
+      parameters:
+      - name: rig_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: A rig id (`POST /rigs`).
+          title: Rig Id
+        description: A rig id (`POST /rigs`).
+      responses:
+        '202':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobResponse'
+        '200':
+          description: An identical animation is already done.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobResponse'
+        '404':
+          description: No such rig.
+          content:
+            application/problem+json: {}
+        '409':
+          description: Not finished yet (`animation-not-ready`, with Retry-After), or failed or cancelled
+            (`animation-unavailable`).
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/animation-not-ready
+                title: Animation not ready
+                status: 409
+                detail: the animation is still running (42 %); poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors:
+                - field: status
+                  reason: running
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '413':
+          description: Upload over 16777216 bytes.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/payload-too-large
+                title: Request body too large
+                status: 413
+                detail: file exceeds the limit of 16777216 bytes
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: file
+                  reason: too large
+                  max: 16777216
+                  unit: bytes
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '415':
+          description: Neither JSON nor multipart/form-data.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/unsupported-media-type
+                title: Unsupported media type
+                status: 415
+                detail: request body must be application/json (with a library `clip`) or multipart/form-data
+                  (with a BVH `file`), got text/plain
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: Content-Type
+                  reason: unsupported media type
+                  allowed:
+                  - application/json
+                  - multipart/form-data
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '422':
+          description: 'Invalid options or unknown clip (`invalid-request`, naming the field), or a BVH
+            file that cannot be read (`invalid-bvh`: `errors[0].line` is the 1-based line).'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/invalid-bvh
+                title: Invalid BVH file
+                status: 422
+                detail: 'BVH line 12: expected a number for OFFSET of ''LeftLeg'', found ''zero'''
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: file
+                  reason: 'BVH line 12: expected a number for OFFSET of ''LeftLeg'', found ''zero'''
+                  line: 12
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          description: 'This key has too many unfinished jobs (`quota-exceeded`) or the queue is full
+            (`queue-full`): retry after `Retry-After` seconds.'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/quota-exceeded
+                title: Animation quota exceeded
+                status: 429
+                detail: 8 animation jobs of this client are unfinished; retry in 12 s
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors:
+                - field: Authorization
+                  reason: quota
+                  max: 8
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '503':
+          description: The model is not loaded yet.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/not-ready
+                title: Service not ready
+                status: 503
+                detail: the body model is loading
+                instance: /bodies/0123456789abeyJtIjp7fX0/animations
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              additionalProperties: false
+              description: 'How to animate a body. Send it as JSON with a library `clip`, or as the fields
+                of a
+
+                `multipart/form-data` request whose `file` part is a BVH file.'
+              examples:
+              - clip: walk
+                format: glb
+                fps: 30
+                in_place: false
+                rig: game_engine
+              properties:
+                clip:
+                  anyOf:
+                  - type: string
+                  - type: 'null'
+                  description: Id of a library clip (`GET /clips`); not with a `file` upload.
+                  examples:
+                  - walk
+                  title: Clip
+                fps:
+                  default: 30.0
+                  description: Frame rate the clip is resampled to (frames per second).
+                  exclusiveMinimum: 0
+                  maximum: 240.0
+                  title: Fps
+                  type: number
+                start:
+                  anyOf:
+                  - minimum: 0
+                    type: number
+                  - type: 'null'
+                  description: 'First second of the clip to use (default: its start).'
+                  title: Start
+                end:
+                  anyOf:
+                  - exclusiveMinimum: 0
+                    type: number
+                  - type: 'null'
+                  description: 'Last second of the clip to use (default: its end).'
+                  title: End
+                in_place:
+                  default: false
+                  description: Remove the horizontal root motion (walk on the spot).
+                  title: In Place
+                  type: boolean
+                contact:
+                  default: auto
+                  description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
+                    the root height set from the planted feet, planted feet pinned by leg IK so they neither
+                    slide nor float) and arms are turned out of the torso and thighs where they would
+                    go through them; `off`: the source''s joint angles kept exactly, one lift for the
+                    whole clip.'
+                  enum:
+                  - auto
+                  - 'off'
+                  title: Contact
+                  type: string
+                format:
+                  default: glb
+                  description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:
+                    numpy arrays of the joint tracks.'
+                  enum:
+                  - glb
+                  - npz
+                  title: Format
+                  type: string
+                rig:
+                  anyOf:
+                  - enum:
+                    - game_engine
+                    - mixamo
+                    - cmu_mb
+                    - default
+                    type: string
+                  - type: 'null'
+                  description: 'Skeleton to animate (default: the body''s own rig).'
+                  title: Rig
+              title: AnimationRequest
+              type: object
+            examples:
+              walk:
+                summary: A library clip
+                value:
+                  clip: walk
+              options:
+                summary: All options
+                value:
+                  clip: run
+                  fps: 24
+                  start: 0.5
+                  end: 2.5
+                  in_place: true
+                  format: npz
+                  rig: mixamo
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - file
+              additionalProperties: false
+              properties:
+                file:
+                  type: string
+                  format: binary
+                  description: A BVH file (at most 16777216 bytes).
+                fps:
+                  default: 30.0
+                  description: Frame rate the clip is resampled to (frames per second).
+                  exclusiveMinimum: 0
+                  maximum: 240.0
+                  type: number
+                start:
+                  description: 'First second of the clip to use (default: its start).'
+                  minimum: 0
+                  type: number
+                end:
+                  description: 'Last second of the clip to use (default: its end).'
+                  exclusiveMinimum: 0
+                  type: number
+                in_place:
+                  default: false
+                  description: Remove the horizontal root motion (walk on the spot).
+                  type: boolean
+                contact:
+                  default: auto
+                  description: '`auto`: feet that touch the floor stay on it (contacts detected per frame,
+                    the root height set from the planted feet, planted feet pinned by leg IK so they neither
+                    slide nor float) and arms are turned out of the torso and thighs where they would
+                    go through them; `off`: the source''s joint angles kept exactly, one lift for the
+                    whole clip.'
+                  enum:
+                  - auto
+                  - 'off'
+                  type: string
+                format:
+                  default: glb
+                  description: '`glb`: the rigged body with the animation (`model/gltf-binary`); `npz`:
+                    numpy arrays of the joint tracks.'
+                  enum:
+                  - glb
+                  - npz
+                  type: string
+                rig:
+                  description: 'Skeleton to animate (default: the body''s own rig).'
+                  enum:
+                  - game_engine
+                  - mixamo
+                  - cmu_mb
+                  - default
+                  type: string
   /clips:
     get:
       tags:
@@ -1708,6 +2249,15 @@ components:
       - reason
       title: FieldError
       description: One reason a request was refused.
+    HTTPValidationError:
+      properties:
+        detail:
+          items:
+            $ref: '#/components/schemas/ValidationError'
+          type: array
+          title: Detail
+      type: object
+      title: HTTPValidationError
     JobLinks:
       properties:
         self:
@@ -1719,9 +2269,17 @@ components:
           title: Result
           description: 'The animation once `status` is `done`: `/animations/{job_id}.{format}`.'
         body:
-          type: string
+          anyOf:
+          - type: string
+          - type: 'null'
           title: Body
-          description: The animated body.
+          description: The animated body (a rig's GLB for an animation of a rig; none for a rig job).
+        animations:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Animations
+          description: 'A rig job: where to animate the rig (`POST`).'
       type: object
       required:
       - self
@@ -1784,6 +2342,13 @@ components:
           description: The finished animation (when `status` is `done`).
         links:
           $ref: '#/components/schemas/JobLinks'
+        rig_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Rig Id
+          description: 'A rig job (`POST /rigs`): the rig''s id (the job''s); an animation of a rig: that
+            rig''s id.'
       type: object
       required:
       - job_id
@@ -2136,6 +2701,32 @@ components:
       required:
       - status
       title: Status
+    ValidationError:
+      properties:
+        loc:
+          items:
+            anyOf:
+            - type: string
+            - type: integer
+          type: array
+          title: Location
+        msg:
+          type: string
+          title: Message
+        type:
+          type: string
+          title: Error Type
+        input:
+          title: Input
+        ctx:
+          type: object
+          title: Context
+      type: object
+      required:
+      - loc
+      - msg
+      - type
+      title: ValidationError
 tags:
 - name: bodies
   description: Make and fetch bodies.

@@ -69,7 +69,8 @@ def form_fields() -> dict:
 class JobLinks(BaseModel):
     self: str = Field(description="This job: `/jobs/{job_id}`.")
     result: str = Field(description="The animation once `status` is `done`: `/animations/{job_id}.{format}`.")
-    body: str = Field(description="The animated body.")
+    body: str | None = Field(description="The animated body (a rig's GLB for an animation of a rig; none for a rig job).")
+    animations: str | None = Field(None, description="A rig job: where to animate the rig (`POST`).")
 
 
 class JobResult(BaseModel):
@@ -107,6 +108,8 @@ class JobResponse(BaseModel):
     error: dict[str, Any] | None = Field(None, description="Why the job failed: an RFC 9457 problem document.")
     result: JobResult | None = Field(None, description="The finished animation (when `status` is `done`).")
     links: JobLinks
+    rig_id: str | None = Field(None, description="A rig job (`POST /rigs`): the rig's id (the job's); an "
+                                                 "animation of a rig: that rig's id.")
 
 
 class ClipInfo(BaseModel):

@@ -16,7 +16,7 @@ from service.api.openapi import install_openapi
 from service.api.problems import install_handlers
 from service.api.quotas import RateGuard
 from service.api.security import install_security
-from service.api.routers import animations, batch, bodies as body_routes, clips, operations, studio
+from service.api.routers import animations, batch, bodies as body_routes, clips, operations, rigs, studio
 from service.motion.library import ClipLibrary
 from service.jobs import JobManager, Retention
 from service.settings import Settings
@@ -70,7 +70,7 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     app.state.keys = install_security(app, settings)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     install_handlers(app)
-    for module in (studio, animations, clips, operations, body_routes, batch):  # studio's `/` before operations'
+    for module in (studio, animations, rigs, clips, operations, body_routes, batch):  # studio's `/` before operations'
         app.include_router(module.router)
     app.mount(studio.ASSETS_URL, studio.studio_assets(), name="studio-assets")
     install_openapi(app)

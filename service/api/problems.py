@@ -97,6 +97,14 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "request-timeout": ("Request timeout",
                         "The client did not send the request's headers (`BODIES_HEADER_TIMEOUT`) or body "
                         "(`BODIES_BODY_TIMEOUT`) within the server's limit; the connection is closed."),
+    "rig-refused": ("Mesh cannot be rigged",
+                    "The uploaded mesh could not be auto-rigged: unreadable, too large (file size, triangles), "
+                    "units unknown, no interior (not closed enough to tell inside from outside) or not a "
+                    "humanoid; `detail` says which."),
+    "rig-not-found": ("Rig not found", "No rig has this id. Rigs are made by `POST /rigs`."),
+    "rig-not-ready": ("Rig not ready", "The rig's job is still queued or running: poll `/jobs/{id}`."),
+    "rig-unavailable": ("Rig unavailable", "The rig's job failed or was cancelled; `/jobs/{id}` has the reason."),
+    "rig-expired": ("Rig expired", "The rig was removed by the retention policy; upload the mesh again."),
     "overloaded": ("Too many connections",
                    "The server holds as many open connections as it allows (`BODIES_MAX_CONNECTIONS`); retry "
                    "after the seconds in Retry-After."),

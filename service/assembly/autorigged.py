@@ -23,7 +23,10 @@ from service.motion.retarget import RetargetOptions, TargetSkeleton, retarget
 from service.rig.autorig import AutoRig, NoInterior, NotHumanoid, autorig
 from service.rig.autorig.specs import AUTORIG_RIGS, rig_spec
 
-__all__ = ["AUTORIG_RIGS", "rig_mesh", "rigged_mesh", "rigged_glb", "animate_rigged", "rigged_target"]
+__all__ = ["AUTORIG_RIGS", "rig_mesh", "rigged_mesh", "rigged_glb", "animate_rigged", "rigged_target", "rig_npz",
+           "load_rig_npz", "rig_work", "rigged_animation_work", "RIG_FILE"]
+
+RIG_FILE = "rig.npz"  # the input file of an animation job of a rig
 
 
 def rig_mesh(vertices: np.ndarray, faces: np.ndarray, rig: str = "game_engine") -> AutoRig:
@@ -97,3 +100,44 @@ def animate_rigged(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, bvh
     fps = options.fps if options.fps is not None else 1.0 / motion.frame_time
     return AnimationResult(data=data, media_type=media, frames=len(clip.times), fps=float(fps),
                            duration_s=float(clip.times[-1]), mapping=dict(mapping.joints))
+
+
+# ----------------------------------------------------------------------------- jobs (`service.jobs`)
+
+_RIG_ARRAYS = ("parents", "heads", "tails", "skin_joints", "skin_weights", "simple")
+
+
+def rig_npz(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig) -> bytes:
+    """An auto-rigged mesh as NPZ bytes: what a rig job stores, and what animating it reads back."""
+    buffer = io.BytesIO()
+    np.savez(buffer, vertices=np.asarray(vertices, np.float64), faces=np.asarray(faces, np.int32),
+             bones=np.asarray(rigged.bones), name=np.asarray(rigged.name), penalty=np.asarray(rigged.penalty),
+             **{k: np.asarray(getattr(rigged, k)) for k in _RIG_ARRAYS})
+    return buffer.getvalue()
+
+
+def load_rig_npz(data: bytes) -> tuple[np.ndarray, np.ndarray, AutoRig]:
+    """(vertices [V, 3], faces [F, 3], the rig) of `rig_npz` bytes."""
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        rigged = AutoRig(name=str(z["name"]), bones=tuple(str(b) for b in z["bones"]), penalty=float(z["penalty"]),
+                         timings={}, **{k: z[k] for k in _RIG_ARRAYS})
+        return z["vertices"], z["faces"].astype(np.int64), rigged
+
+
+def rig_work(vertices: np.ndarray, rig: str, clip: bytes, options: AnimationOptions, progress=None,
+             inputs=None) -> dict:
+    """A rig job: `clip` holds the faces (an `.npy`), the mesh already normalised by `load_mesh`."""
+    faces = np.load(io.BytesIO(clip), allow_pickle=False).astype(np.int64)
+    if progress is not None:
+        progress(0.05)
+    rigged = rig_mesh(vertices, faces, rig)
+    return {"data": rig_npz(vertices, faces, rigged), "media_type": NPZ_MEDIA_TYPE}
+
+
+def rigged_animation_work(vertices: np.ndarray, rig: str, clip: bytes, options: AnimationOptions, progress=None,
+                          inputs=None) -> AnimationResult:
+    """An animation job of a rig: its `RIG_FILE` (the rig job's result) in the input folder `inputs`."""
+    mesh_vertices, faces, rigged = load_rig_npz((inputs / RIG_FILE).read_bytes())
+    if rigged.name != rig:
+        raise InputRejected(f"the rig is {rigged.name}, not {rig}")
+    return animate_rigged(mesh_vertices, faces, rigged, clip, options)

@@ -102,6 +102,8 @@ def _detect_front(v: np.ndarray, up: np.ndarray) -> np.ndarray:
     # The feet separate along the lateral axis: their coordinate there is bimodal, with the smaller
     # range over standard deviation (two blobs: about 2; one foot's length, uniform: about 3.5).
     front = others[int(np.argmax(spread))]
+    if len(shins) == 0:  # nothing between 10 % and 20 % of the height (a box, a sheet): no toes to tell by
+        return front
     reach = np.percentile(feet @ front, 95) - np.percentile(shins @ front, 95)
     return front if reach >= 0 else -front
 

@@ -168,11 +168,13 @@ class JobManager:
 
     def submit(self, body_id: str, rig: str, clip: bytes | Path, options: dict,
                vertices: np.ndarray | Callable[[], np.ndarray], clip_info: dict | None = None, *,
-               client: str | None = None, clip_sha256: str | None = None) -> tuple[Job, bool]:
+               client: str | None = None, clip_sha256: str | None = None,
+               extra: dict[str, bytes] | None = None) -> tuple[Job, bool]:
         """`client`'s job for this request and whether it is new: its own queued, running or done
         one of the same content is returned as it is; another client's done result makes a new job
         done at once (results are shared by content). `clip` may be a file (a spooled upload, with
-        its `clip_sha256`); `vertices` may be a function, called only when the job must run.
+        its `clip_sha256`); `vertices` may be a function, called only when the job must run. A job of
+        another kind than an animation names it in `clip_info["kind"]`, with its `extra` input files.
         Raises QueueFull, QuotaExceeded, ManagerClosed."""
         self.start()
         self.store.init()
@@ -188,7 +190,7 @@ class JobManager:
             self._admit(con, client)
         jid = new_job_id()
         array = np.asarray(vertices() if callable(vertices) else vertices, dtype=np.float64)
-        staged: Path | None = self.store.stage_inputs(jid, clip, array)
+        staged: Path | None = self.store.stage_inputs(jid, clip, array, extra)
         try:
             with self.store.transaction() as con:
                 known = self._known(con, body_id, rig, info, opts, client, content)
@@ -341,7 +343,7 @@ class JobManager:
             return True
         tmp = self.store.partial / f"{job.id}.{job.attempts}.{uuid.uuid4().hex[:8]}.part"
         task = Task(id=job.id, owner=self.owner, db=self.store.db.url, inputs=str(inputs), rig=job.rig,
-                    options=job.options, tmp=str(tmp), limits=self.clip_limits)
+                    options=job.options, tmp=str(tmp), limits=self.clip_limits, kind=job.kind)
         try:
             slot.worker.run(task)
         except Exception as exc:  # noqa: BLE001 - e.g. no process can be forked, or the work cannot be pickled

@@ -50,7 +50,13 @@ FINISHED = (DONE, FAILED, CANCELLED)
 # the kinds of JobError.kind (problem slugs of the API's registry)
 INVALID_BVH, REFUSED, ANIMATION_ERROR = "invalid-bvh", "animation-refused", "animation-error"
 WORKER_CRASHED, TIMED_OUT, INPUT_LOST = "worker-crashed", "job-timed-out", "input-lost"
-ERROR_KINDS = (INVALID_BVH, REFUSED, ANIMATION_ERROR, WORKER_CRASHED, TIMED_OUT, INPUT_LOST)
+RIG_REFUSED = "rig-refused"  # a mesh the auto-rigger cannot rig (no interior, not a humanoid)
+ERROR_KINDS = (INVALID_BVH, REFUSED, ANIMATION_ERROR, WORKER_CRASHED, TIMED_OUT, INPUT_LOST, RIG_REFUSED)
+
+# Job kinds, kept in the job's `clip` record (`kind`; absent: an animation, as every job before them):
+# an auto-rig job (`clip.bvh` holds the faces, its result is the rig as NPZ) and an animation of a rig.
+ANIMATION, RIG, RIGGED_ANIMATION = "animation", "rig", "rigged-animation"
+JOB_KINDS = (ANIMATION, RIG, RIGGED_ANIMATION)
 
 
 class JobError(TypedDict):
@@ -124,6 +130,10 @@ class Job:
     @property
     def format(self) -> str:
         return self.options["format"]
+
+    @property
+    def kind(self) -> str:
+        return (self.clip or {}).get("kind", ANIMATION)
 
 
 _COLUMNS = ("id", "state", "progress", "body_id", "rig", "clip", "options", "created", "updated", "error",
@@ -353,9 +363,11 @@ class JobStore:
     def input_dir(self, jid: str) -> Path:
         return self.inputs / jid
 
-    def stage_inputs(self, jid: str, clip: bytes | Path, vertices: np.ndarray) -> Path:
+    def stage_inputs(self, jid: str, clip: bytes | Path, vertices: np.ndarray,
+                     extra: dict[str, bytes] | None = None) -> Path:
         """The job's inputs written to a private folder, for `place_inputs` once the job is queued
-        (a clip given as a file, an upload spooled to disk, is copied without reading it whole)."""
+        (a clip given as a file, an upload spooled to disk, is copied without reading it whole);
+        `extra` files (name -> bytes) beside them for the kinds of job that need more."""
         staged = self.inputs / f".{jid}.{uuid.uuid4().hex[:8]}"
         staged.mkdir(parents=True)
         if isinstance(clip, Path):
@@ -363,6 +375,8 @@ class JobStore:
         else:
             (staged / "clip.bvh").write_bytes(clip)
         np.save(staged / "vertices.npy", vertices)
+        for name, data in (extra or {}).items():
+            (staged / name).write_bytes(data)
         return staged
 
     def place_inputs(self, staged: Path, jid: str) -> None:
@@ -380,5 +394,5 @@ class JobStore:
 
 __all__ = ["Job", "JobError", "JobStore", "job_error", "canonical_options", "content_key", "new_job_id", "is_job_id",
            "FORMATS", "STATES", "QUEUED", "RUNNING", "DONE", "FAILED", "CANCELLED", "UNFINISHED", "FINISHED",
-           "ERROR_KINDS", "INVALID_BVH", "REFUSED", "ANIMATION_ERROR", "WORKER_CRASHED", "TIMED_OUT",
+           "ERROR_KINDS", "RIG_REFUSED", "ANIMATION", "RIG", "RIGGED_ANIMATION", "JOB_KINDS", "INVALID_BVH", "REFUSED", "ANIMATION_ERROR", "WORKER_CRASHED", "TIMED_OUT",
            "INPUT_LOST"]

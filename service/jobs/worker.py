@@ -33,12 +33,17 @@ from threadpoolctl import threadpool_limits
 from service.assembly.animate import AnimationOptions
 from service.errors import InputRejected
 from service.jobs.db import open_database
-from service.jobs.store import ANIMATION_ERROR, FORMATS, INVALID_BVH, REFUSED, JobError, job_error
+from service.jobs.store import (ANIMATION, ANIMATION_ERROR, FORMATS, INVALID_BVH, REFUSED, RIG, RIG_REFUSED,
+                                RIGGED_ANIMATION, JobError, job_error)
 from service.motion.io.bvh_read import MIB, BvhError, BvhLimits
 
 #: The BVH limits of an animation job: the API enforces them on uploads, the worker on every clip.
 CLIP_LIMITS = BvhLimits(max_bytes=16 * MIB)
 PROGRESS_EVERY_S = 0.2
+#: The work of the other kinds of job (the animation work is the manager's, swappable by tests): called
+#: as `work(vertices, rig, clip_bytes, options, progress=..., inputs=<the job's input folder>)`.
+KIND_WORK = {RIG: "service.assembly.autorigged:rig_work",
+             RIGGED_ANIMATION: "service.assembly.autorigged:rigged_animation_work"}
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,7 @@ class Task:
     options: dict
     tmp: str
     limits: BvhLimits = CLIP_LIMITS
+    kind: str = ANIMATION  # one of the store's JOB_KINDS
 
 
 @dataclass(frozen=True)
@@ -218,7 +224,9 @@ def execute_job(fn: Callable, task: Task) -> WorkDone | WorkFailed | WorkCancell
     try:
         progress.write(0.0, pid=os.getpid())
         vertices = np.load(Path(task.inputs) / "vertices.npy")
-        result = fn(vertices, task.rig, _read_clip(task), AnimationOptions(**task.options), progress=progress)
+        work, extra = (fn, {}) if task.kind == ANIMATION else (resolve_work(KIND_WORK[task.kind]),
+                                                               {"inputs": Path(task.inputs)})
+        result = work(vertices, task.rig, _read_clip(task), AnimationOptions(**task.options), progress=progress, **extra)
         progress.write()
         return _store_result(task, result)
     except JobCancelled:
@@ -226,12 +234,13 @@ def execute_job(fn: Callable, task: Task) -> WorkDone | WorkFailed | WorkCancell
     except BvhError as exc:
         return WorkFailed(bvh_error(exc))
     except InputRejected as exc:
-        return WorkFailed(job_error(REFUSED, str(exc), [{"field": "clip", "reason": f"{type(exc).__name__}: {exc}"}]))
+        kind, name = (RIG_REFUSED, "file") if task.kind == RIG else (REFUSED, "clip")
+        return WorkFailed(job_error(kind, str(exc), [{"field": name, "reason": f"{type(exc).__name__}: {exc}"}]))
     except Exception as exc:  # noqa: BLE001 - the service's own fault: a 500 for the client, the traceback logged
         return WorkFailed(job_error(ANIMATION_ERROR, f"{type(exc).__name__}: {exc}"), traceback.format_exc(limit=20))
     finally:
         progress.close()
 
 
-__all__ = ["CLIP_LIMITS", "Task", "WorkDone", "WorkFailed", "WorkCancelled", "InitFailed", "JobCancelled",
+__all__ = ["CLIP_LIMITS", "KIND_WORK", "Task", "WorkDone", "WorkFailed", "WorkCancelled", "InitFailed", "JobCancelled",
            "resolve_work", "init_worker", "serve", "execute_job", "bvh_error"]

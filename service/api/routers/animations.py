@@ -47,9 +47,10 @@ from service.api.http import IMMUTABLE, JSON, MULTIPART, etag_matches
 from service.api.problems import PROBLEM_TYPES, ProblemError, problem_type
 from service.api.quotas import client_of
 from service.assembly.animate import MAX_NPZ_FRAMES
+from service.assembly.mesh_input import MAX_FILE_BYTES
 from service.jobs.manager import JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull, QuotaExceeded
-from service.jobs.store import (CANCELLED, DONE, FAILED, FORMATS, INVALID_BVH, QUEUED, REFUSED, RUNNING, TIMED_OUT,
-                                Job, canonical_options)
+from service.jobs.store import (CANCELLED, DONE, FAILED, FORMATS, INVALID_BVH, QUEUED, REFUSED, RIG,
+                                RIG_REFUSED, RIGGED_ANIMATION, RUNNING, TIMED_OUT, Job, canonical_options)
 from service.jobs.worker import CLIP_LIMITS, bvh_error
 from service.motion.anatomy import MatchError, analyse_skeleton
 from service.motion.io.bvh_check import check_bvh_file
@@ -58,20 +59,25 @@ from service.motion.ops import rest_end_sites, rest_positions
 from service.motion.library import CLIP_ID, ClipLibrary
 from service.motion.skeleton import Motion
 
-UPLOAD_PATH = re.compile(r"/bodies/[^/]+/animations")
+UPLOAD_PATH = re.compile(r"/bodies/[^/]+/animations|/rigs/[^/]+/animations")
+MESH_PATH = "/rigs"  # mesh uploads (`routers.rigs`): up to MESH_UPLOAD_BYTES
 POLL_AFTER_S = "1"
-ERROR_STATUS = {INVALID_BVH: 422, REFUSED: 422, TIMED_OUT: 504}  # any other kind of job error: 500
+ERROR_STATUS = {INVALID_BVH: 422, REFUSED: 422, RIG_REFUSED: 422, TIMED_OUT: 504}  # any other kind of job error: 500
+MESH_UPLOAD_BYTES = MAX_FILE_BYTES + 64 * 1024  # the mesh file and the form around it
 _LIBC = ctypes.CDLL(ctypes.util.find_library("c")) if sys.platform.startswith("linux") else None
 _durations: dict[str, float] = {}  # library clip content hash -> duration (s); content never changes
 
 
 def is_upload(method: str, path: str) -> bool:
-    """Requests whose body may be up to MAX_UPLOAD_BYTES (instead of the API's JSON limit)."""
-    return method == "POST" and UPLOAD_PATH.fullmatch(path) is not None
+    """Requests whose body may be up to MAX_UPLOAD_BYTES, or MESH_UPLOAD_BYTES for a mesh (instead of
+    the API's JSON limit)."""
+    return method == "POST" and (path == MESH_PATH or UPLOAD_PATH.fullmatch(path) is not None)
 
 
 def request_body_limit(method: str, path: str, default: int) -> int:
-    return MAX_UPLOAD_BYTES if is_upload(method, path) else default
+    if not is_upload(method, path):
+        return default
+    return MESH_UPLOAD_BYTES if path == MESH_PATH else MAX_UPLOAD_BYTES
 
 
 async def started_jobs(jobs: Annotated[JobManager, Depends(get_jobs)]) -> JobManager:
@@ -118,10 +124,21 @@ def job_json(job: Job) -> dict:
         meta = job.meta or {}
         result = {"media_type": job.media_type, "bytes": meta.get("bytes"), "frames": meta.get("frames"),
                   "fps": meta.get("fps"), "duration_s": meta.get("duration_s"), "etag": _etag(job)}
+    links = {"self": f"/jobs/{job.id}", "result": result_link(job), "body": f"/bodies/{job.body_id}"}
+    extra = {}
+    if job.kind == RIG:  # an auto-rig job: its id is the rig's, its result the rigged GLB
+        links = {"self": f"/jobs/{job.id}", "result": f"/rigs/{job.id}.glb", "body": None,
+                 "animations": f"/rigs/{job.id}/animations"}
+        extra = {"rig_id": job.id}
+        if result is not None:
+            result = {**result, "media_type": FORMATS["glb"], "bytes": None}  # the GLB is written when served
+    elif job.kind == RIGGED_ANIMATION:
+        links["body"] = f"/rigs/{job.clip.get('rig_id')}.glb"
+        extra = {"rig_id": job.clip.get("rig_id")}
     return {"job_id": job.id, "status": job.state, "progress": round(float(job.progress), 4),
             "created": _iso(job.created), "updated": _iso(job.updated), "body_id": job.body_id, "rig": job.rig,
             "clip": job.clip, "options": job.options, "error": error_problem(job), "result": result,
-            "links": {"self": f"/jobs/{job.id}", "result": result_link(job), "body": f"/bodies/{job.body_id}"}}
+            "links": links, **extra}
 
 
 def _job_response(job: Job, status: int = 200, headers: dict[str, str] | None = None) -> Response:
@@ -232,8 +249,13 @@ def prepare(bodies: BodyService, jobs: JobManager, library: ClipLibrary, body_id
         _body, weights = bodies.body(canon)
         return bodies.require_model().decode(weights)
 
+    return submit_job(jobs, body_id, rig, clip, opts, vertices, info, client=client, clip_sha256=sha256)
+
+
+def submit_job(jobs: JobManager, *args: Any, **kwargs: Any) -> tuple[Job, bool]:
+    """`JobManager.submit`, its refusals as problems (503 shutting down, 429 quota or queue full)."""
     try:
-        return jobs.submit(body_id, rig, clip, opts, vertices, info, client=client, clip_sha256=sha256)
+        return jobs.submit(*args, **kwargs)
     except ManagerClosed:
         raise ProblemError(503, "not-ready", "the server is shutting down", headers={"Retry-After": "2"}) from None
     except QuotaExceeded as exc:
@@ -386,4 +408,4 @@ def get_animation_npz(request: Request, jobs: Jobs, anim_id: str = id_param()):
     return send_result(request, jobs, anim_id, "npz")
 
 
-__all__ = ["router", "request_body_limit", "is_upload", "job_json", "error_problem", "ERROR_STATUS"]
+__all__ = ["router", "request_body_limit", "is_upload", "submit_job", "MESH_UPLOAD_BYTES", "job_json", "error_problem", "ERROR_STATUS"]
