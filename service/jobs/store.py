@@ -50,8 +50,8 @@ FINISHED = (DONE, FAILED, CANCELLED)
 # the kinds of JobError.kind (problem slugs of the API's registry)
 INVALID_BVH, REFUSED, ANIMATION_ERROR = "invalid-bvh", "animation-refused", "animation-error"
 WORKER_CRASHED, TIMED_OUT, INPUT_LOST = "worker-crashed", "job-timed-out", "input-lost"
-RIG_REFUSED = "rig-refused"  # a mesh the auto-rigger cannot rig (no interior, not a humanoid)
-ERROR_KINDS = (INVALID_BVH, REFUSED, ANIMATION_ERROR, WORKER_CRASHED, TIMED_OUT, INPUT_LOST, RIG_REFUSED)
+ERROR_KINDS = (INVALID_BVH, REFUSED, ANIMATION_ERROR, WORKER_CRASHED, TIMED_OUT, INPUT_LOST)
+RIG_REFUSED = "rig-refused"  # the one kind of its own of a rig job: a mesh the auto-rigger cannot rig
 
 # Job kinds, kept in the job's `clip` record (`kind`; absent: an animation, as every job before them):
 # an auto-rig job (`clip.bvh` holds the faces, its result is the rig as NPZ) and an animation of a rig.
