@@ -812,39 +812,49 @@ paths:
         '304':
           description: Not modified.
         '404':
-          description: No such rig.
-          content:
-            application/problem+json: {}
-        '409':
-          description: Not finished yet (`animation-not-ready`, with Retry-After), or failed or cancelled
-            (`animation-unavailable`).
+          description: No rig has this id (or it is another key's).
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
               example:
-                type: /problems/animation-not-ready
-                title: Animation not ready
+                type: /problems/rig-not-found
+                title: Rig not found
+                status: 404
+                detail: no rig 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /rigs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '409':
+          description: Its job is not finished (`rig-not-ready`, with Retry-After), or it failed or was
+            cancelled (`rig-unavailable`).
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/rig-not-ready
+                title: Rig not ready
                 status: 409
-                detail: the animation is still running (42 %); poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
-                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                detail: the rig is still running; poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /rigs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
                 errors:
                 - field: status
                   reason: running
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '410':
-          description: 'The result was removed by the retention policy: request the animation again.'
+          description: The rig was removed by the retention policy.
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
               example:
-                type: /problems/animation-expired
-                title: Animation expired
+                type: /problems/rig-expired
+                title: Rig expired
                 status: 410
-                detail: the result of animation 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a was removed by the retention
-                  policy at 2025-01-08T12:00:00.000Z; request it again
-                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                detail: rig 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a was removed by the retention policy; upload
+                  the mesh again
+                instance: /rigs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '422':
@@ -899,25 +909,50 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobResponse'
         '404':
-          description: No such rig.
-          content:
-            application/problem+json: {}
-        '409':
-          description: Not finished yet (`animation-not-ready`, with Retry-After), or failed or cancelled
-            (`animation-unavailable`).
+          description: No rig has this id (or it is another key's).
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
               example:
-                type: /problems/animation-not-ready
-                title: Animation not ready
+                type: /problems/rig-not-found
+                title: Rig not found
+                status: 404
+                detail: no rig 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /rigs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '409':
+          description: Its job is not finished (`rig-not-ready`, with Retry-After), or it failed or was
+            cancelled (`rig-unavailable`).
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/rig-not-ready
+                title: Rig not ready
                 status: 409
-                detail: the animation is still running (42 %); poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
-                instance: /animations/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                detail: the rig is still running; poll /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
+                instance: /rigs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
                 errors:
                 - field: status
                   reason: running
+                request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '410':
+          description: The rig was removed by the retention policy.
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+              example:
+                type: /problems/rig-expired
+                title: Rig expired
+                status: 410
+                detail: rig 3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a was removed by the retention policy; upload
+                  the mesh again
+                instance: /rigs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a.glb
+                errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '413':
           description: Upload over 16777216 bytes.

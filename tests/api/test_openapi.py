@@ -54,7 +54,8 @@ def test_every_route_documented_with_examples(served):
     paths = served["paths"]
     assert set(paths) == {"/healthz", "/readyz", "/metrics", "/model", "/bodies", "/bodies:batch", "/bodies/{body_id}",
                           "/bodies/{body_id}.glb", "/bodies/{body_id}/animations", "/jobs/{job_id}",
-                          "/animations/{anim_id}.glb", "/animations/{anim_id}.npz", "/clips", "/clips/{clip_id}.bvh"}
+                          "/animations/{anim_id}.glb", "/animations/{anim_id}.npz", "/clips", "/clips/{clip_id}.bvh",
+                          "/rigs", "/rigs/{rig_id}.glb", "/rigs/{rig_id}/animations"}
     schemas = served["components"]["schemas"]
 
     def has_example(content: dict) -> bool:

@@ -27,7 +27,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from service.api.animation_requests import Upload, invalid, parse_request
-from service.api.animation_schemas import DOCS, AnimationRequest, JobResponse
+from service.api.animation_schemas import DOCS, EXAMPLE_JOB, AnimationRequest, JobResponse, _problem_doc
 from service.api.deps import Library
 from service.api.http import IMMUTABLE, MULTIPART, etag_matches
 from service.api.problems import ProblemError
@@ -155,14 +155,20 @@ def _rig_glb(path: Path) -> bytes:
                                                                     "penalty": round(rigged.penalty, 4)}})
 
 
-RESULT_404 = {"description": "No such rig.", "content": {"application/problem+json": {}}}
+RIG_URL = f"/rigs/{EXAMPLE_JOB}.glb"
+RESULT_404 = _problem_doc(404, "rig-not-found", "No rig has this id (or it is another key's).",
+                          f"no rig {EXAMPLE_JOB}", RIG_URL)
+RIG_409 = _problem_doc(409, "rig-not-ready", "Its job is not finished (`rig-not-ready`, with Retry-After), or it "
+                       "failed or was cancelled (`rig-unavailable`).", f"the rig is still running; poll /jobs/"
+                       f"{EXAMPLE_JOB}", RIG_URL, [{"field": "status", "reason": "running"}])
+RIG_410 = _problem_doc(410, "rig-expired", "The rig was removed by the retention policy.",
+                       f"rig {EXAMPLE_JOB} was removed by the retention policy; upload the mesh again", RIG_URL)
 
 
 @router.get("/rigs/{rig_id}.glb", summary="A rigged mesh as GLB", response_class=Response,
             responses={200: {"description": "The auto-rigged, skinned mesh.",
                              "content": {FORMATS["glb"]: {"schema": {"type": "string", "format": "binary"}}}},
-                       304: {"description": "Not modified."}, 404: RESULT_404, 409: DOCS["anim409"],
-                       410: DOCS["anim410"]})
+                       304: {"description": "Not modified."}, 404: RESULT_404, 409: RIG_409, 410: RIG_410})
 async def get_rig_glb(request: Request, jobs: Jobs, rig_id: str = PathParam(description="A rig id (`POST /rigs`).")):
     """The rigged mesh (immutable; `If-None-Match` -> 304). 409 while its job is unfinished."""
     job = finished_rig(request, jobs, rig_id)
@@ -203,7 +209,7 @@ def _submit_animation(jobs: JobManager, library: ClipLibrary, rig_id: str, reque
 @router.post("/rigs/{rig_id}/animations", summary="Animate a rig", status_code=202, response_model=JobResponse,
              openapi_extra={"requestBody": REQUEST_BODY},
              responses={200: {"description": "An identical animation is already done.", "model": JobResponse},
-                        404: RESULT_404, 409: DOCS["anim409"], 413: DOCS["413"], 415: DOCS["415"],
+                        404: RESULT_404, 409: RIG_409, 410: RIG_410, 413: DOCS["413"], 415: DOCS["415"],
                         422: DOCS["422"], 429: DOCS["429quota"], 503: DOCS["503"]})
 async def create_rig_animation(request: Request, jobs: Jobs, library: Library,
                                rig_id: str = PathParam(description="A rig id (`POST /rigs`).")):
