@@ -12,9 +12,9 @@ here is linear in the weights up to the normals, so `ShapeGlb` precomputes, once
   original vertex: normals stay smooth across seams, as in `body_mesh`);
 * the joint heads as an affine map of the weights ([K, J, 3]).
 
-Measured on this 2-core machine (one thread, default model): 0.8 ms per GLB from weights against
-1.4 ms for `decode_f32` + `body_glb`. Tests check both paths give the same GLB within float32
-rounding.
+Measured on this 2-core machine (one thread, default model, best of repeats): 1.0 ms per GLB from
+weights against 1.2-1.4 ms for `decode_f32` + `body_glb`. Tests check both paths give the same GLB
+within float32 rounding.
 """
 
 from __future__ import annotations
