@@ -17,7 +17,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends make nodejs npm
 WORKDIR /app
 ENV BODIES_CACHE=/app/.cache/semantic-bodies PIP_DISABLE_PIP_VERSION_CHECK=1
 COPY pyproject.toml ./
-# The dependencies: the trainer's venv (main + train extras) and the runtime venv (main only).
+# The dependencies: the trainer's venv (main + train extras) and the runtime venv (main only, without
+# test suites, C/Cython sources, headers, type stubs, and onnxruntime's model-conversion tooling:
+# nothing a running server reads; 20 MB of the 600 MB budget).
 RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA"; fi \
     && python3 -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
 open('/tmp/main.txt', 'w').write('\n'.join(p['dependencies'])); \
@@ -25,7 +27,11 @@ open('/tmp/train.txt', 'w').write('\n'.join(p['optional-dependencies']['train'])
     && python3 -m venv .venv && .venv/bin/pip install -q -r /tmp/main.txt -r /tmp/train.txt \
     && python3 -m venv /opt/runtime && /opt/runtime/bin/pip install -q --no-compile -r /tmp/main.txt \
     && /opt/runtime/bin/pip uninstall -y -q pip setuptools \
-    && find /opt/runtime -depth -name tests -path '*site-packages/*' -exec rm -rf {} +
+    && find /opt/runtime -depth -name tests -path '*site-packages/*' -exec rm -rf {} + \
+    && find /opt/runtime/lib -path '*site-packages/*' \( -name '*.pyx' -o -name '*.pxd' -o -name '*.pyi' \
+       -o -name '*.c' -o -name '*.cpp' -o -name '*.h' -o -name '*.hpp' \) -delete \
+    && rm -rf /opt/runtime/lib/python3*/site-packages/onnxruntime/transformers \
+       /opt/runtime/lib/python3*/site-packages/onnxruntime/quantization /opt/runtime/lib/python3*/site-packages/onnxruntime/tools
 COPY package.json package-lock.json ./
 RUN if [ -n "$HOST_CA" ]; then export NODE_EXTRA_CA_CERTS="$HOST_CA"; fi \
     && npm install --no-audit --no-fund --silent && touch node_modules/.installed
