@@ -106,7 +106,9 @@ def test_retry_after_is_within_a_factor_2_of_the_truth(managers):
     warm = [submit(m, f"sleep=1;w{i}", client=f"warm{i}")[0] for i in range(3)]
     for job in warm:
         m.wait(job.id, timeout=30)
-    for i in range(3):
+    first = submit(m, "sleep=1;b0", client="bob0")[0]
+    wait_state(m, first.id, RUNNING)  # taken by the worker: it no longer counts against the queue
+    for i in (1, 2):
         submit(m, f"sleep=1;b{i}", client=f"bob{i}")  # 1 running, 2 queued
     submit(m, "sleep=1;a0", client="alice")
     with pytest.raises(QueueFull) as full:
