@@ -32,6 +32,7 @@ import re
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
+from collections.abc import Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path as PathParam, Request
@@ -301,10 +302,18 @@ async def create_animation(request: Request, bodies: Bodies, jobs: Jobs, library
     """Animate the body with a library clip (JSON) or an uploaded BVH file (multipart `file`, the
     options as form fields). Answers `202` with the job and a `Location` to poll; the BVH is
     validated first (422 with the line). Identical requests share one job and result."""
+    return await animation_job_response(request, jobs, lambda options, upload: prepare(
+        bodies, jobs, library, body_id, options, upload, client_of(request.scope))[0])
+
+
+async def animation_job_response(request: Request, jobs: JobManager,
+                                 submit: Callable[[AnimationRequest, Upload | None], Job]) -> Response:
+    """Parse an animation request (JSON, or multipart with a spooled upload), `submit` it in the
+    thread pool, drop the spooled upload, and answer the job (202, or 200 when already done). Shared
+    by the body and the rig animation routes."""
     options, upload = await parse_request(request, jobs.store.uploads)
     try:
-        job, _created = await run_in_threadpool(prepare, bodies, jobs, library, body_id, options, upload,
-                                                client_of(request.scope))
+        job = await run_in_threadpool(submit, options, upload)
     finally:
         if upload is not None:
             upload.path.unlink(missing_ok=True)

@@ -26,15 +26,15 @@ from fastapi import APIRouter, Path as PathParam, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.api.animation_requests import Upload, invalid, parse_request
+from service.api.animation_requests import Upload, invalid
 from service.api.animation_schemas import DOCS, EXAMPLE_JOB, AnimationRequest, JobResponse, _problem_doc
 from service.api.deps import Library
 from service.api.http import IMMUTABLE, MULTIPART, etag_matches
 from service.api.problems import ProblemError
 from service.api.quotas import client_of
 from service.api.routers.animations import (MESH_UPLOAD_BYTES, POLL_AFTER_S, REQUEST_BODY, Jobs, _iso, _job_response,
-                                            _library_clip, check_range, check_upload, clip_duration, release_memory,
-                                            submit_job, visible_job)
+                                            _library_clip, animation_job_response, check_range, check_upload,
+                                            clip_duration, release_memory, submit_job, visible_job)
 from service.assembly.autorigged import AUTORIG_RIGS, RIG_FILE, load_rig_npz, rigged_glb
 from service.assembly.mesh_input import AXES, MAX_FILE_BYTES, MESH_FORMATS, UNITS, LoadedMesh, load_mesh
 from service.errors import InputRejected
@@ -215,15 +215,8 @@ async def create_rig_animation(request: Request, jobs: Jobs, library: Library,
                                rig_id: str = PathParam(description="A rig id (`POST /rigs`).")):
     """Animate an auto-rigged mesh exactly as `POST /bodies/{body_id}/animations` animates a body
     (the same options, library clips or BVH uploads, job and result links)."""
-    options, upload = await parse_request(request, jobs.store.uploads)
-    try:
-        job = await run_in_threadpool(_submit_animation, jobs, library, rig_id, request, options, upload)
-    finally:
-        if upload is not None:
-            upload.path.unlink(missing_ok=True)
-            release_memory()
-    return _job_response(job, 200 if job.state == DONE else 202,
-                         {"Location": f"/jobs/{job.id}", "Cache-Control": "no-store"})
+    return await animation_job_response(request, jobs, lambda options, upload: _submit_animation(
+        jobs, library, rig_id, request, options, upload))
 
 
 __all__ = ["router", "finished_rig", "MESH_UPLOAD_BYTES"]
