@@ -6,9 +6,11 @@ The model loads once per process, in the background (`/readyz` says when)."""
 from __future__ import annotations
 
 from contextlib import asynccontextmanager
+from functools import partial
 
 from fastapi import FastAPI
 
+from service.api import fast_bodies
 from service.api.body_service import BodyService
 from service.api.logs import configure_logging
 from service.api.middleware import BodyGuard, RequestContext
@@ -52,8 +54,9 @@ def job_manager(settings: Settings) -> JobManager:
 
 
 def create_app(settings: Settings | None = None, *, bodies: BodyService | None = None,
-               jobs: JobManager | None = None, library: ClipLibrary | None = None) -> FastAPI:
-    """The API app; what is not given is built from `settings` (default: `Settings()`, the environment)."""
+               jobs: JobManager | None = None, library: ClipLibrary | None = None, fast_path: bool = True) -> FastAPI:
+    """The API app; what is not given is built from `settings` (default: `Settings()`, the environment).
+    `fast_path=False` leaves every `POST /bodies` to its route (tests compare the two)."""
     configure_logging()
     settings = settings if settings is not None else Settings()
     app = FastAPI(title="Semantic Bodies", version=API_VERSION, description=DESCRIPTION, openapi_tags=TAGS,
@@ -65,7 +68,8 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     app.state.jobs = jobs if jobs is not None else job_manager(settings)
     app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)
     # Outermost last: request context > CORS > key guard > rate quota > body guard > routes.
-    app.add_middleware(BodyGuard, body_timeout=settings.body_timeout)
+    fast = partial(fast_bodies.answer, app.state.bodies) if fast_path else None
+    app.add_middleware(BodyGuard, body_timeout=settings.body_timeout, fast=fast)
     app.add_middleware(RateGuard, rate=settings.quota_rate)
     app.state.keys = install_security(app, settings)
     app.add_middleware(RequestContext, metrics=app.state.metrics)

@@ -5,7 +5,8 @@ and problem+json 500s for unexpected errors (logged with the traceback).
 
 `BodyGuard` (innermost, after the key check and the quotas, so a refused client sends no body
 into memory): the body limit (413) and the body read timeout (408), and the `POST /bodies`
-content checks (415, undecodable JSON) before routing. JSON bodies (64 KiB at most) are buffered;
+content checks (415, undecodable JSON) before routing; a well-formed `POST /bodies` is answered
+there by the app's fast path (`service.api.fast_bodies`) without routing. JSON bodies (64 KiB at most) are buffered;
 uploads are not: they stream through to the route, counted and timed chunk by chunk."""
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import json
 import re
 import time
 import uuid
+from collections.abc import Callable
 
 from starlette.datastructures import Headers, MutableHeaders
 from starlette.responses import Response
@@ -26,6 +28,8 @@ from service.api.metrics import Metrics
 from service.api.problems import ProblemError, problem_response
 
 REQUEST_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
+FAST_PATH = "/bodies"
+FastAnswer = Callable[[dict, bytes, Headers], "Response | None"]  # (scope, body, headers) -> answer or None
 BODY_METHODS = ("POST", "PUT", "PATCH")
 
 
@@ -146,8 +150,10 @@ def _streaming(receive, limit: int, deadline: float, timeout: float):
     return guarded
 
 
-async def checked_body(scope, receive, headers: Headers, request_id: str, timeout: float):
-    """A `receive` replaying the buffered body (streaming an upload), or the 408/413/415/422 problem."""
+async def checked_body(scope, receive, headers: Headers, request_id: str, timeout: float,
+                       fast: FastAnswer | None = None):
+    """A `receive` replaying the buffered body (streaming an upload), or the 408/413/415/422 problem,
+    or `fast`'s answer of a `POST /bodies` (when it gives one: see `service.api.fast_bodies`)."""
     method, path = scope.get("method", "GET"), scope.get("path", "")
     if method not in BODY_METHODS:
         return receive
@@ -169,6 +175,10 @@ async def checked_body(scope, receive, headers: Headers, request_id: str, timeou
         return _too_slow(path, request_id, timeout)
     if body is None:
         return receive  # disconnected: let the app see it
+    if fast is not None and path == FAST_PATH and body:
+        answer = fast(scope, body, headers)
+        if answer is not None:
+            return answer
     problem = _json_body_problem(body, headers, path, request_id) if post_body and body else None
     return problem or _replaying(body, receive)
 
@@ -232,14 +242,14 @@ class RequestContext:
 class BodyGuard:
     """Pure ASGI middleware: the request body's limits (see the module docstring)."""
 
-    def __init__(self, app, body_timeout: float):
-        self.app, self.body_timeout = app, body_timeout
+    def __init__(self, app, body_timeout: float, fast: FastAnswer | None = None):
+        self.app, self.body_timeout, self.fast = app, body_timeout, fast
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or scope.get("method") not in BODY_METHODS:
             return await self.app(scope, receive, send)
         replay = await checked_body(scope, receive, Headers(scope=scope), scope.get("request_id", ""),
-                                    self.body_timeout)
+                                    self.body_timeout, self.fast)
         if isinstance(replay, Response):
             return await replay(scope, receive, send)
         await self.app(scope, replay, send)

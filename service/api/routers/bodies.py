@@ -115,7 +115,12 @@ async def create_body(request: Request, bodies: Bodies,
                 spec: Annotated[BodyRequest, Body(openapi_examples=POST_EXAMPLES)]):
     """Make a body from any subset of measurements (cm, kg). Answers `201` with the body JSON and a
     `Location`, or with `Accept: model/gltf-binary`, `200` with the GLB itself."""
-    media = _media(request, OUTPUT_FORMATS)
+    return created_body(bodies, spec, _media(request, OUTPUT_FORMATS))
+
+
+def created_body(bodies: BodyService, spec: BodyRequest, media: str) -> Response:
+    """The answer of `POST /bodies` for a valid request in `media` (JSON: 201; GLB: 200); shared by
+    the route and its pre-routing fast path (`service.api.fast_bodies`). ProblemError when refused."""
     canon = bodies.canonical(spec.measurements, spec.rig, spec.solver, spec.strict, spec.sex, spec.age)
     if media == GLB:
         data, etag, body = bodies.glb(canon, spec.rig)
