@@ -22,6 +22,7 @@ from service.body.prior import Prior
 from service.body.reduced import ReducedMeasurements
 
 TOLERANCE = {"cm": 0.2, "kg": 0.1}  # a target is "met" within 2 mm (0.1 kg for weight)
+CHEAP_GRADIENTS = ("vertical", "mass")  # measurement kinds whose Jacobian rows cost about what their values do
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,7 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
     tol / 1000 or its step vanishes."""
     prior = plausible.prior
     active = np.arange(len(u))
+    cheap = all(reduced.ms[n].kind in CHEAP_GRADIENTS for n in names)
     m, jac = reduced.evaluate_batch(means + _colour(prior, u), names)
     for _ in range(max_iter):
         r = t[active] - m
@@ -109,14 +111,16 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
         active = active[moving]
         if not len(active):
             return
-        # Converged steps end on a check, not a step: the values alone (no gradient) decide it.
+        # Converged steps end on a check, not a step: the values alone decide it. Where gradients
+        # cost about what values do (heights and mass: no hull), the check evaluates both at once
+        # and the next step reuses them (one evaluation per step instead of two; same values).
         w = means[active] + _colour(prior, u[active])
-        m, _ = reduced.evaluate_batch(w, names, grad=False)
+        m, jac = reduced.evaluate_batch(w, names, grad=cheap)
         left = ~np.all(np.abs(t[active] - m) < tol * 1e-3, axis=1)
         active = active[left]
         if not len(active):
             return
-        m, jac = reduced.evaluate_batch(w[left], names)
+        m, jac = (m[left], jac[left]) if cheap else reduced.evaluate_batch(w[left], names)
 
 
 def _whiten(prior: Prior, centred: np.ndarray) -> np.ndarray:
