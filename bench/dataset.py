@@ -59,23 +59,33 @@ def _bytes_per_output(shard: Path, samples: int) -> dict[str, float]:
 
 
 def _single_core(plan, shards: list[int], out: Path) -> dict:
-    """Frames/s of shards computed in this process (one BLAS thread), after a warm-up shard."""
+    """Frames/s of shards computed in this process on one CPU (affinity; one BLAS thread; llvmpipe
+    rasterising on the calling thread, the Rasterizer's default), after a warm-up shard. Wall
+    rates and CPU-time rates (frames per second of this process' CPU time: on the shared machine
+    the wall clock also counts other jobs' time slices on that CPU)."""
     from service.datasets.worker import compute_shard
 
     out.mkdir(parents=True, exist_ok=True)
-    compute_shard(plan, shards[0], str(out))  # loads the model, clips, GL context
-    rates, stages = [], defaultdict(float)
-    frames = 0
-    for k in shards[1:]:
-        start = time.perf_counter()
-        record = compute_shard(plan, k, str(out))
-        rates.append(record["samples"] / (time.perf_counter() - start))
-        frames += record["samples"]
-        for stage, seconds in record["timings"].items():
-            stages[stage] += seconds
+    cpus = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(cpus)})
+    try:
+        compute_shard(plan, shards[0], str(out))  # loads the model, clips, GL context
+        rates, cpu_rates, stages = [], [], defaultdict(float)
+        frames = 0
+        for k in shards[1:]:
+            start, cpu = time.perf_counter(), time.process_time()
+            record = compute_shard(plan, k, str(out))
+            rates.append(record["samples"] / (time.perf_counter() - start))
+            cpu_rates.append(record["samples"] / (time.process_time() - cpu))
+            frames += record["samples"]
+            for stage, seconds in record["timings"].items():
+                stages[stage] += seconds
+    finally:
+        os.sched_setaffinity(0, cpus)
     name = plan.shard_name(shards[-1])
     return {"frames_per_s_per_core": round(float(np.median(rates)), 1), "best_frames_per_s_per_core": round(max(rates), 1),
             "runs": [round(r, 1) for r in rates],
+            "cpu_frames_per_s_per_core": round(float(np.median(cpu_rates)), 1), "cpu_runs": [round(r, 1) for r in cpu_rates],
             "ms_per_frame": {s: round(v * 1e3 / frames, 4) for s, v in stages.items()},
             "bytes_per_frame": _bytes_per_output(out / name, record["samples"])}
 
@@ -168,7 +178,8 @@ def run(model_path: str, mocap_dir: Path = MOCAP) -> dict:
 
         with threadpool_limits(1):
             geometry = _single_core(plan_for("geometry", 6), list(range(6)), work / "single")
-            renders = _single_core(plan_for("renders", 2, GEOMETRY + RENDERS, window=60, shard=30), [0, 1, 2], work / "single")
+            renders = _single_core(plan_for("renders", 4, GEOMETRY + RENDERS, window=60, shard=30), list(range(8)),
+                                   work / "single")
         result = {"spec": "4 cameras, 320 x 240, CMU clips, windows of 240 frames at 30 fps", "geometry": geometry,
                   "with_renders": renders, "scaling": _scaling(plan_for, work)}
         big = plan_for("memory", 42)  # 10,080 frames

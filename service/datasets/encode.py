@@ -2,19 +2,22 @@
 
 Each is deterministic (no timestamps, fixed compression settings, sorted keys) so that the same
 sample always gives the same bytes, which is what makes shards comparable across executors.
-PNG is written here (filter 0 rows + zlib, ~20 lines) rather than through Pillow: Pillow is not a
-dependency of the service, and this encoder is byte-stable across library versions.
+PNG is written here (one filter for every row + zlib, ~20 lines) rather than through Pillow: Pillow
+is not a dependency of the service, and this encoder is byte-stable across library versions.
 """
 
 from __future__ import annotations
 
-import json
 import struct
 import zlib
 
 import numpy as np
+import orjson
 
 PNG_LEVEL = 1  # zlib level: 40 % faster than level 3 on these images (mostly background), 2-10 % larger
+#: zlib's run-length strategy: on part labels and depth it is 20-30 % faster than the default and
+#: as small or smaller (labels are runs; depth is runs after the Up filter); shaded RGB doubles.
+RLE = zlib.Z_RLE
 _DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, the zip format's earliest date
 
 
@@ -22,20 +25,30 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
-def png(image: np.ndarray) -> bytes:
-    """A PNG of a [H, W] uint8 / uint16 (grey) or [H, W, 3] uint8 (RGB) image."""
+def png(image: np.ndarray, up: bool = False, strategy: int = zlib.Z_DEFAULT_STRATEGY) -> bytes:
+    """A PNG of a [H, W] uint8 / uint16 (grey) or [H, W, 3] uint8 (RGB) image, every row with
+    filter None or, with `up`, Up (the byte difference from the row above: smooth depth becomes
+    small numbers, a third smaller compressed at the same speed)."""
     image = np.asarray(image)
     if image.dtype == np.uint16:
-        depth, colour, rows = 16, 0, image.astype(">u2")
+        depth, colour, source = 16, 0, image.astype(">u2").view(np.uint8)
     elif image.dtype == np.uint8:
-        depth, colour, rows = 8, 2 if image.ndim == 3 else 0, image
+        depth, colour, source = 8, 2 if image.ndim == 3 else 0, image
     else:
         raise ValueError(f"PNG of {image.dtype} is not supported")
     h, w = image.shape[:2]
-    raw = np.zeros((h, rows[0].nbytes + 1), dtype=np.uint8)  # filter byte 0 (None) per row
-    raw[:, 1:] = np.ascontiguousarray(rows).view(np.uint8).reshape(h, -1)
+    source = source.reshape(h, w, -1)  # bytes of each pixel (a view, strided or not)
+    raw = np.empty((h, w * source.shape[2] + 1), dtype=np.uint8)
+    pixels = raw[:, 1:].reshape(source.shape)
+    raw[:, 0] = 2 if up else 0
+    if up:
+        pixels[0] = source[0]
+        np.subtract(source[1:], source[:-1], out=pixels[1:])
+    else:
+        pixels[...] = source
     header = struct.pack(">IIBBBBB", w, h, depth, colour, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(raw.tobytes(), PNG_LEVEL))
+    packer = zlib.compressobj(PNG_LEVEL, zlib.DEFLATED, 15, 8, strategy)
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", packer.compress(raw) + packer.flush())
             + _chunk(b"IEND", b""))
 
 
@@ -71,22 +84,36 @@ def npz(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def canonical_json(value: object) -> bytes:
-    return (json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False) + "\n").encode()
+    """Sorted keys, no spaces, UTF-8, one line (orjson: a tenth of `json.dumps`' time a sample)."""
+    return orjson.dumps(value, option=orjson.OPT_SORT_KEYS) + b"\n"
 
 
 _BLOCK, _RECORD = 512, 10240
+_ZEROS = bytes(_BLOCK)
+
+
+def _ustar_template() -> tuple[bytes, int]:
+    """A POSIX ustar header with an empty name and size: mode 0644, uid/gid 0, mtime 0, a regular
+    file; and the sum of its bytes (the checksum counts its own field as spaces)."""
+    fields = [b"\0" * 100, b"0000644\0", b"0000000\0", b"0000000\0", b"\0" * 12,
+              b"00000000000\0", b" " * 8, b"0", b"\0" * 100, b"ustar\x0000", b"\0" * 32, b"\0" * 32,
+              b"0000000\0", b"0000000\0", b"\0" * 155]
+    header = b"".join(fields).ljust(_BLOCK, b"\0")
+    return header, sum(header)
+
+
+_USTAR, _USTAR_SUM = _ustar_template()
 
 
 def _ustar_header(name: str, size: int) -> bytes:
-    """A POSIX ustar header: mode 0644, uid/gid 0, mtime 0, a regular file."""
     raw = name.encode()
     if len(raw) > 100:
         raise ValueError(f"member name over 100 bytes: {name}")
-    fields = [raw.ljust(100, b"\0"), b"0000644\0", b"0000000\0", b"0000000\0", b"%011o\0" % size,
-              b"00000000000\0", b" " * 8, b"0", b"\0" * 100, b"ustar\x0000", b"\0" * 32, b"\0" * 32,
-              b"0000000\0", b"0000000\0", b"\0" * 155]
-    header = bytearray(b"".join(fields).ljust(_BLOCK, b"\0"))
-    header[148:156] = b"%06o\0 " % sum(header)
+    digits = b"%011o\0" % size
+    header = bytearray(_USTAR)
+    header[:len(raw)] = raw
+    header[124:136] = digits
+    header[148:156] = b"%06o\0 " % (_USTAR_SUM + sum(raw) + sum(digits))
     return bytes(header)
 
 
@@ -102,7 +129,9 @@ class TarWriter:
 
     def add(self, name: str, data: bytes) -> None:
         pad = -len(data) % _BLOCK
-        self.stream.write(_ustar_header(name, len(data)) + data + b"\0" * pad)
+        self.stream.write(_ustar_header(name, len(data)))
+        self.stream.write(data)  # not concatenated: a frame's vertices are 80 kB
+        self.stream.write(_ZEROS[:pad])
         self.offset += _BLOCK + len(data) + pad
 
     def close(self) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -39,9 +40,14 @@ _VISIBLE_SCALE, _VISIBLE_FLOOR_M, _NEAREST = 1.5, 0.02, 32
 class Body:
     vertices: np.ndarray  # [19158, 3] metres
     draw: object
-    achieved: dict[str, float]
     target: object  # TargetSkeleton
     skin_matrix: object  # scipy.sparse [V, 4 J], see service.datasets.skinning
+    model: BodyModel
+
+    @cached_property
+    def achieved(self) -> dict[str, float]:
+        """The body's measurements (cm, kg): only worked out for the `measurements` output."""
+        return self.model.measurements.evaluate_dict(self.vertices)
 
 
 @dataclass
@@ -78,8 +84,9 @@ class Context:
         if self._raster is None:
             from service.render.rasterizer import Rasterizer
 
-            w, h = self.plan.spec.cameras.resolution
-            self._raster = Rasterizer(w, h, load_template().triangles, self.parts.vertex_parts, SKIN_ALBEDO)
+            cams = self.plan.spec.cameras
+            self._raster = Rasterizer(*cams.resolution, load_template().triangles, self.parts.vertex_parts, SKIN_ALBEDO,
+                                      cameras=cams.count)
         return self._raster
 
     def body(self, index: int) -> Body:
@@ -111,10 +118,9 @@ def make_body(model: BodyModel, rig: Rig, draw, skin_joints: np.ndarray, skin_we
             u = u * (plausible.radius / norm)
         weights = plausible.prior.colour(u)
     vertices = model.decode(weights)
-    achieved = model.measurements.evaluate_dict(vertices)
     target = target_from_body(vertices, rig)
     a = rest_matrix(vertices[:BODY_VERTEX_COUNT], skin_joints, skin_weights, len(target.parents))
-    return Body(vertices, draw, achieved, target, a)
+    return Body(vertices, draw, target, a, model)
 
 
 @dataclass
@@ -184,12 +190,13 @@ def sequence_frames(ctx: Context, plan: Plan, sequence: int, frames: list[int], 
 
 
 def _visible(uv: np.ndarray, z: np.ndarray, inside: np.ndarray, renders: list[list], tolerance: np.ndarray) -> np.ndarray:
-    """[F, C, J]: in the frame and not hidden: the rendered surface on the joint's pixel is at
-    most `tolerance` in front of the joint (joints lie inside the body)."""
-    h, w = renders[0][0].depth.shape
+    """[F, C, J]: in the frame and not hidden: the rendered surface on the joint's pixel (the
+    depth render's millimetres) is at most `tolerance` in front of the joint (joints lie inside
+    the body)."""
+    h, w = renders[0][0].depth_mm.shape
     px = np.clip(np.rint(np.nan_to_num(uv)).astype(np.int64), 0, [w - 1, h - 1])  # [F, C, J, 2]
-    surface = np.array([[r.depth[px[f, c, :, 1], px[f, c, :, 0]] for c, r in enumerate(row)]
-                        for f, row in enumerate(renders)])
+    surface = np.array([[r.depth_mm[px[f, c, :, 1], px[f, c, :, 0]] for c, r in enumerate(row)]
+                        for f, row in enumerate(renders)]) / 1000.0
     return inside & (surface > 0) & (z - surface <= tolerance)
 
 

@@ -1,14 +1,18 @@
-"""One sample's WebDataset members: `<key>.json`, `<key>.npz` and per camera `<key>.cam<c>.<render>.png`."""
+"""One sample's WebDataset members: `<key>.json`, `<key>.npz` and per camera `<key>.cam<c>.<render>.png`.
+
+A sequence's samples are encoded together (`encode_samples`): what they share (the cameras'
+intrinsics and rotations, the body) is rounded and laid out once, not per frame.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
-from service.datasets.encode import canonical_json, npz, png
+from service.datasets.encode import RLE, canonical_json, npz, png
 from service.datasets.frames import Context, SequenceFrames
 from service.datasets.sampling import Plan
-
-DEPTH_MAX_MM = 65535
 
 
 def sample_key(index: int) -> str:
@@ -19,25 +23,28 @@ def _floats(a: np.ndarray) -> list:
     return np.asarray(a, dtype=np.float64).round(9).tolist()
 
 
-def _metadata(plan: Plan, block: SequenceFrames, row: int, index: int) -> dict:
+def _metadata(plan: Plan, block: SequenceFrames) -> Iterator[dict]:
+    """Each row's metadata (a fresh dict per row, the shared parts rounded once)."""
     seq, body = block.draw, block.body
     fps = plan.spec.motions.fps
-    frame = seq.start + block.frames[row]
     w, h = plan.spec.cameras.resolution
-    meta = {
-        "key": sample_key(index), "index": index, "sequence": block.sequence,
-        "body": {"index": seq.body, "sex": body.draw.sex, "age": body.draw.age,
-                 "requested": dict(sorted(body.draw.targets.items()))},
-        "motion": {"clip": plan.clips[seq.clip].name, "clip_sha256": plan.clips[seq.clip].sha256,
-                   "frame": frame, "time_s": round(frame / fps, 9), "window_frame": block.frames[row]},
-        "cameras": [{"K": _floats(block.k), "R": _floats(block.rotations[c]), "t": _floats(block.translations[row, c]),
-                     "width": w, "height": h, "azimuth_deg": float(seq.cameras[c, 0]),
-                     "elevation_deg": float(seq.cameras[c, 1]), "distance_m": float(seq.cameras[c, 2])}
-                    for c in range(len(seq.cameras))],
-    }
+    k, translations = _floats(block.k), _floats(block.translations)
+    fixed = [{"K": k, "R": _floats(block.rotations[c]), "width": w, "height": h,
+              "azimuth_deg": float(seq.cameras[c, 0]), "elevation_deg": float(seq.cameras[c, 1]),
+              "distance_m": float(seq.cameras[c, 2])} for c in range(len(seq.cameras))]
+    identity = {"body": {"index": seq.body, "sex": body.draw.sex, "age": body.draw.age,
+                         "requested": dict(sorted(body.draw.targets.items()))},
+                "sequence": block.sequence}
     if "measurements" in plan.spec.outputs:
-        meta["measurements"] = {k: round(v, 6) for k, v in body.achieved.items()}
-    return meta
+        identity["measurements"] = {k: round(v, 6) for k, v in body.achieved.items()}
+    clip = plan.clips[seq.clip]
+    for row, window_frame in enumerate(block.frames):
+        index = block.sequence * plan.spec.motions.window + window_frame
+        frame = seq.start + window_frame
+        yield {**identity, "key": sample_key(index), "index": index,
+               "motion": {"clip": clip.name, "clip_sha256": clip.sha256, "frame": frame,
+                          "time_s": round(frame / fps, 9), "window_frame": window_frame},
+               "cameras": [{**cam, "t": translations[row][c]} for c, cam in enumerate(fixed)]}
 
 
 def _arrays(ctx: Context, plan: Plan, block: SequenceFrames, row: int) -> dict[str, np.ndarray]:
@@ -57,24 +64,25 @@ def _arrays(ctx: Context, plan: Plan, block: SequenceFrames, row: int) -> dict[s
     return arrays
 
 
-def encode_sample(ctx: Context, plan: Plan, block: SequenceFrames, row: int, timings: dict) -> list[tuple[str, bytes]]:
-    """(member name, bytes) of sample `row` of `block`, in a fixed order."""
-    index = block.sequence * plan.spec.motions.window + block.frames[row]
-    key = sample_key(index)
-    members = [(f"{key}.json", canonical_json(_metadata(plan, block, row, index)))]
-    arrays = _arrays(ctx, plan, block, row)
-    if arrays:
-        members.append((f"{key}.npz", npz(arrays)))
-    if block.renders is not None:
-        for c, render in enumerate(block.renders[row]):
-            if "depth" in plan.spec.outputs:
-                mm = np.minimum(np.rint(render.depth * 1000.0), DEPTH_MAX_MM).astype(np.uint16)
-                members.append((f"{key}.cam{c}.depth.png", png(mm)))
-            if "segmentation" in plan.spec.outputs:
-                members.append((f"{key}.cam{c}.seg.png", png(render.labels)))
-            if "rgb" in plan.spec.outputs:
-                members.append((f"{key}.cam{c}.rgb.png", png(render.rgb)))
-    return members
+def encode_samples(ctx: Context, plan: Plan, block: SequenceFrames) -> Iterator[list[tuple[str, bytes]]]:
+    """Per row of `block`, (member name, bytes) of its sample, in a fixed order. PNGs: depth with
+    the Up filter and run-length zlib, labels run-length, RGB zlib's default (see encode.RLE)."""
+    outputs = plan.spec.outputs
+    for row, meta in enumerate(_metadata(plan, block)):
+        key = meta["key"]
+        members = [(f"{key}.json", canonical_json(meta))]
+        arrays = _arrays(ctx, plan, block, row)
+        if arrays:
+            members.append((f"{key}.npz", npz(arrays)))
+        if block.renders is not None:
+            for c, render in enumerate(block.renders[row]):
+                if "depth" in outputs:
+                    members.append((f"{key}.cam{c}.depth.png", png(render.depth_mm, up=True, strategy=RLE)))
+                if "segmentation" in outputs:
+                    members.append((f"{key}.cam{c}.seg.png", png(render.labels, strategy=RLE)))
+                if "rgb" in outputs:
+                    members.append((f"{key}.cam{c}.rgb.png", png(render.rgb)))
+        yield members
 
 
-__all__ = ["encode_sample", "sample_key", "DEPTH_MAX_MM"]
+__all__ = ["encode_samples", "sample_key"]

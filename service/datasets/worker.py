@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 from service.datasets.frames import Context, SequenceFrames, sequence_frames
 from service.datasets.sampling import Plan
 from service.datasets.encode import TarWriter
-from service.datasets.samples import encode_sample
+from service.datasets.samples import encode_samples
 
 TMP_PREFIX = ".tmp-"
 _ONE_AT_A_TIME = threading.Lock()  # a Dask worker with several threads still renders one shard at a time
@@ -76,9 +76,10 @@ def compute_shard(plan: Plan, shard: int, out_dir: str) -> dict:
             tar = TarWriter(sink)
             for sequence, frames in _by_sequence(plan, shard).items():
                 block: SequenceFrames = sequence_frames(ctx, plan, sequence, frames, timings)
-                for row, frame in enumerate(frames):
+                samples = encode_samples(ctx, plan, block)
+                for _ in frames:
                     t0 = time.perf_counter()
-                    members = encode_sample(ctx, plan, block, row, timings)
+                    members = next(samples)
                     t1 = time.perf_counter()
                     for name, data in members:
                         tar.add(name, data)

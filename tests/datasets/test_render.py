@@ -42,6 +42,32 @@ def test_a_triangle_lands_where_the_camera_model_projects_it():
     assert render.depth[0, 0] == 0 and render.labels[0, 0] == 0 and render.rgb[centroid[1], centroid[0]].max() > 60
 
 
+def test_cameras_drawn_as_tiles_of_one_framebuffer_match_cameras_drawn_alone():
+    """Tiles do not bleed into each other (a camera close enough that the body leaves its view),
+    and more cameras than tiles are drawn in turns; only float rounding of the tile offset differs."""
+    from service.body.template import load_template
+    from service.render.rasterizer import Rasterizer
+
+    template = load_template()
+    vertices = template.base_vertices[: template.triangles.max() + 1]
+    vertices = vertices - vertices.mean(axis=0)
+    labels = np.arange(len(vertices)) % 20 + 1
+    w, h = 96, 64
+    k = intrinsics(80.0, w, h)
+    rotations, translations = extrinsics(np.array([[30.0, 10.0, 0.8], [120, 5, 2.8], [-60, 15, 0.6], [180, 0, 3.0],
+                                                   [10, 0, 2.0]]), np.zeros((1, 3)))
+    cameras = [(k, rotations[c], translations[0, c]) for c in range(5)]
+    tiled = Rasterizer(w, h, template.triangles, labels, (0.8, 0.6, 0.5), cameras=4).render(vertices, cameras)
+    single = Rasterizer(w, h, template.triangles, labels, (0.8, 0.6, 0.5))
+    assert (tiled[0].depth_mm[0] > 0).any()  # the body leaves the first view at its edge
+    for got, camera in zip(tiled, cameras):
+        alone = single.render(vertices, [camera])[0]
+        assert np.array_equal(got.depth_mm > 0, alone.depth_mm > 0)
+        assert np.abs(got.depth_mm.astype(int) - alone.depth_mm).max() <= 1
+        assert np.mean(got.labels == alone.labels) > 0.999
+        assert np.abs(got.rgb.astype(int) - alone.rgb).max() <= 2
+
+
 @pytest.mark.slow
 def test_visible_keypoints_fall_inside_the_silhouette_of_their_part(local_run, small_plan):
     """Each visible joint's pixel in the segmentation render shows its part (or the part of a

@@ -45,3 +45,20 @@ def test_npz_and_png_encoders_round_trip():
     for image in (rng.integers(0, 65535, (5, 7), dtype=np.uint16), rng.integers(0, 255, (5, 7), dtype=np.uint8),
                   rng.integers(0, 255, (5, 7, 3), dtype=np.uint8)):
         assert np.array_equal(np.array(Image.open(io.BytesIO(png(image)))), image)
+
+
+def test_the_float16_cast_is_numpys_bit_for_bit():
+    from service.datasets.skinning import _half_into
+
+    rng = np.random.default_rng(5)
+    values = np.concatenate([rng.standard_normal(20_000) * scale for scale in (1e-7, 1e-5, 1e-3, 1.0, 1e3, 1e5)])
+    halves = rng.integers(0, 0x7BFF, 20_000).astype(np.uint16).view(np.float16).astype(np.float64)
+    ties = (halves + np.nextafter(halves.astype(np.float16), np.float16(np.inf)).astype(np.float64)) / 2
+    values = np.concatenate([values, ties, -ties, [0.0, -0.0, 65504.0, 65519.0, 65520.0, 2.0 ** -24, 2.0 ** -25]])
+    x = values.astype(np.float32)
+    expected = np.empty(len(x), np.float16)
+    with np.errstate(over="ignore"):
+        expected[:] = x
+    got = np.empty(len(x), np.uint16)
+    _half_into(x.copy(), got)
+    assert np.array_equal(got, expected.view(np.uint16))
