@@ -44,8 +44,11 @@ def png(image: np.ndarray, up: bool = False, strategy: int = zlib.Z_DEFAULT_STRA
     if up:
         pixels[0] = source[0]
         np.subtract(source[1:], source[:-1], out=pixels[1:])
-    else:
+    elif source.flags.c_contiguous:
         pixels[...] = source
+    else:  # channel by channel: numpy's copy of a strided view with a 3-wide inner loop is 6x slower
+        for c in range(source.shape[2]):
+            pixels[..., c] = source[..., c]
     header = struct.pack(">IIBBBBB", w, h, depth, colour, 0, 0, 0)
     packer = zlib.compressobj(PNG_LEVEL, zlib.DEFLATED, 15, 8, strategy)
     return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", packer.compress(raw) + packer.flush())
