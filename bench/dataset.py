@@ -137,7 +137,11 @@ class _Cluster:
         for p in reversed(self.procs):
             p.terminate()
         for p in self.procs:
-            p.wait(timeout=30)
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:  # a worker slow to stop on a loaded machine
+                p.kill()
+                p.wait()
 
 
 def _scaling(make_plan_for, work: Path) -> dict:
