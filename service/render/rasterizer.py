@@ -12,7 +12,7 @@ computes it.
 
 Mesa's llvmpipe (the CPU renderer) starts one rasteriser thread per CPU by default; a dataset
 worker is one core, so unless LP_NUM_THREADS is set it rasterises on the calling thread (measured
-5-10 % less CPU a frame than one helper thread, and no oversubscription with a worker per core).
+5-12 % less CPU a frame than one helper thread, and no oversubscription with a worker per core).
 """
 
 from __future__ import annotations
@@ -66,14 +66,11 @@ void main() {
 
 @dataclass(frozen=True)
 class Render:
+    """Views into the pose's read-back (strided: a tile of the grid)."""
+
     depth_mm: np.ndarray  # [H, W] uint16 millimetres along the optical axis, 0 where no surface
     labels: np.ndarray  # [H, W] uint8 part label, 0 background
     rgb: np.ndarray  # [H, W, 3] uint8
-
-    @property
-    def depth(self) -> np.ndarray:
-        """[H, W] float32 metres (0 where no surface)."""
-        return self.depth_mm.astype(np.float32) / np.float32(1000.0)
 
 
 class Rasterizer:

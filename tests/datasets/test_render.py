@@ -37,9 +37,10 @@ def test_a_triangle_lands_where_the_camera_model_projects_it():
     lo, hi = uv[0, 0].min(axis=0), uv[0, 0].max(axis=0)
     assert (covered[:, 1] >= lo[0] - 1).all() and (covered[:, 1] <= hi[0] + 1).all()
     assert (covered[:, 0] >= lo[1] - 1).all() and (covered[:, 0] <= hi[1] + 1).all()
-    # depth is the camera z (the plane's depth at the centroid pixel is close to the vertices' mean)
-    assert render.depth[centroid[1], centroid[0]] == pytest.approx(z[0, 0].mean(), abs=0.05)
-    assert render.depth[0, 0] == 0 and render.labels[0, 0] == 0 and render.rgb[centroid[1], centroid[0]].max() > 60
+    # depth is the camera z in mm (the plane's depth at the centroid pixel is close to the vertices' mean)
+    assert render.depth_mm.dtype == np.uint16
+    assert render.depth_mm[centroid[1], centroid[0]] / 1000.0 == pytest.approx(z[0, 0].mean(), abs=0.05)
+    assert render.depth_mm[0, 0] == 0 and render.labels[0, 0] == 0 and render.rgb[centroid[1], centroid[0]].max() > 60
 
 
 def test_cameras_drawn_as_tiles_of_one_framebuffer_match_cameras_drawn_alone():
