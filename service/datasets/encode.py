@@ -15,8 +15,9 @@ import numpy as np
 import orjson
 
 PNG_LEVEL = 1  # zlib level: 40 % faster than level 3 on these images (mostly background), 2-10 % larger
-#: zlib's run-length strategy: on part labels and depth it is 20-30 % faster than the default and
-#: as small or smaller (labels are runs; depth is runs after the Up filter); shaded RGB doubles.
+#: zlib's run-length strategy: on part labels and depth it is 5-10 % faster than the default and
+#: as small or smaller (labels are runs; depth is runs after the Up filter); on shaded RGB it
+#: doubles the size, so RGB keeps the default.
 RLE = zlib.Z_RLE
 _DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, the zip format's earliest date
 
@@ -28,7 +29,7 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
 def png(image: np.ndarray, up: bool = False, strategy: int = zlib.Z_DEFAULT_STRATEGY) -> bytes:
     """A PNG of a [H, W] uint8 / uint16 (grey) or [H, W, 3] uint8 (RGB) image, every row with
     filter None or, with `up`, Up (the byte difference from the row above: smooth depth becomes
-    small numbers, a third smaller compressed at the same speed)."""
+    small numbers: a third smaller compressed, and no slower)."""
     image = np.asarray(image)
     if image.dtype == np.uint16:
         depth, colour, source = 16, 0, image.astype(">u2").view(np.uint8)
