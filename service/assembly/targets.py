@@ -10,7 +10,7 @@ import numpy as np
 
 from service.body.assets import BODY_VERTEX_COUNT
 from service.motion.anatomy import MatchError, analyse_skeleton
-from service.motion.penetration import solid_of
+from service.motion.penetration import arm_points, solid_of
 from service.motion.retarget import TargetSkeleton
 from service.motion.skeleton import children, subtree
 from service.rig.rig import Rig, load_rig
@@ -71,7 +71,7 @@ def _arms_and_solids(body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.
             if len(members):
                 picked.append(members[np.unique(np.argmax(directions @ body[members].T, axis=1))])
         members = np.unique(np.concatenate(picked)) if picked else np.zeros(0, dtype=np.int64)
-        arms.append((body[members], _dense(joints[members], weights[members], len(parents))))
+        arms.append(arm_points(body[members], _dense(joints[members], weights[members], len(parents)), heads, parents))
     return tuple(arms), solids
 
 

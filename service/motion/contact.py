@@ -29,6 +29,7 @@ from scipy.ndimage import gaussian_filter1d, maximum_filter1d, percentile_filter
 from service.geometry import quat
 from service.motion.anatomy import Anatomy
 from service.motion.skeleton import children, subtree
+from service.motion.skinning import skin_points
 
 __all__ = ["ContactSettings", "Contacts", "skin_points", "apply_contact", "footing"]
 
@@ -51,20 +52,6 @@ class Contacts:
 
     mask: np.ndarray
     root_offset: np.ndarray
-
-
-def skin_points(points: np.ndarray, weights: np.ndarray, rest: np.ndarray, world: np.ndarray,
-                positions: np.ndarray) -> np.ndarray:
-    """Linear-blend-skinned positions [F, N, 3] of rest `points` [N, 3] with dense `weights` [N, J]."""
-    used = np.flatnonzero(weights.any(axis=0))
-    r = quat.to_matrix(world[:, used])  # [F, B, 3, 3]
-    t = positions[:, used] - np.einsum("fbij,bj->fbi", r, rest[used])
-    m = np.concatenate([r, t[..., None]], axis=-1)  # [F, B, 3, 4]
-    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1)
-    blend = np.einsum("nb,nc->bcn", weights[:, used], homogeneous).reshape(4 * len(used), -1)
-    frames = len(world)
-    out = m.transpose(0, 2, 1, 3).reshape(frames * 3, 4 * len(used)) @ blend  # [F*3, N]
-    return out.reshape(frames, 3, -1).transpose(0, 2, 1)
 
 
 def _hysteresis(on: np.ndarray, off: np.ndarray) -> np.ndarray:
@@ -155,13 +142,17 @@ def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, leg: _
     the knee bends in its current plane (the rest bend's when straight), the thigh swings by the
     shortest arc, the foot keeps its world rotation. Returns how far each target was out of reach."""
     hip, knee, ankle = leg.hip, leg.knee, leg.ankle
-    w, p = world[frames], positions[frames]
-    h, k, a = p[:, hip].copy(), p[:, knee].copy(), p[:, ankle].copy()
+    joints = np.concatenate([leg.thigh_side, leg.shin_side, leg.foot_side])  # the leg only, not the rig
+    thigh_side, shin, foot_side = np.split(np.arange(len(joints)), np.cumsum([len(leg.thigh_side), len(leg.shin_side)]))
+    sub = np.ix_(frames, joints)
+    w, p = world[sub], positions[sub]
+    h, k, a = positions[frames, hip], positions[frames, knee], positions[frames, ankle]
+    w_hip = world[frames, hip]
     upper, lower = np.linalg.norm(rest[knee] - rest[hip]), np.linalg.norm(rest[ankle] - rest[knee])
     u, v = k - h, a - k
     normal = np.cross(u, v)
     rest_normal = np.cross(rest[knee] - rest[hip], rest[ankle] - rest[knee])
-    fallback = quat.rotate(w[:, hip], np.broadcast_to(rest_normal, u.shape))
+    fallback = quat.rotate(w_hip, np.broadcast_to(rest_normal, u.shape))
     small = np.linalg.norm(normal, axis=1) < 1e-3 * upper * lower
     normal = quat.unit(np.where(small[:, None], fallback, normal))
     wanted_reach = np.linalg.norm(target - h, axis=1)
@@ -172,14 +163,13 @@ def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, leg: _
     a_bent = k + quat.rotate(bend, v)
     swing = quat.between(a_bent - h, target - h)
     new_a = h + quat.rotate(swing, a_bent - h)
-    p[:, leg.foot_side] += (new_a - a)[:, None]
-    shin = leg.shin_side
+    p[:, foot_side] += (new_a - a)[:, None]
     w[:, shin] = quat.multiply(bend[:, None], w[:, shin])
     p[:, shin] = k[:, None] + quat.rotate(bend[:, None], p[:, shin] - k[:, None])
-    turned = np.concatenate([leg.thigh_side, shin])
+    turned = np.concatenate([thigh_side, shin])
     w[:, turned] = quat.multiply(swing[:, None], w[:, turned])
     p[:, turned] = h[:, None] + quat.rotate(swing[:, None], p[:, turned] - h[:, None])
-    world[frames], positions[frames] = w, p
+    world[sub], positions[sub] = w, p
     return np.maximum(wanted_reach - reach, 0.0)
 
 
@@ -194,9 +184,8 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
     feet are held on the floor but not against sliding."""
     kids = children(parents)
     side_of = np.sign(sole_points[:, 0] - rest[anatomy.hips][0])
-    soles = skin_points(sole_points, sole_weights, rest, world, positions)
-    feet = [soles[:, side_of == sign] for sign in (1.0, -1.0)]
-    tracks = [_foot_tracks(f) for f in feet]
+    sides = [(sole_points[side_of == sign], sole_weights[side_of == sign]) for sign in (1.0, -1.0)]
+    tracks = [_foot_tracks(skin_points(p, w, rest, world, positions)) for p, w in sides]
     heights = np.stack([t[0] for t in tracks])
     speeds = np.stack([np.linalg.norm(t[1], axis=1) * fps for t in tracks])
     window = max(3, int(round(settings.floor_window_s * fps)) | 1)
@@ -214,8 +203,7 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
     attempt = 0
     while attempt < passes:
         if attempt:  # what the previous pass left (shin-weighted soles, a lowered root): pin it too
-            soles = skin_points(sole_points, sole_weights, rest, world, positions)
-            tracks = [_foot_tracks(soles[:, side_of == sign]) for sign in (1.0, -1.0)]
+            tracks = [_foot_tracks(skin_points(p, w, rest, world, positions)) for p, w in sides]
             heights = np.stack([t[0] for t in tracks])
         short = np.zeros(len(offset))
         for i, leg in enumerate(legs):

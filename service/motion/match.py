@@ -13,6 +13,7 @@ Name aliases (CMU, 3ds Max, Mixamo, Unreal, Blender/Rigify) only annotate the ma
 
 from __future__ import annotations
 
+import bisect
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -133,13 +134,15 @@ class Mapping:
 
 def segment_at(arc: np.ndarray, s: float) -> tuple[int, float]:
     """Segment index k and fraction f with arc[k] <= s <= arc[k+1], skipping zero-length
-    segments (ties go to the later segment, so s = 0.5 on [0, .5, 1] is segment 1 at f = 0)."""
+    segments (ties go to the later segment, so s = 0.5 on [0, .5, 1] is segment 1 at f = 0).
+    Plain floats: a retarget plans a few dozen of these on arrays of a handful of points."""
+    arc = arc.tolist() if isinstance(arc, np.ndarray) else list(arc)
     n = len(arc) - 1
-    k = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, n - 1))
+    k = min(max(bisect.bisect_right(arc, s) - 1, 0), n - 1)
     while k > 0 and arc[k + 1] - arc[k] < ARC_EPS:
         k -= 1
     span = arc[k + 1] - arc[k]
-    return k, float(np.clip((s - arc[k]) / span, 0.0, 1.0)) if span > ARC_EPS else 0.0
+    return k, min(max((s - arc[k]) / span, 0.0), 1.0) if span > ARC_EPS else 0.0
 
 
 def chain_correspondence(source: Anatomy, target: Anatomy, role: str) -> list[tuple[int, int | None, float, float]]:

@@ -13,21 +13,27 @@ import numpy as np
 
 from service.errors import InputRejected
 from service.geometry import quat
-from service.motion.skeleton import Motion, ancestors
+from service.motion.skeleton import Motion, ancestors, levels
 
 
 def forward_kinematics(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
-    """World positions ``[F, J, 3]`` and rotations ``[F, J, 4]``."""
+    """World positions ``[F, J, 3]`` and rotations ``[F, J, 4]``, one tree level at a time."""
     frames, count = motion.num_frames, motion.num_joints
     positions = np.empty((frames, count, 3))
     rotations = np.empty((frames, count, 4))
     positions[:, 0] = motion.root_positions
     rotations[:, 0] = motion.rotations[:, 0]
-    for j in range(1, count):
-        p = motion.parents[j]
-        local = motion.translations.get(j, motion.offsets[j])
-        positions[:, j] = positions[:, p] + quat.rotate(rotations[:, p], local)
-        rotations[:, j] = quat.multiply(rotations[:, p], motion.rotations[:, j])
+    offsets = np.asarray(motion.offsets, dtype=float)
+    for level in levels(motion.parents):
+        p = motion.parents[level]
+        local = offsets[level]
+        if any(int(j) in motion.translations for j in level):
+            local = np.broadcast_to(local, (frames, *local.shape)).copy()
+            for i, j in enumerate(level):
+                if int(j) in motion.translations:
+                    local[:, i] = motion.translations[int(j)]
+        positions[:, level] = positions[:, p] + quat.rotate(rotations[:, p], local)
+        rotations[:, level] = quat.multiply(rotations[:, p], motion.rotations[:, level])
     return positions, rotations
 
 

@@ -26,9 +26,10 @@ from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 
 from service.geometry import quat
 from service.motion.anatomy import Anatomy
-from service.motion.skeleton import children, subtree
+from service.motion.skeleton import ancestors, children, subtree
+from service.motion.skinning import blend_of, skin_matrices, used_bones
 
-__all__ = ["Solid", "solid_of", "depths", "limit_penetration"]
+__all__ = ["Solid", "solid_of", "depths", "ArmPoints", "arm_points", "limit_penetration"]
 
 _SLICES, _ANGLES = 20, 36
 _PASSES = 8
@@ -36,6 +37,9 @@ _PASSES = 8
 # between them, not checked, then stay out too.
 _CLEARANCE = 0.01
 _EASE_S = 0.15  # the correction spreads over this many seconds either side of a penetration
+_CLUSTER_SIZE = 4  # checked points per cluster, about
+_WEIGHT_SCALE = 0.3  # m: clustering counts a whole skin weight of difference as this far apart
+_SLACK = 1e-4  # m added to the float32 culling bounds, far above their rounding
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,7 @@ class Solid:
     basis: np.ndarray
     extent: tuple[float, float]
     radius: np.ndarray
+    envelope: np.ndarray  # [s0, s1]: the largest radius over slices s0..s1 (s0 <= s1)
 
     def _cells(self, local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Slice index (-1 outside), angle index and radius of rest-frame points [..., 3]."""
@@ -87,7 +92,7 @@ def solid_of(bone: int, head: np.ndarray, tail: np.ndarray, vertices: np.ndarray
     basis = np.stack([e1, np.cross(axis, e1)])
     along = (vertices - head) @ axis
     empty = Solid(bone, np.asarray(head, float), axis, basis, (float(along.min()), float(along.max())),
-                  np.zeros((_SLICES, _ANGLES)))
+                  np.zeros((_SLICES, _ANGLES)), np.zeros((_SLICES, _SLICES)))
     s, a, r = empty._cells(vertices)
     radius = np.zeros((_SLICES, _ANGLES))
     np.maximum.at(radius, (s[s >= 0], a[s >= 0]), r[s >= 0])
@@ -95,7 +100,11 @@ def solid_of(bone: int, head: np.ndarray, tail: np.ndarray, vertices: np.ndarray
     # where a slice has no surface at all).
     ring = np.maximum(np.roll(radius, 1, axis=1), np.roll(radius, -1, axis=1))
     radius = np.where(radius > 0, radius, ring)
-    return Solid(empty.bone, empty.head, axis, basis, empty.extent, radius)
+    widest = radius.max(axis=1)
+    envelope = np.zeros((_SLICES, _SLICES))
+    for i in range(_SLICES):
+        envelope[i, i:] = np.maximum.accumulate(widest[i:])
+    return Solid(empty.bone, empty.head, axis, basis, empty.extent, radius, envelope)
 
 
 def depths(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: np.ndarray,
@@ -107,7 +116,7 @@ def depths(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: n
 def _deepest(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: np.ndarray,
              solids: list[Solid], margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Deepest penetration [F, N] and which solid it is in [F, N] (index into `solids`)."""
-    depth = np.zeros(points.shape[:2])
+    depth = np.zeros(along.shape)
     which = np.zeros(points.shape[:2], dtype=np.int64)
     for i, solid in enumerate(solids):
         b = solid.bone
@@ -119,101 +128,236 @@ def _deepest(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest:
     return depth, which
 
 
-def _outward(point: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: np.ndarray,
-             solid: Solid) -> np.ndarray:
-    """World direction [F, 3] straight out of `solid` (radially from its bone) at points [F, 3]."""
-    r = quat.to_matrix(world[:, solid.bone])
-    local = np.matmul((point - positions[:, solid.bone])[:, None], r)[:, 0] + rest[solid.bone] - solid.head
-    radial = local - (local @ solid.axis)[:, None] * solid.axis
-    return np.matmul(r, quat.unit(radial, eps=1e-9)[..., None])[..., 0]
+@dataclass(frozen=True)
+class ArmPoints:
+    """An arm's checked points: rest positions [N, 3], dense skin weights [N, J], their skinning
+    blend over the bones `used` (`service.motion.skinning`), and a grouping into clusters of nearby,
+    similarly weighted points: cluster `k` is points `order[start[k]:start[k + 1]]`. `centres`
+    [4B, K] skins each cluster's centroid; no point of cluster `k` can lie farther than `reach[k]`
+    from it in any pose, so a cluster clear of every solid is never looked at point by point."""
+
+    points: np.ndarray
+    weights: np.ndarray
+    used: np.ndarray
+    blend: np.ndarray  # float32, as `centres`: the checks skin in single precision
+    order: np.ndarray
+    start: np.ndarray
+    centres: np.ndarray
+    reach: np.ndarray
 
 
-def _near(points_rest: np.ndarray, weights: np.ndarray, world: np.ndarray, positions: np.ndarray,
-          rest: np.ndarray, solids: list[Solid]) -> np.ndarray:
-    """Frames [F] bool where some arm joint comes within its vertices' reach of a solid's envelope
-    (a cheap test on joints that spares skinning the arm on the frames it is clear of the body)."""
-    joints = np.flatnonzero(weights.any(axis=0))
-    owner = joints[np.argmax(weights[:, joints], axis=1)]
-    reach = np.array([np.linalg.norm(points_rest[owner == j] - rest[j], axis=1).max(initial=0.0) for j in joints])
-    near = np.zeros(len(world), dtype=bool)
-    for solid in solids:
-        b = solid.bone
-        r = quat.to_matrix(world[:, b])
-        local = np.matmul(positions[:, joints] - positions[:, b, None], r) + rest[b] - solid.head
-        along = local @ solid.axis
-        radius = np.linalg.norm(local - along[..., None] * solid.axis, axis=-1)
-        lo, hi = solid.extent
-        # the widest slice within reach along the bone, per joint and frame
-        cell = np.clip(((along + reach - lo) / max(hi - lo, 1e-9) * _SLICES).astype(np.int64), 0, _SLICES - 1)
-        first = np.clip(((along - reach - lo) / max(hi - lo, 1e-9) * _SLICES).astype(np.int64), 0, _SLICES - 1)
-        envelope = _window_max(solid.radius.max(axis=1), first, cell)
-        inside = (along > lo - reach) & (along < hi + reach) & (radius < envelope + reach)
-        near |= inside.any(axis=1)
-    return near
+def arm_points(points: np.ndarray, weights: np.ndarray, rest: np.ndarray, parents: np.ndarray) -> ArmPoints:
+    """`ArmPoints` of rest `points` [N, 3] with dense `weights` [N, J] on the rig (`rest`, `parents`).
+
+    The reach bound: a point's offset from its cluster's skinned centroid is
+    `sum_b R_b (g_b - mean g_b) + sum_b (w_b - mean w_b) (pos_b - pos_r)` (g_b = w_b (p - rest_b), any
+    joint r, as the weight differences sum to 0), and `|pos_b - pos_r|` never exceeds the bone
+    lengths along the tree between them."""
+    used = used_bones(weights)
+    blend = blend_of(points, weights, rest, used)
+    cluster = _clusters(np.concatenate([points, _WEIGHT_SCALE * weights[:, used]], axis=1),
+                        max(1, int(np.ceil(len(points) / _CLUSTER_SIZE))))
+    one_hot = np.eye(cluster.max() + 1 if len(cluster) else 0)[cluster]  # [N, K]
+    centres = blend @ (one_hot / np.maximum(one_hot.sum(axis=0), 1))
+    per_bone = (blend - centres[:, cluster]).reshape(len(used), 4, -1)  # [B, 4, N]
+    spread = np.linalg.norm(per_bone[:, :3], axis=1).sum(axis=0)  # [N]
+    tree = _tree_distances(rest, parents, used)  # [B, B]
+    bound = spread[:, None] + np.abs(per_bone[:, 3]).T @ tree  # [N, r]: with each used joint as r
+    order = np.argsort(cluster, kind="stable")
+    start = np.r_[0, np.cumsum(np.bincount(cluster, minlength=one_hot.shape[1]))]
+    reach = np.array([bound[order[a:b]].max(axis=0).min() for a, b in zip(start[:-1], start[1:])])
+    return ArmPoints(points, weights, used, blend.astype(np.float32), order, start, centres.astype(np.float32), reach)
 
 
-def _window_max(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """max(values[lo:hi + 1]) elementwise for index arrays `lo` <= `hi` (a table over all pairs)."""
-    n = len(values)
-    table = np.full((n, n), -np.inf)
-    for i in range(n):
-        table[i, i:] = np.maximum.accumulate(values[i:])
-    return table[lo, hi]
+def _clusters(features: np.ndarray, count: int, iterations: int = 10) -> np.ndarray:
+    """Cluster of each row of `features` [N, D]: k-means from farthest-point seeds (deterministic)."""
+    if not len(features):
+        return np.zeros(0, dtype=np.int64)
+    seeds = [0]
+    gap = np.linalg.norm(features - features[0], axis=1)
+    for _ in range(1, min(count, len(features))):
+        seeds.append(int(np.argmax(gap)))
+        gap = np.minimum(gap, np.linalg.norm(features - features[seeds[-1]], axis=1))
+    centre = features[seeds]
+    for _ in range(iterations):
+        label = np.argmin(((features[:, None] - centre[None]) ** 2).sum(axis=2), axis=1)
+        count = np.bincount(label, minlength=len(centre))[:, None]
+        total = np.stack([np.bincount(label, weights=column, minlength=len(centre)) for column in features.T], axis=1)
+        centre = np.where(count > 0, total / np.maximum(count, 1), centre)
+    label = np.argmin(((features[:, None] - centre[None]) ** 2).sum(axis=2), axis=1)
+    return np.unique(label, return_inverse=True)[1]  # no empty clusters
 
 
-def _push(world: np.ndarray, positions: np.ndarray, joints: np.ndarray, shoulder: int, turn: np.ndarray) -> None:
-    """Turn `joints` (an arm's subtree) about the shoulder joint by rotation vectors `turn` [F, 3]."""
+def _tree_distances(rest: np.ndarray, parents: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """Bone length along the tree between every two of `joints` [B] ([B, B], m)."""
+    depth = np.zeros(len(parents))
+    for j in range(1, len(parents)):
+        depth[j] = depth[parents[j]] + np.linalg.norm(rest[j] - rest[parents[j]])
+    above = [set(ancestors(parents, int(j))) for j in joints]
+    lowest = [[max(a & b, key=lambda j: depth[j]) for b in above] for a in above]  # common ancestors
+    return depth[joints][:, None] + depth[joints][None] - 2 * depth[np.array(lowest, dtype=np.int64)]
+
+
+@dataclass(frozen=True)
+class _Stack:
+    """The solids' constants stacked for evaluating all of them at once (S solids)."""
+
+    bones: np.ndarray  # [S]
+    frame: np.ndarray  # [S, 3, 3] rows: axis, basis[0], basis[1] (rest frame)
+    origin: np.ndarray  # [S, 3] head - rest of the bone: the head relative to the bone's joint
+    lo: np.ndarray  # [S, 1]
+    hi: np.ndarray  # [S, 1]
+    scale: np.ndarray  # [S, 1] slices per metre
+    radius: np.ndarray  # [S, SLICES, ANGLES]
+    widest2: np.ndarray  # [S, SLICES] float32: (the widest radius over the angles + margin + slack)^2
+    envelope: np.ndarray  # [S, SLICES, SLICES]
+    lo32: np.ndarray  # lo and scale in float32, for the float32 tests
+    scale32: np.ndarray
+
+    @classmethod
+    def of(cls, solids: list[Solid], rest: np.ndarray, margin: float) -> "_Stack":
+        lo = np.array([[s.extent[0]] for s in solids])
+        hi = np.array([[s.extent[1]] for s in solids])
+        scale = _SLICES / np.maximum(hi - lo, 1e-9)
+        widest = np.stack([s.radius.max(axis=1) for s in solids])
+        return cls(np.array([s.bone for s in solids]), np.stack([np.vstack([s.axis, s.basis]) for s in solids]),
+                   np.stack([s.head - rest[s.bone] for s in solids]), lo, hi, scale,
+                   np.stack([s.radius for s in solids]), ((widest + margin + _SLACK) ** 2).astype(np.float32),
+                   np.stack([s.envelope for s in solids]), lo.astype(np.float32), scale.astype(np.float32))
+
+
+def _reach_table(arm: ArmPoints, stack: _Stack, margin: float) -> tuple[np.ndarray, int]:
+    """Squared radius [S, K, L] within which cluster `k`'s centroid, in slice `c - offset` of solid
+    `s` (clipped to the table), can have a point inside the solid grown by `margin` (-1: none can):
+    the widest slice within the cluster's reach along the bone, plus margin and reach."""
+    width = (stack.hi - stack.lo) / _SLICES  # [S, 1]
+    steps = np.ceil(arm.reach[None] / width).astype(np.int64)  # [S, K] slices the reach spans
+    offset = int(steps.max(initial=0)) + 1
+    cell = np.arange(-offset, _SLICES + offset)[None, None]  # [1, 1, L]
+    first, last = np.clip(cell - steps[..., None], 0, _SLICES - 1), np.clip(cell + steps[..., None], 0, _SLICES - 1)
+    widest = stack.envelope[np.arange(len(stack.bones))[:, None, None], first, last]
+    valid = (cell + steps[..., None] >= 0) & (cell - steps[..., None] < _SLICES)
+    bound = (widest + margin + arm.reach[None, :, None] + _SLACK) ** 2
+    return np.where(valid, bound, -1.0).astype(np.float32), offset
+
+
+def _probe(arm: ArmPoints, world: np.ndarray, positions: np.ndarray, stack: _Stack, table: tuple[np.ndarray, int],
+           margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame of `world` [F, J, 4] where some point of `arm` comes near a solid grown by `margin`
+    (`table`: `_reach_table` of the same margin): the frame (index), the deepest point's depth (m)
+    and solid (index), its position [3] and the world direction straight out of that solid there.
+
+    Points are measured in each solid's frame (along its axis, and across it in its basis): first
+    the clusters' centroids, keeping those within reach of a solid's widest slices nearby, then
+    the points of those clusters, cell by cell as `Solid.depth` does."""
+    count, solids = len(world), len(stack.bones)
+    reach, offset = table
+    matrices = skin_matrices(world, positions, arm.used, np.float32)  # [F*3, 4B]
+    turn = quat.to_matrix(world[:, stack.bones])  # [F, S, 3, 3]
+    axes = np.matmul(stack.frame, turn.transpose(0, 1, 3, 2))  # [F, S, 3, 3]: world rows of each frame
+    heads = positions[:, stack.bones] + np.einsum("fsij,sj->fsi", turn, stack.origin)  # [F, S, 3]
+    shift = np.einsum("fsij,fsj->fsi", axes, heads)[..., None].astype(np.float32)  # [F, S, 3, 1]
+    axes = axes.astype(np.float32)
+    centres = (matrices @ arm.centres).reshape(count, 3, -1)  # [F, 3, K]
+    local = np.matmul(axes.reshape(count, 3 * solids, 3), centres).reshape(count, solids, 3, -1) - shift
+    along, across, up = local[:, :, 0], local[:, :, 1], local[:, :, 2]  # [F, S, K] each
+    cell = np.clip((along - stack.lo32) * stack.scale32 + offset, 0, reach.shape[2] - 1)
+    cell += (np.arange(solids * reach.shape[1], dtype=np.float32) * reach.shape[2]).reshape(solids, -1)
+    f, s, k = np.nonzero(across * across + up * up < np.take(reach, cell.astype(np.intp)))
+    empty = np.zeros(0, dtype=np.int64)
+    if not len(f):
+        return empty, np.zeros(0), empty, np.zeros((0, 3)), np.zeros((0, 3))
+    # The points of the clusters kept, one row per (frame, solid, point), frame by frame.
+    size = arm.start[k + 1] - arm.start[k]
+    row = np.repeat(np.arange(len(f)), size)
+    point = arm.order[np.arange(len(row)) - np.repeat(np.cumsum(size) - size - arm.start[k], size)]
+    step = np.r_[True, f[1:] != f[:-1]]  # f is sorted
+    frames, slot = f[step], (np.cumsum(step) - 1)[row]
+    f, s = f[row], s[row]
+    skinned = matrices.reshape(count, -1)[frames].reshape(3 * len(frames), -1) @ arm.blend
+    where = slot * len(arm.points) + point
+    xyz = [np.take(plane, where) for plane in skinned.reshape(len(frames), 3, -1).transpose(1, 0, 2).reshape(3, -1)]
+    pair = f * solids + s
+    rows = np.ascontiguousarray(np.concatenate([axes.reshape(-1, 9), shift.reshape(-1, 3)], axis=1).T)
+    along, across, up = _project(xyz, [np.take(row, pair) for row in rows])
+    cell = np.floor((along - stack.lo32[s, 0]) * stack.scale32[s, 0]).astype(np.int64)
+    radial2 = across * across + up * up
+    ring = np.clip(cell, 0, _SLICES - 1)
+    near = np.flatnonzero((cell >= 0) & (cell < _SLICES) & (radial2 < stack.widest2[s, ring]))
+    angle = np.arctan2(up[near], across[near])
+    angle = np.floor((angle + np.pi) / (2 * np.pi) * _ANGLES).astype(np.int64) % _ANGLES
+    depth = np.zeros(len(f))
+    depth[near] = np.maximum(stack.radius[s[near], ring[near], angle] + margin - np.sqrt(radial2[near]), 0.0)
+    # Deepest per frame (the first of equals).
+    starts = np.flatnonzero(np.r_[True, f[1:] != f[:-1]])
+    top = np.maximum.reduceat(depth, starts)
+    keep = np.flatnonzero(depth == np.repeat(top, np.diff(np.r_[starts, len(f)])))
+    pick = keep[np.r_[True, f[keep][1:] != f[keep][:-1]]]
+    out = axes[f[pick], s[pick], 1] * across[pick, None] + axes[f[pick], s[pick], 2] * up[pick, None]
+    point = np.stack([x[pick] for x in xyz], axis=1).astype(float)
+    return f[pick], depth[pick], s[pick], point, quat.unit(out.astype(float), eps=1e-9)
+
+
+def _project(points: list[np.ndarray], frame: list[np.ndarray]) -> list[np.ndarray]:
+    """Coordinates (along, across, up) in a solid's frame of world points given as x, y, z arrays
+    [P]; `frame` holds per point the 9 entries of the frame's world rows, then the head's 3
+    coordinates in that frame. Written out per component: far faster than a batch of small 3 x 3
+    products."""
+    x, y, z = points
+    return [x * frame[3 * i] + y * frame[3 * i + 1] + z * frame[3 * i + 2] - frame[9 + i] for i in range(3)]
+
+
+def _push(world: np.ndarray, positions: np.ndarray, joints: np.ndarray, shoulder: int, frames: np.ndarray,
+          turn: np.ndarray) -> None:
+    """Turn `joints` (an arm's subtree) about the shoulder joint at `frames` by rotation vectors
+    `turn` [f, 3]."""
     angle = np.linalg.norm(turn, axis=1)
     axis = np.where(angle[:, None] > 1e-12, turn / np.maximum(angle, 1e-12)[:, None], [1.0, 0.0, 0.0])
     q = quat.from_axis_angle(axis, angle)[:, None]
-    pivot = positions[:, shoulder, None].copy()
-    world[:, joints] = quat.multiply(q, world[:, joints])
-    positions[:, joints] = pivot + quat.rotate(q, positions[:, joints] - pivot)
+    pivot = positions[frames, shoulder, None]
+    sub = np.ix_(frames, joints)
+    world[sub] = quat.multiply(q, world[sub])
+    positions[sub] = pivot + quat.rotate(q, positions[sub] - pivot)
 
 
 def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, parents: np.ndarray,
-                      anatomy: Anatomy, arms: list[tuple[np.ndarray, np.ndarray]], solids: list[Solid],
-                      fps: float, bound: float = 0.003) -> np.ndarray:
+                      anatomy: Anatomy, arms: list[ArmPoints], solids: list[Solid], fps: float,
+                      bound: float = 0.003) -> np.ndarray:
     """Turn the upper arms out of the torso and thighs where their points would go deeper than
-    `bound` (m), in place. `arms` holds per side (left, right) the rest points of that arm [N, 3]
-    with dense skin weights [N, J]. Returns the turn applied [2, F] (radians)."""
-    from service.motion.contact import skin_points
-
+    `bound` (m), in place. `arms` holds per side (left, right) the checked points of that arm.
+    Returns the turn applied [2, F] (radians)."""
     kids = children(parents)
+    stack = _Stack.of(solids, rest, _CLEARANCE)
     applied = np.zeros((2, len(world)))
     ease = max(1, int(round(_EASE_S * fps)))
-    for side, (points, weights) in enumerate(arms):
+    for side, arm in enumerate(arms):
         shoulder = anatomy.chains[("upperarm_l", "upperarm_r")[side]].joints[0]
         joints = np.array(subtree(kids, shoulder), dtype=np.int64)
-        candidates = _near(points, weights, world, positions, rest, solids)
+        candidates = np.arange(len(world)) if len(arm.points) else np.zeros(0, dtype=np.int64)
+        table = _reach_table(arm, stack, _CLEARANCE)
         for _ in range(_PASSES):
-            frames = np.flatnonzero(candidates)
-            if not len(frames):
+            if not len(candidates):
                 break
-            w, p = world[frames], positions[frames]
-            skinned = skin_points(points, weights, rest, w, p)
-            depth, which = _deepest(skinned, w, p, rest, solids, _CLEARANCE)
-            k = np.argmax(depth, axis=1)
-            rows = np.arange(len(frames))
-            worst = depth[rows, k]
-            if worst.max() <= bound:
+            rows, worst, which, point, normal = _probe(arm, world[candidates], positions[candidates], stack, table,
+                                                       _CLEARANCE)
+            if not len(rows) or worst.max() <= bound:
                 break
-            normal = np.zeros((len(frames), 3))
-            for i in np.unique(which[rows, k]):
-                sel = which[rows, k] == i
-                normal[sel] = _outward(skinned[rows[sel], k[sel]], w[sel], p[sel], rest, solids[i])
-            lever = skinned[rows, k] - p[:, shoulder]
+            deep = worst > bound
+            frames, worst, point, normal = candidates[rows[deep]], worst[deep], point[deep], normal[deep]
+            p = positions[frames]
+            lever = point - p[:, shoulder]
             axis = quat.unit(np.cross(lever, normal), eps=1e-9)
-            size = np.where(worst > bound, (worst + bound) / np.maximum(np.linalg.norm(lever, axis=1), 0.05), 0.0)
+            size = (worst + bound) / np.maximum(np.linalg.norm(lever, axis=1), 0.05)
             turn = np.zeros((len(world), 3))
             turn[frames] = axis * size[:, None]
             magnitude = np.zeros(len(world))
             magnitude[frames] = size
             magnitude = gaussian_filter1d(maximum_filter1d(magnitude, 2 * ease + 1), ease / 2.0, mode="nearest")
-            direction = quat.unit(gaussian_filter1d(turn, ease, axis=0, mode="nearest"), eps=1e-9)
-            _push(world, positions, joints, shoulder, direction * magnitude[:, None])
+            moved = np.flatnonzero(magnitude > 0)  # exactly 0 beyond the filters' reach: no turn there
+            direction = quat.unit(gaussian_filter1d(turn, ease, axis=0, mode="nearest")[moved], eps=1e-9)
+            _push(world, positions, joints, shoulder, moved, direction * magnitude[moved, None])
             applied[side] += magnitude
-            deep = np.zeros(len(world))
-            deep[frames] = worst > bound
-            candidates = maximum_filter1d(deep, 2 * ease + 1) > 0  # the next pass looks where it went in
+            hit = np.zeros(len(world))
+            hit[frames] = 1.0
+            candidates = np.flatnonzero(maximum_filter1d(hit, 2 * ease + 1) > 0)  # where it went in
     return applied

@@ -50,7 +50,7 @@ from service.motion.contact import apply_contact
 from service.motion.penetration import limit_penetration
 from service.motion.match import Mapping, chain_correspondence, segment_at
 from service.motion.ops import forward_kinematics, resample, take_frames, world_position
-from service.motion.skeleton import Motion, ancestors
+from service.motion.skeleton import Motion, ancestors, levels
 
 __all__ = ["TargetSkeleton", "RetargetOptions", "Retargeted", "retarget", "detect_tpose", "hip_height"]
 
@@ -81,7 +81,7 @@ class TargetSkeleton:
     tails: np.ndarray | None = None
     sole_points: np.ndarray | None = None
     sole_weights: np.ndarray | None = None
-    arms: tuple | None = None  # per side: (rest points [N, 3], dense skin weights [N, J]) of the arm
+    arms: tuple | None = None  # per side: the arm's checked points (`penetration.ArmPoints`)
     solids: tuple | None = None  # `penetration.Solid`s the arms must stay out of (torso, thighs)
 
 
@@ -150,10 +150,11 @@ class _Joint:
 
 def _frame(left: np.ndarray, up: np.ndarray) -> np.ndarray:
     """Orthonormal columns (left, up, forward) from a left and a rough up vector."""
-    x = left / np.linalg.norm(left)
+    x = left / np.sqrt(left @ left)
     y = up - (up @ x) * x
-    y /= np.linalg.norm(y)
-    return np.stack([x, y, np.cross(x, y)], axis=1)
+    y = y / np.sqrt(y @ y)
+    z = np.array([x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0]])
+    return np.stack([x, y, z], axis=1)
 
 
 def _hub_frames(anatomy: Anatomy) -> dict[str, np.ndarray]:
@@ -333,9 +334,9 @@ def retarget(
 
     positions = np.empty((len(times), count, 3))
     positions[:, 0] = root_translation
-    for j in range(1, count):
-        p = parents[j]
-        positions[:, j] = positions[:, p] + quat.rotate(world[:, p], rest[j] - rest[p])
+    for level in levels(parents):
+        p = parents[level]
+        positions[:, level] = positions[:, p] + quat.rotate(world[:, p], rest[level] - rest[p])
 
     lift = -_lowest_point(positions, world, target, mapping.target)
     root_translation[:, 1] += lift
@@ -348,9 +349,10 @@ def retarget(
         limit_penetration(world, positions, rest, parents, mapping.target, list(target.arms), list(target.solids), fps)
     local = np.empty_like(world)
     local[:] = quat.identity()
-    for j in np.flatnonzero(animated):
-        p = parents[j]
-        local[:, j] = world[:, j] if p < 0 else quat.conjugate_multiply(world[:, p], world[:, j])
+    driven = np.flatnonzero(animated)
+    top, below = driven[parents[driven] < 0], driven[parents[driven] >= 0]
+    local[:, top] = world[:, top]
+    local[:, below] = quat.conjugate_multiply(world[:, parents[below]], world[:, below])
     local = quat.normalize(local)
     return Retargeted(
         times=times,
@@ -368,37 +370,48 @@ def retarget(
 
 
 def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents: np.ndarray) -> np.ndarray:
-    """World rotations [F, J, 4] of every target joint."""
+    """World rotations [F, J, 4] of every target joint: the driven ones all at once (each depends
+    on the source only), then the followers from their nearest driven ancestor."""
     src_pos, src_rot = forward_kinematics(clip)
     frames = clip.num_frames
     src = mapping.source
-    posed: dict[str, np.ndarray] = {}
-    for role in {p.role for p in plan if p.kind == _CHAIN}:
+    parts, at, taken = [], {}, 0  # every followed chain's posed points (and tip) side by side
+    for role in sorted({p.role for p in plan if p.kind == _CHAIN}):
         chain = src.chains[role]
-        pts = src_pos[:, list(chain.joints)]
+        at[role] = taken
+        parts.append(src_pos[:, list(chain.joints)])
         if chain.tip is not None:
             last = chain.joints[-1]
-            tip = src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last])
-            pts = np.concatenate([pts, tip[:, None]], axis=1)
-        posed[role] = pts
+            parts.append((src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last]))[:, None])
+        taken += len(chain.joints) + (chain.tip is not None)
+    points = np.concatenate(parts, axis=1) if parts else np.zeros((frames, 0, 3))
     world = np.empty((frames, len(plan), 4))
-    identity = quat.identity((frames,))
-    for j, p in enumerate(plan):
-        if p.kind == _FOLLOW:
-            world[:, j] = identity if parents[j] < 0 else world[:, parents[j]]
-            continue
-        ref = src_rot[:, p.source]
-        base = quat.multiply(ref, p.correction)
-        if p.kind in (_HUB, _ROTATE):
-            world[:, j] = base
-            continue
-        pts = posed[p.role]
-        d = _lerp_point(pts, p.b) - _lerp_point(pts, p.a)
-        current = quat.rotate(ref, p.rest_dir)
-        degenerate = np.einsum("fi,fi->f", d, d)[:, None] < 1e-18
-        if np.any(degenerate):
-            d = np.where(degenerate, current, d)
-        world[:, j] = quat.multiply(quat.between(current, d), base)
+    driven = np.array([j for j, p in enumerate(plan) if p.kind != _FOLLOW], dtype=np.int64)
+    if len(driven):
+        ref = src_rot[:, [plan[j].source for j in driven]]
+        base = quat.multiply(ref, np.array([plan[j].correction for j in driven]))
+        world[:, driven] = base
+        chained = np.flatnonzero([plan[j].kind == _CHAIN for j in driven])
+        if len(chained):
+            joints = [plan[j] for j in driven[chained]]
+            ends = [[at[p.role] + p.a[0], at[p.role] + p.b[0]] for p in joints]
+            a0, b0 = np.array(ends).T
+            fa = np.array([p.a[1] for p in joints])[:, None]
+            fb = np.array([p.b[1] for p in joints])[:, None]
+            d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
+            current = quat.rotate(ref[:, chained], np.array([p.rest_dir for p in joints]))
+            degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
+            if np.any(degenerate):
+                d = np.where(degenerate, current, d)
+            world[:, driven[chained]] = quat.multiply(quat.between(current, d), base[:, chained])
+    anchor = np.full(len(plan), -1)
+    for j, p in enumerate(plan):  # parents first: the nearest driven joint at or above j
+        anchor[j] = j if p.kind != _FOLLOW else (anchor[parents[j]] if parents[j] >= 0 else -1)
+    follow = np.array([j for j, p in enumerate(plan) if p.kind == _FOLLOW], dtype=np.int64)
+    free = follow[anchor[follow] < 0]
+    world[:, free] = quat.identity()
+    held = follow[anchor[follow] >= 0]
+    world[:, held] = world[:, anchor[held]]
     return world
 
 

@@ -80,6 +80,15 @@ def children(parents: np.ndarray) -> list[list[int]]:
     return out
 
 
+def levels(parents: np.ndarray) -> list[np.ndarray]:
+    """The joints below the root grouped by depth (children of the root first): forward kinematics
+    does one vectorised step per level instead of one per joint (parents are listed first)."""
+    depth = np.zeros(len(parents), dtype=np.int64)
+    for j in range(1, len(parents)):
+        depth[j] = depth[parents[j]] + 1
+    return [np.flatnonzero(depth == d) for d in range(1, int(depth.max(initial=0)) + 1)]
+
+
 def dfs_order(parents: np.ndarray) -> list[int]:
     """Joints depth first from the root, children in joint order (a BVH file's order)."""
     kids = children(parents)
@@ -128,4 +137,4 @@ def leaves(kids: list[list[int]], top: int) -> list[int]:
     return sorted(j for j in subtree(kids, top) if not kids[j])
 
 
-__all__ = ["Motion", "children", "dfs_order", "ancestors", "common_ancestor", "path", "subtree", "leaves"]
+__all__ = ["Motion", "children", "levels", "dfs_order", "ancestors", "common_ancestor", "path", "subtree", "leaves"]
