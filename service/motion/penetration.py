@@ -109,23 +109,13 @@ def solid_of(bone: int, head: np.ndarray, tail: np.ndarray, vertices: np.ndarray
 
 def depths(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: np.ndarray,
            solids: list[Solid]) -> np.ndarray:
-    """Deepest penetration [F, N] of world points [F, N, 3] into any solid at each frame."""
-    return _deepest(points, world, positions, rest, solids)[0]
-
-
-def _deepest(points: np.ndarray, world: np.ndarray, positions: np.ndarray, rest: np.ndarray,
-             solids: list[Solid], margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Deepest penetration [F, N] and which solid it is in [F, N] (index into `solids`)."""
-    depth = np.zeros(along.shape)
-    which = np.zeros(points.shape[:2], dtype=np.int64)
-    for i, solid in enumerate(solids):
-        b = solid.bone
-        r = quat.to_matrix(world[:, b])  # local = R^T (p - pos) + rest, as row vectors (p - pos) R
-        d = solid.depth(np.matmul(points - positions[:, b, None], r) + rest[b], margin)
-        deeper = d > depth
-        depth = np.where(deeper, d, depth)
-        which = np.where(deeper, i, which)
-    return depth, which
+    """Deepest penetration [F, N] of world points [F, N, 3] into any solid at each frame (every
+    point in every solid: the reference the culled `_probe` must agree with)."""
+    depth = np.zeros(points.shape[:2])
+    for solid in solids:
+        r = quat.to_matrix(world[:, solid.bone])  # local = R^T (p - pos) + rest, as row vectors (p - pos) R
+        depth = np.maximum(depth, solid.depth(np.matmul(points - positions[:, solid.bone, None], r) + rest[solid.bone]))
+    return depth
 
 
 @dataclass(frozen=True)

@@ -12,11 +12,12 @@ import pytest
 
 from service.assembly.targets import target_from_body
 from service.body.assets import BODY_VERTEX_COUNT
+from service.geometry import quat
 from service.motion.anatomy import analyse_skeleton
 from service.motion.contact import skin_points
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
-from service.motion.penetration import depths, solid_of
+from service.motion.penetration import _CLEARANCE, _Stack, _probe, _reach_table, depths, solid_of
 from service.motion.retarget import RetargetOptions, retarget
 from service.motion.skeleton import children, subtree
 from service.rig.rig import load_rig
@@ -83,3 +84,29 @@ def test_solid_depth_of_a_cylinder():
     solid = solid_of(0, np.zeros(3), np.array([0.0, 1.0, 0.0]), surface)
     points = np.array([[0.03, 0.5, 0.0], [0.0, 0.5, -0.08], [0.2, 0.5, 0.0], [0.0, 1.2, 0.0], [0.0, -0.1, 0.0]])
     np.testing.assert_allclose(solid.depth(points), [0.07, 0.02, 0.0, 0.0, 0.0], atol=2e-3)
+
+
+@pytest.mark.parametrize("clip", ["cmu_01_01.bvh", "cmu_131_01.bvh"])
+def test_culled_probe_finds_every_deepest_point(mocap_dir, bodies, clip):
+    """The correction's probe skips clusters of arm points it can prove clear of every solid: per
+    frame it must report exactly the deepest of all checked points (every point in every solid,
+    grown by the clearance), and leave out only frames where none is inside."""
+    motion = parse_bvh((mocap_dir / clip).read_bytes())
+    rig = load_rig("game_engine")
+    target = target_from_body(bodies["170/115"], rig)
+    mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
+    clip_ = retarget(motion, mapping, target, RetargetOptions(penetration=False))
+    solids = list(target.solids)
+    stack = _Stack.of(solids, target.rest, _CLEARANCE)
+    for arm in target.arms:
+        world, positions = clip_.world_rotations, clip_.positions
+        skinned = skin_points(arm.points, arm.weights, target.rest, world, positions)
+        every = np.max([s.depth(np.matmul(skinned - positions[:, s.bone, None], quat.to_matrix(world[:, s.bone]))
+                                + target.rest[s.bone], _CLEARANCE) for s in solids], axis=0).max(axis=1)
+        frames, depth, _, point, _ = _probe(arm, world, positions, stack, _reach_table(arm, stack, _CLEARANCE),
+                                            _CLEARANCE)
+        assert np.all(every[np.setdiff1d(np.arange(len(world)), frames)] == 0)
+        np.testing.assert_allclose(depth, every[frames], atol=2e-5)
+        assert every.max() > 0.01  # the clip does go in
+        rows = np.flatnonzero(depth > 0)
+        assert np.min(np.linalg.norm(skinned[frames[rows]] - point[rows, None], axis=2), axis=1).max() < 1e-5
