@@ -3,11 +3,16 @@
 `run(model_path, mocap_dir)` is called by `bench/run.py` (section `retarget`); on its own:
 `python -m bench.retarget [--model DIR] [--mocap DIR]`. For both CMU clips onto bodies 152/48,
 190/88 and 170/115 (cm/kg, solved by the model): output frames per second on one core at 30 fps
-(retarget only, best of `repeats`): nothing constrained, contact and leg IK on, and contact plus the
-arms kept out of the body (the default); the contact figures on every foot vertex (median lowest
-point of planted feet, their slide per frame, the lowest point over the clip); arm penetration into
-torso and thighs before and after; and bone directions per skeleton convention (the clips converted
-by the test corpus's converter, nothing constrained).
+(best of `repeats`). The issue's figure is the retarget itself: `retarget(motion, mapping, target,
+options)` on a parsed clip, its skeleton match and the rig placed on the body, exactly the call an
+animation job makes (`service.assembly.animate`: contact "auto" is `RetargetOptions()`, the
+default here), with nothing constrained, contact and leg IK on, and contact plus the arms kept out
+of the body (the default). `job_frames_per_s` adds what the job computes before it per request
+(the rig on the body, `target_from_body`, and the match): everything from parsed clip and body
+vertices to the frames, short of parsing the BVH and encoding the GLB. Then the contact figures on
+every foot vertex (median lowest point of planted feet, their slide per frame, the lowest point
+over the clip); arm penetration into torso and thighs before and after; and bone directions per
+skeleton convention (the clips converted by the test corpus's converter, nothing constrained).
 """
 
 from __future__ import annotations
@@ -43,6 +48,13 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     from service.rig.rig import load_rig
 
     rig = load_rig(RIG)
+
+    def job():  # as `animate_body` does, from the parsed clip on
+        target = target_from_body(vertices, rig)
+        mapping = match_skeleton(motion, target.names, target.parents, target.rest, target.tails)
+        return retarget(motion, mapping, target, RetargetOptions())
+
+    job_s, _ = _best(job, repeats)
     target = target_from_body(vertices, rig)
     mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
     full_s, full = _best(lambda: retarget(motion, mapping, target, RetargetOptions()), repeats)
@@ -71,7 +83,7 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     frames = len(on.times)
     return {"output_frames": frames, "contact_on_frames_per_s": frames / on_s,
             "contact_off_frames_per_s": frames / off_s,
-            "contact_and_penetration_on_frames_per_s": frames / full_s,
+            "contact_and_penetration_on_frames_per_s": frames / full_s, "job_frames_per_s": frames / job_s,
             **figures, "leg_bones_moved_by_ik_mean_deg": float(legs.mean()),
             "leg_bones_moved_by_ik_p99_deg": float(np.percentile(legs, 99)),
             "arm_bones_moved_out_of_the_body_mean_deg": float(arms.mean()),

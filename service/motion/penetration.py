@@ -26,7 +26,7 @@ from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 
 from service.geometry import quat
 from service.motion.anatomy import Anatomy
-from service.motion.skeleton import ancestors, children, subtree
+from service.motion.skeleton import children, subtree
 from service.motion.skinning import blend_of, skin_matrices, used_bones
 
 __all__ = ["Solid", "solid_of", "depths", "ArmPoints", "arm_points", "limit_penetration"]
@@ -169,23 +169,28 @@ def _clusters(features: np.ndarray, count: int, iterations: int = 10) -> np.ndar
         seeds.append(int(np.argmax(gap)))
         gap = np.minimum(gap, np.linalg.norm(features - features[seeds[-1]], axis=1))
     centre = features[seeds]
+
+    def nearest(centre: np.ndarray) -> np.ndarray:
+        return np.argmin(np.sum(centre * centre, axis=1) - 2 * features @ centre.T, axis=1)
+
     for _ in range(iterations):
-        label = np.argmin(((features[:, None] - centre[None]) ** 2).sum(axis=2), axis=1)
-        count = np.bincount(label, minlength=len(centre))[:, None]
-        total = np.stack([np.bincount(label, weights=column, minlength=len(centre)) for column in features.T], axis=1)
-        centre = np.where(count > 0, total / np.maximum(count, 1), centre)
-    label = np.argmin(((features[:, None] - centre[None]) ** 2).sum(axis=2), axis=1)
-    return np.unique(label, return_inverse=True)[1]  # no empty clusters
+        label = nearest(centre)
+        size = np.bincount(label, minlength=len(centre))[:, None]
+        total = np.eye(len(centre))[label].T @ features
+        centre = np.where(size > 0, total / np.maximum(size, 1), centre)
+    return np.unique(nearest(centre), return_inverse=True)[1]  # no empty clusters
 
 
 def _tree_distances(rest: np.ndarray, parents: np.ndarray, joints: np.ndarray) -> np.ndarray:
     """Bone length along the tree between every two of `joints` [B] ([B, B], m)."""
     depth = np.zeros(len(parents))
+    above = np.eye(len(parents), dtype=bool)  # above[j, a]: a is j or one of its ancestors
     for j in range(1, len(parents)):
         depth[j] = depth[parents[j]] + np.linalg.norm(rest[j] - rest[parents[j]])
-    above = [set(ancestors(parents, int(j))) for j in joints]
-    lowest = [[max(a & b, key=lambda j: depth[j]) for b in above] for a in above]  # common ancestors
-    return depth[joints][:, None] + depth[joints][None] - 2 * depth[np.array(lowest, dtype=np.int64)]
+        above[j] |= above[parents[j]]
+    shared = above[joints][:, None] & above[joints][None]  # [B, B, J] common ancestors
+    lowest = np.where(shared, depth, -np.inf).max(axis=2)  # the deepest one's depth
+    return depth[joints][:, None] + depth[joints][None] - 2 * lowest
 
 
 @dataclass(frozen=True)
@@ -231,23 +236,30 @@ def _reach_table(arm: ArmPoints, stack: _Stack, margin: float) -> tuple[np.ndarr
     return np.where(valid, bound, -1.0).astype(np.float32), offset
 
 
-def _probe(arm: ArmPoints, world: np.ndarray, positions: np.ndarray, stack: _Stack, table: tuple[np.ndarray, int],
+def _solid_frames(world: np.ndarray, positions: np.ndarray, stack: _Stack) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and solid: the world rows of its frame (axis, basis) [F, S, 3, 3] and its head in
+    that frame [F, S, 3, 1], float32. Turning an arm moves no solid, so once per clip serves both."""
+    turn = quat.to_matrix(world[:, stack.bones])  # [F, S, 3, 3]
+    axes = np.matmul(stack.frame, turn.transpose(0, 1, 3, 2))
+    heads = positions[:, stack.bones] + np.einsum("fsij,sj->fsi", turn, stack.origin)  # [F, S, 3]
+    return axes.astype(np.float32), np.einsum("fsij,fsj->fsi", axes, heads)[..., None].astype(np.float32)
+
+
+def _probe(arm: ArmPoints, world: np.ndarray, positions: np.ndarray, axes: np.ndarray, shift: np.ndarray,
+           stack: _Stack, table: tuple[np.ndarray, int],
            margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per frame of `world` [F, J, 4] where some point of `arm` comes near a solid grown by `margin`
-    (`table`: `_reach_table` of the same margin): the frame (index), the deepest point's depth (m)
-    and solid (index), its position [3] and the world direction straight out of that solid there.
+    """Per frame where some point of `arm` comes near a solid grown by `margin` (`table`:
+    `_reach_table` of the same margin): the frame (index), the deepest point's depth (m) and solid
+    (index), its position [3] and the world direction straight out of that solid there. `world`
+    [F, B, 4] and `positions` [F, B, 3] hold the arm's bones (`arm.used`), `axes` and `shift` the
+    solids' frames (`_solid_frames`) on the same frames.
 
     Points are measured in each solid's frame (along its axis, and across it in its basis): first
     the clusters' centroids, keeping those within reach of a solid's widest slices nearby, then
     the points of those clusters, cell by cell as `Solid.depth` does."""
     count, solids = len(world), len(stack.bones)
     reach, offset = table
-    matrices = skin_matrices(world, positions, arm.used, np.float32)  # [F*3, 4B]
-    turn = quat.to_matrix(world[:, stack.bones])  # [F, S, 3, 3]
-    axes = np.matmul(stack.frame, turn.transpose(0, 1, 3, 2))  # [F, S, 3, 3]: world rows of each frame
-    heads = positions[:, stack.bones] + np.einsum("fsij,sj->fsi", turn, stack.origin)  # [F, S, 3]
-    shift = np.einsum("fsij,fsj->fsi", axes, heads)[..., None].astype(np.float32)  # [F, S, 3, 1]
-    axes = axes.astype(np.float32)
+    matrices = skin_matrices(world, positions, np.arange(len(arm.used)), np.float32)  # [F*3, 4B]
     centres = (matrices @ arm.centres).reshape(count, 3, -1)  # [F, 3, K]
     local = np.matmul(axes.reshape(count, 3 * solids, 3), centres).reshape(count, solids, 3, -1) - shift
     along, across, up = local[:, :, 0], local[:, :, 1], local[:, :, 2]  # [F, S, K] each
@@ -318,6 +330,7 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
     Returns the turn applied [2, F] (radians)."""
     kids = children(parents)
     stack = _Stack.of(solids, rest, _CLEARANCE)
+    axes, shift = _solid_frames(world, positions, stack)
     applied = np.zeros((2, len(world)))
     ease = max(1, int(round(_EASE_S * fps)))
     for side, arm in enumerate(arms):
@@ -328,8 +341,9 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
         for _ in range(_PASSES):
             if not len(candidates):
                 break
-            rows, worst, which, point, normal = _probe(arm, world[candidates], positions[candidates], stack, table,
-                                                       _CLEARANCE)
+            bones = np.ix_(candidates, arm.used)
+            rows, worst, which, point, normal = _probe(arm, world[bones], positions[bones], axes[candidates],
+                                                       shift[candidates], stack, table, _CLEARANCE)
             if not len(rows) or worst.max() <= bound:
                 break
             deep = worst > bound

@@ -17,7 +17,8 @@ from service.motion.anatomy import analyse_skeleton
 from service.motion.contact import skin_points
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
-from service.motion.penetration import _CLEARANCE, _Stack, _probe, _reach_table, depths, solid_of
+from service.motion.penetration import _CLEARANCE, _Stack, _probe, _reach_table, _solid_frames, depths,
+                                       solid_of
 from service.motion.retarget import RetargetOptions, retarget
 from service.motion.skeleton import children, subtree
 from service.rig.rig import load_rig
@@ -103,8 +104,9 @@ def test_culled_probe_finds_every_deepest_point(mocap_dir, bodies, clip):
         skinned = skin_points(arm.points, arm.weights, target.rest, world, positions)
         every = np.max([s.depth(np.matmul(skinned - positions[:, s.bone, None], quat.to_matrix(world[:, s.bone]))
                                 + target.rest[s.bone], _CLEARANCE) for s in solids], axis=0).max(axis=1)
-        frames, depth, _, point, _ = _probe(arm, world, positions, stack, _reach_table(arm, stack, _CLEARANCE),
-                                            _CLEARANCE)
+        frames, depth, _, point, _ = _probe(arm, world[:, arm.used], positions[:, arm.used],
+                                            *_solid_frames(world, positions, stack), stack,
+                                            _reach_table(arm, stack, _CLEARANCE), _CLEARANCE)
         assert np.all(every[np.setdiff1d(np.arange(len(world)), frames)] == 0)
         np.testing.assert_allclose(depth, every[frames], atol=2e-5)
         assert every.max() > 0.01  # the clip does go in
