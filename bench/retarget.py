@@ -42,7 +42,8 @@ def _best(fn, repeats: int) -> tuple[float, object]:
 
 def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     from service.assembly.targets import target_from_body
-    from service.motion.contact import footing, skin_points
+    from service.motion.contact import footing
+    from service.motion.skinning import skin_points
     from service.motion.match import match_skeleton
     from service.motion.retarget import RetargetOptions, retarget
     from service.rig.rig import load_rig

@@ -29,9 +29,9 @@ from scipy.ndimage import gaussian_filter1d, maximum_filter1d, percentile_filter
 from service.geometry import quat
 from service.motion.anatomy import Anatomy
 from service.motion.skeleton import children, subtree
-from service.motion.skinning import skin_points
+from service.motion.skinning import blend_of, skin_matrices, used_bones
 
-__all__ = ["ContactSettings", "Contacts", "skin_points", "apply_contact", "footing"]
+__all__ = ["ContactSettings", "Contacts", "apply_contact", "footing"]
 
 
 @dataclass(frozen=True)
@@ -184,8 +184,16 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
     feet are held on the floor but not against sliding."""
     kids = children(parents)
     side_of = np.sign(sole_points[:, 0] - rest[anatomy.hips][0])
-    sides = [(sole_points[side_of == sign], sole_weights[side_of == sign]) for sign in (1.0, -1.0)]
-    tracks = [_foot_tracks(skin_points(p, w, rest, world, positions)) for p, w in sides]
+    sides = []  # per foot: its sole candidates' bones and skinning blend (`service.motion.skinning`)
+    for sign in (1.0, -1.0):
+        used = used_bones(sole_weights[side_of == sign])
+        sides.append((used, blend_of(sole_points[side_of == sign], sole_weights[side_of == sign], rest, used)))
+
+    def foot_tracks() -> list[tuple[np.ndarray, np.ndarray]]:
+        return [_foot_tracks((skin_matrices(world, positions, used) @ blend).reshape(len(world), 3, -1)
+                             .transpose(0, 2, 1)) for used, blend in sides]
+
+    tracks = foot_tracks()
     heights = np.stack([t[0] for t in tracks])
     speeds = np.stack([np.linalg.norm(t[1], axis=1) * fps for t in tracks])
     window = max(3, int(round(settings.floor_window_s * fps)) | 1)
@@ -203,7 +211,7 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
     attempt = 0
     while attempt < passes:
         if attempt:  # what the previous pass left (shin-weighted soles, a lowered root): pin it too
-            tracks = [_foot_tracks(skin_points(p, w, rest, world, positions)) for p, w in sides]
+            tracks = foot_tracks()
             heights = np.stack([t[0] for t in tracks])
         short = np.zeros(len(offset))
         for i, leg in enumerate(legs):

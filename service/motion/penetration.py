@@ -309,17 +309,9 @@ def _project(points: list[np.ndarray], frame: list[np.ndarray]) -> list[np.ndarr
     return [x * frame[3 * i] + y * frame[3 * i + 1] + z * frame[3 * i + 2] - frame[9 + i] for i in range(3)]
 
 
-def _push(world: np.ndarray, positions: np.ndarray, joints: np.ndarray, shoulder: int, frames: np.ndarray,
-          turn: np.ndarray) -> None:
-    """Turn `joints` (an arm's subtree) about the shoulder joint at `frames` by rotation vectors
-    `turn` [f, 3]."""
-    angle = np.linalg.norm(turn, axis=1)
-    axis = np.where(angle[:, None] > 1e-12, turn / np.maximum(angle, 1e-12)[:, None], [1.0, 0.0, 0.0])
-    q = quat.from_axis_angle(axis, angle)[:, None]
-    pivot = positions[frames, shoulder, None]
-    sub = np.ix_(frames, joints)
-    world[sub] = quat.multiply(q, world[sub])
-    positions[sub] = pivot + quat.rotate(q, positions[sub] - pivot)
+def _turned(q: np.ndarray, world: np.ndarray, positions: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World rotations [f, n, 4] and positions [f, n, 3] turned by `q` [f, 4] about `pivot` [f, 3]."""
+    return quat.multiply(q[:, None], world), pivot[:, None] + quat.rotate(q[:, None], positions - pivot[:, None])
 
 
 def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, parents: np.ndarray,
@@ -327,7 +319,11 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
                       bound: float = 0.003) -> np.ndarray:
     """Turn the upper arms out of the torso and thighs where their points would go deeper than
     `bound` (m), in place. `arms` holds per side (left, right) the checked points of that arm.
-    Returns the turn applied [2, F] (radians)."""
+    Returns the turn applied [2, F] (radians).
+
+    Every pass turns the arm about the same point (the shoulder joint, which the turn leaves in
+    place), so the passes' turns compose into one rotation per frame: the passes look at the arm's
+    bones turned by the turn so far, and the whole arm is turned once at the end."""
     kids = children(parents)
     stack = _Stack.of(solids, rest, _CLEARANCE)
     axes, shift = _solid_frames(world, positions, stack)
@@ -335,21 +331,24 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
     ease = max(1, int(round(_EASE_S * fps)))
     for side, arm in enumerate(arms):
         shoulder = anatomy.chains[("upperarm_l", "upperarm_r")[side]].joints[0]
-        joints = np.array(subtree(kids, shoulder), dtype=np.int64)
+        pivot = positions[:, shoulder].copy()
+        total = quat.identity((len(world),))  # the turn so far
         candidates = np.arange(len(world)) if len(arm.points) else np.zeros(0, dtype=np.int64)
         table = _reach_table(arm, stack, _CLEARANCE)
         for _ in range(_PASSES):
             if not len(candidates):
                 break
             bones = np.ix_(candidates, arm.used)
-            rows, worst, which, point, normal = _probe(arm, world[bones], positions[bones], axes[candidates],
-                                                       shift[candidates], stack, table, _CLEARANCE)
+            w, p = world[bones], positions[bones]
+            if applied[side].any():
+                w, p = _turned(total[candidates], w, p, pivot[candidates])
+            rows, worst, which, point, normal = _probe(arm, w, p, axes[candidates], shift[candidates], stack, table,
+                                                       _CLEARANCE)
             if not len(rows) or worst.max() <= bound:
                 break
             deep = worst > bound
             frames, worst, point, normal = candidates[rows[deep]], worst[deep], point[deep], normal[deep]
-            p = positions[frames]
-            lever = point - p[:, shoulder]
+            lever = point - pivot[frames]
             axis = quat.unit(np.cross(lever, normal), eps=1e-9)
             size = (worst + bound) / np.maximum(np.linalg.norm(lever, axis=1), 0.05)
             turn = np.zeros((len(world), 3))
@@ -359,9 +358,21 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
             magnitude = gaussian_filter1d(maximum_filter1d(magnitude, 2 * ease + 1), ease / 2.0, mode="nearest")
             moved = np.flatnonzero(magnitude > 0)  # exactly 0 beyond the filters' reach: no turn there
             direction = quat.unit(gaussian_filter1d(turn, ease, axis=0, mode="nearest")[moved], eps=1e-9)
-            _push(world, positions, joints, shoulder, moved, direction * magnitude[moved, None])
+            total[moved] = quat.multiply(_rotation(direction * magnitude[moved, None]), total[moved])
             applied[side] += magnitude
             hit = np.zeros(len(world))
             hit[frames] = 1.0
             candidates = np.flatnonzero(maximum_filter1d(hit, 2 * ease + 1) > 0)  # where it went in
+        moved = np.flatnonzero(applied[side] > 0)
+        if len(moved):
+            arm_joints = np.ix_(moved, np.array(subtree(kids, shoulder), dtype=np.int64))
+            world[arm_joints], positions[arm_joints] = _turned(total[moved], world[arm_joints], positions[arm_joints],
+                                                               pivot[moved])
     return applied
+
+
+def _rotation(turn: np.ndarray) -> np.ndarray:
+    """Quaternions [f, 4] of rotation vectors `turn` [f, 3]."""
+    angle = np.linalg.norm(turn, axis=1)
+    axis = np.where(angle[:, None] > 1e-12, turn / np.maximum(angle, 1e-12)[:, None], [1.0, 0.0, 0.0])
+    return quat.from_axis_angle(axis, angle)

@@ -16,11 +16,12 @@ from service.assembly.targets import target_from_body
 from service.body.assets import BODY_VERTEX_COUNT
 from service.geometry import quat
 from service.gltf.reader import read_glb_skinned
-from service.motion.contact import _hysteresis, footing, skin_points
+from service.motion.contact import _hysteresis, footing
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
 from service.motion.retarget import RetargetOptions, retarget
 from service.motion.skeleton import children, subtree
+from service.motion.skinning import skin_points
 from service.rig.rig import load_rig
 
 BODIES = {"152/48": {"height": 152.0, "weight": 48.0}, "190/88": {"height": 190.0, "weight": 88.0},
