@@ -13,8 +13,14 @@ shoulder so that vertex moves straight out of the solid it is in (out of a thigh
 that is an abduction; out of a belly it also lifts the arm forwards), by its depth over its
 distance from the shoulder; the turn is spread over neighbouring frames (a max filter, then
 Gaussian smoothing) so the arm eases out and back, and a few passes settle it. A wider body thus
-gets a proportionally larger correction, and a body the source fits gets none. Only frames where
-an arm joint comes near a solid's envelope are skinned at all.
+gets a proportionally larger correction, and a body the source fits gets none.
+
+Speed (the check runs on every output frame, several passes per arm): the checked points are
+grouped into small clusters (`ArmPoints`) whose points can never be farther from the cluster's
+skinned centroid than a bound that holds in any pose; per frame only the centroids are placed in
+each solid's frame, and only the clusters within reach of a solid's widest nearby slices are looked
+at point by point, all frames and solids at once, in single precision (the depths it finds agree
+with `depths`, the plain reference, to well under a micrometre).
 """
 
 from __future__ import annotations
