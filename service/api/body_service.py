@@ -18,6 +18,7 @@ from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER, canonical_request,
 from service.api.logs import log
 from service.api.metrics import Metrics
 from service.api.problems import ProblemError
+from service.assembly.scan_bodies import ScanShapeGlb, ScanTopology, load_scan_topology
 from service.assembly.shape_glb import ShapeGlb
 from service.body.model import SOLVERS, BodyModel, RequestError
 from service.body.refine import Solution
@@ -76,7 +77,8 @@ class BodyService:
         self.solutions = LRU(SOLUTION_CACHE)  # body id -> (body json dict, PCA weights [K])
         self.glbs = LRU(GLB_CACHE)  # (body id, rig) -> (bytes, etag)
         self.compute_lock = threading.Lock()
-        self.exporters: dict[str, ShapeGlb] = {}  # rig -> GLB writer of the loaded model
+        self.exporters: dict[str, ShapeGlb | ScanShapeGlb] = {}  # rig -> GLB writer of the loaded model
+        self.topology: ScanTopology | None = None  # a scan model's own topology and rigs
 
     def start_loading(self) -> None:
         """Load the model in a background thread (the app answers /healthz meanwhile; /readyz waits)."""
@@ -89,7 +91,8 @@ class BodyService:
         try:
             model = BodyModel.load(self.model_path)
             sol = model.solve({}, DEFAULT_SOLVER)  # warm up: template, measurements, rig, writer
-            self.exporters[DEFAULT_RIG] = ShapeGlb(model.mean, model.basis.reshape(model.k, -1), DEFAULT_RIG)
+            self.topology = load_scan_topology(self.model_path)
+            self.exporters[DEFAULT_RIG] = self._new_exporter(model, DEFAULT_RIG)
             self.exporters[DEFAULT_RIG].glb(sol.weights)
         except Exception as exc:  # noqa: BLE001 - reported by /readyz and logged
             self.load_error = f"model at {self.model_path} failed to load: {exc}"
@@ -107,8 +110,21 @@ class BodyService:
             raise ProblemError(503, "not-ready", detail, headers={"Retry-After": RETRY_AFTER_S})
         return self.model
 
+    @property
+    def rigs(self) -> list[str]:
+        """The rigs the loaded model's bodies carry: all of MakeHuman's, or a scan model's auto-rigs."""
+        return list(RIG_NAMES) if self.topology is None else sorted(self.topology.rigs)
+
+    def check_rig(self, rig: str) -> None:
+        """422 for a rig the model's bodies do not carry (a scan model has no `default` rig)."""
+        if rig not in self.rigs:
+            raise ProblemError(422, "invalid-request", f"rig: this model's bodies carry the rigs {self.rigs}",
+                               [{"field": "rig", "reason": "not available for this model", "allowed": self.rigs}])
+
     def canonical(self, measurements: dict[str, float], rig: str, solver: str, strict: bool,
                   sex: str | None = None, age: float | None = None) -> dict:
+        self.require_model()
+        self.check_rig(rig)
         return canonical_request(measurements, rig, solver, strict, self.require_model().version, sex, age)
 
     def canon_of(self, body_id: str) -> dict:
@@ -196,6 +212,7 @@ class BodyService:
 
     def glb(self, canon: dict, rig: str) -> tuple[bytearray, str, dict]:
         """(GLB bytes, ETag, body JSON dict) of a canonical request rigged with `rig`."""
+        self.check_rig(rig)
         body, weights = self.body(canon)
         key = (body["id"], rig)
         cached = self.glbs.get(key)
@@ -209,13 +226,26 @@ class BodyService:
             self.metrics.body_generated(canon["s"], "glb")
         return cached[0], cached[1], body
 
-    def _exporter(self, rig: str) -> ShapeGlb:
+    def _exporter(self, rig: str) -> ShapeGlb | ScanShapeGlb:
         """The rig's GLB writer for the loaded model, built on first use (4.4 MB each)."""
         exporter = self.exporters.get(rig)
         if exporter is None:
-            model = self.require_model()
-            exporter = self.exporters[rig] = ShapeGlb(model.mean, model.basis.reshape(model.k, -1), rig)
+            exporter = self.exporters[rig] = self._new_exporter(self.require_model(), rig)
         return exporter
+
+    def _new_exporter(self, model: BodyModel, rig: str) -> ShapeGlb | ScanShapeGlb:
+        basis = model.basis.reshape(model.k, -1)
+        if self.topology is not None:
+            return ScanShapeGlb(model.mean, basis, self.topology, rig)
+        return ShapeGlb(model.mean, basis, rig)
+
+    def animation_rig(self, weights: np.ndarray, rig: str) -> bytes | None:
+        """A scan model's body with its rig placed, as a rigged-mesh animation input (`rig.npz`);
+        None for a MakeHuman model (its animations place the rig themselves)."""
+        if self.topology is None:
+            return None
+        self.check_rig(rig)
+        return self.topology.rig_npz(self.require_model().decode(weights), rig)
 
 
 __all__ = ["BodyService", "LRU", "glb_etag", "SOLUTION_CACHE", "GLB_CACHE"]

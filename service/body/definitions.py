@@ -51,15 +51,21 @@ ARM_BONES = tuple(f"{b}_{s}" for s in "lr" for b in (
 HAND_BONES = tuple(b for b in ARM_BONES if not b.startswith(("upperarm", "lowerarm")))
 
 
+def face_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique edges [E, 2] of a mesh's faces [F, n] (quads, triangles) and, per face, the ids of
+    its n edges [F, n]."""
+    n = faces.shape[1]
+    e = np.stack([faces[:, [k, (k + 1) % n]] for k in range(n)], axis=1)
+    unique, inverse = np.unique(np.sort(e.reshape(-1, 2), axis=1), axis=0, return_inverse=True)
+    return unique, inverse.reshape(-1, n)
+
+
 def _edges(template: Template) -> tuple[np.ndarray, np.ndarray]:
     """Unique body edges [E, 2] and, per quad, the ids of its four edges [Q, 4]."""
-    q = template.quads
-    e = np.stack([q[:, [0, 1]], q[:, [1, 2]], q[:, [2, 3]], q[:, [3, 0]]], axis=1)
-    unique, inverse = np.unique(np.sort(e.reshape(-1, 2), axis=1), axis=0, return_inverse=True)
-    return unique, inverse.reshape(-1, 4)
+    return face_edges(template.quads)
 
 
-def _plane_axes(normal: np.ndarray) -> np.ndarray:
+def plane_axes(normal: np.ndarray) -> np.ndarray:
     """Two unit axes spanning the plane; for a horizontal plane, x and z (the tape's view from above)."""
     n = normal / np.linalg.norm(normal)
     helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
@@ -75,27 +81,33 @@ def ring(ref: np.ndarray, edges: tuple[np.ndarray, np.ndarray], point: np.ndarra
     The section falls apart into closed contours (torso, arms, legs); `select="near"` keeps the
     contour whose centre is nearest to `point` (the torso at the chest, one thigh), `"all"` keeps
     every contour that touches no `exclude` vertex (both shoulders and arms, hands excluded)."""
-    unique, quad_edges = edges
-    n = normal / np.linalg.norm(normal)
-    s = (ref - point) @ n
-    a, b = unique[:, 0], unique[:, 1]
-    crossing = s[a] * s[b] < 0
-    ids = np.flatnonzero(crossing)
-    t = s[a[ids]] / (s[a[ids]] - s[b[ids]])
-    pts = ref[a[ids]] * (1 - t)[:, None] + ref[b[ids]] * t[:, None]
-    labels = _contours(ids, quad_edges, crossing)
-    keep = np.zeros(len(ids), dtype=bool)
+    pairs, t, pts, labels = section(ref, edges, point, normal)
+    a, b = pairs.T
+    keep = np.zeros(len(t), dtype=bool)
     if select == "near":
         centres = np.array([pts[labels == k].mean(axis=0) for k in range(labels.max() + 1)])
         keep = labels == np.argmin(np.linalg.norm(centres - point, axis=1))
     else:
         for k in range(labels.max() + 1):
             member = labels == k
-            touched = np.concatenate([a[ids[member]], b[ids[member]]])
+            touched = np.concatenate([a[member], b[member]])
             keep |= member & (exclude is None or not exclude[touched].any())
     if keep.sum() < 3:
         raise ValueError("measurement ring cuts fewer than 3 edges: the reference mesh does not fit the template")
-    return np.stack([a[ids[keep]], b[ids[keep]]], axis=1).astype(np.int32), np.stack([1 - t[keep], t[keep]], axis=1)
+    return pairs[keep].astype(np.int32), np.stack([1 - t[keep], t[keep]], axis=1)
+
+
+def section(ref: np.ndarray, edges: tuple[np.ndarray, np.ndarray], point: np.ndarray, normal: np.ndarray):
+    """A plane section of a mesh: the crossing edges' vertex pairs [P, 2], their fractions [P]
+    (0 at the first vertex), the points [P, 3] and the closed contour of each [P]."""
+    unique, quad_edges = edges
+    s = (ref - point) @ (normal / np.linalg.norm(normal))
+    a, b = unique[:, 0], unique[:, 1]
+    crossing = s[a] * s[b] < 0
+    ids = np.flatnonzero(crossing)
+    t = s[a[ids]] / (s[a[ids]] - s[b[ids]])
+    pts = ref[a[ids]] * (1 - t)[:, None] + ref[b[ids]] * t[:, None]
+    return unique[ids], t, pts, _contours(ids, quad_edges, crossing)
 
 
 def _contours(ids: np.ndarray, quad_edges: np.ndarray, crossing: np.ndarray) -> np.ndarray:
@@ -114,7 +126,7 @@ def _contours(ids: np.ndarray, quad_edges: np.ndarray, crossing: np.ndarray) -> 
 
 def _girth(name, description, iso, ref, edges, point, normal, select="near", exclude=None) -> Measurement:
     idx, w = ring(ref, edges, point, normal, select, exclude)
-    return Measurement(name, "girth", "cm", description, iso, idx, w, axes=_plane_axes(normal))
+    return Measurement(name, "girth", "cm", description, iso, idx, w, axes=plane_axes(normal))
 
 
 def _landmark(idx: list[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -128,7 +140,7 @@ def _scan_level(ref, edges, centre, lo, hi, pick, select="near", exclude=None) -
     values = []
     for y in levels:
         idx, w = ring(ref, edges, np.array([centre[0], y, centre[2]]), UP, select, exclude)
-        m = Measurement("scan", "girth", "cm", "", "", idx, w, axes=_plane_axes(UP))
+        m = Measurement("scan", "girth", "cm", "", "", idx, w, axes=plane_axes(UP))
         values.append(girth_value(m, ref))
     return float(levels[int(pick(values))])
 

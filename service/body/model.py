@@ -21,6 +21,10 @@ from service.body.refine import Plausible, Solution, refine_batch
 from service.body.shape import decode_bodies
 
 SOLVERS = ("refine", "forest", "linear")
+# A model trained on scans of its own topology also holds its triangles and its rigs (joints as
+# surface-vertex combinations, `service.rig.surface_rig`); the manifest's `topology` describes them.
+FACES_FILE = "faces.npy"
+SURFACE_RIGS_FILE = "surface_rigs.npz"
 CONDITIONED = "sex_age"  # suffix of the regressors that take sex (1 male, 0 female) and age as extra columns
 
 

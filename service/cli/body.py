@@ -102,6 +102,7 @@ def cmd_measure(args) -> int:
 
 
 def cmd_train(args) -> int:
+    from service.assembly.scan_topology import scan_topology
     from service.training.train import TrainConfig, train  # [train] extra
 
     cfg = TrainConfig(population=args.population, scans=args.scans, units=args.units, align=args.align,
@@ -109,7 +110,7 @@ def cmd_train(args) -> int:
                       trees=args.trees, depth=args.depth, split_trials=args.split_trials, min_leaf=args.min_leaf,
                       seed=args.seed, jobs=args.jobs, report=not args.no_report)
     out = args.out or args.settings.model
-    manifest = train(out, cfg)
+    manifest = train(out, cfg, topology=scan_topology)
     print(f"model {manifest['model_version']} written to {out}")
     return 0
 

@@ -1,4 +1,9 @@
-"""User scan sets: a folder of registered meshes (same vertex count and order) as training bodies."""
+"""User scan sets: a folder of registered meshes (same vertex count and order) as training bodies.
+
+Scans registered to MakeHuman's hm08 template (19,158 vertices) train the MakeHuman path. Scans of
+any other shared topology also bring their triangles: every file must hold the same faces (the
+topology is what carries the measurements, the rig's joints and its skin weights to every body),
+and the winding is made outward (positive enclosed volume) on all files at once."""
 
 from __future__ import annotations
 
@@ -16,7 +21,8 @@ class ScanError(ValueError):
     """A scan set that cannot be used; the message names the file."""
 
 
-def _read_vertices(path: Path) -> np.ndarray:
+def _read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices [V, 3], triangles [F, 3]; quads and polygons come triangulated) of one file."""
     import trimesh  # I/O edge only
 
     try:
@@ -28,7 +34,14 @@ def _read_vertices(path: Path) -> np.ndarray:
         raise ScanError(f"{path.name}: no vertices")
     if not np.isfinite(v).all():
         raise ScanError(f"{path.name}: NaN or infinite vertex coordinates")
-    return v
+    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+    return v, faces
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume (m^3) by the divergence theorem: negative when the winding points inward."""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    return float(np.einsum("fc,fc->", a, np.cross(b, c)) / 6.0)
 
 
 def detect_units(vertices: np.ndarray) -> str:
@@ -49,8 +62,10 @@ def procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return (source - cs) @ rot + ct
 
 
-def load_scans(folder: str | Path, units: str | None = None, align: bool = False) -> tuple[np.ndarray, list[str]]:
-    """Bodies [N, V, 3] in metres with feet at y = 0, and their file names."""
+def load_scans(folder: str | Path, units: str | None = None,
+               align: bool = False) -> tuple[np.ndarray, list[str], np.ndarray | None]:
+    """Bodies [N, V, 3] in metres with feet at y = 0, their file names, and the shared triangles
+    [F, 3] of a topology other than MakeHuman's (None for hm08 scans: the template has its own)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ScanError(f"{folder}: not a folder")
@@ -59,16 +74,22 @@ def load_scans(folder: str | Path, units: str | None = None, align: bool = False
         raise ScanError(f"{folder}: no .obj or .ply meshes")
     if len(files) < 3:
         raise ScanError(f"{folder}: {len(files)} scans; PCA needs at least 3")
-    bodies = []
+    bodies, faces = [], None
     for path in files:
-        v = _read_vertices(path)
+        v, f = _read_mesh(path)
         if bodies and len(v) != len(bodies[0]):
             raise ScanError(f"{path.name}: {len(v)} vertices, but {files[0].name} has {len(bodies[0])}; "
                             "registered scans share vertex count and order")
+        if faces is None:
+            faces = f
+        elif len(bodies[0]) != TOTAL_VERTEX_COUNT and not np.array_equal(f, faces):
+            raise ScanError(f"{path.name}: other faces than {files[0].name}; scans of one topology share "
+                            "their triangles")
         bodies.append(v)
-    if len(bodies[0]) != TOTAL_VERTEX_COUNT:
-        raise ScanError(f"{files[0].name}: {len(bodies[0])} vertices; scans must be registered to the "
-                        f"MakeHuman hm08 template ({TOTAL_VERTEX_COUNT} vertices, helpers and joint cubes included)")
+    hm08 = len(bodies[0]) == TOTAL_VERTEX_COUNT
+    if not hm08 and (len(faces) == 0 or faces.max() >= len(bodies[0])):
+        raise ScanError(f"{files[0].name}: {len(bodies[0])} vertices (not MakeHuman's {TOTAL_VERTEX_COUNT}) "
+                        "and no valid triangles: a scan set of its own topology needs its faces")
     stack = np.stack(bodies)
     unit = units or detect_units(stack[0])
     if unit not in UNITS:
@@ -76,5 +97,8 @@ def load_scans(folder: str | Path, units: str | None = None, align: bool = False
     stack *= UNITS[unit]
     if align:
         stack = np.stack([stack[0]] + [procrustes(b, stack[0]) for b in stack[1:]])
-    stack[..., 1] -= stack[:, :BODY_VERTEX_COUNT, 1].min(axis=1)[:, None]
-    return stack, [p.name for p in files]
+    surface = slice(0, BODY_VERTEX_COUNT if hm08 else None)
+    stack[..., 1] -= stack[:, surface, 1].min(axis=1)[:, None]
+    if not hm08 and signed_volume(stack[0], faces) < 0:
+        faces = faces[:, ::-1].copy()
+    return stack, [p.name for p in files], None if hm08 else faces

@@ -12,6 +12,7 @@ import platform
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import onnxruntime
@@ -21,7 +22,7 @@ from tqdm import tqdm
 from service.body.assets import ANNY_SHA256, load_assets
 from service.body.definitions import define_measurements
 from service.body.measure import HULL_DIRECTIONS, MeasurementSet
-from service.body.model import CONDITIONED
+from service.body.model import CONDITIONED, FACES_FILE
 from service.body.prior import SEXES, JointGaussian, fit_gaussians, save_gaussians
 from service.body.reduced import ReducedMeasurements, volume_polynomial
 from service.body.template import load_template
@@ -32,7 +33,7 @@ from service.training.onnx_export import forest_to_onnx, linear_to_onnx
 from service.training.pca import ShapeSpace, fit_pca
 from service.training.population import AGE_YEARS, sample_population
 from service.training.report import write_report
-from service.training.scans import load_scans
+from service.training.scans import ScanError, load_scans
 from service.training.survey import load_survey
 
 SAMPLE_CHUNK = 500
@@ -57,6 +58,11 @@ class TrainConfig:
     seed: int = 0
     jobs: int = 2
     report: bool = True
+
+
+#: `(mean [V, 3], faces [F, 3]) -> (model files {name: arrays}, measurements, info)`: rigs and
+#: measurements of a scan set of its own topology (`service.assembly.scan_topology.scan_topology`).
+TopologyBuilder = Callable[[np.ndarray, np.ndarray], tuple[dict[str, dict[str, np.ndarray]], MeasurementSet, dict]]
 
 
 class Stages:
@@ -89,8 +95,9 @@ class Stages:
 def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
     if cfg.scans:
         def load():
-            bodies, names = load_scans(cfg.scans, cfg.units, cfg.align)
-            return {"vertices": bodies.astype(np.float32), "names": np.array(names)}
+            bodies, names, faces = load_scans(cfg.scans, cfg.units, cfg.align)
+            return {"vertices": bodies.astype(np.float32), "names": np.array(names),
+                    **({} if faces is None else {"faces": faces.astype(np.int32)})}
 
         files = sorted(str(p.stat().st_mtime_ns) + p.name for p in Path(cfg.scans).iterdir())
         return stages.run("population", {"scans": files, "units": cfg.units, "align": cfg.align}, load)
@@ -105,6 +112,29 @@ def _bodies(cfg: TrainConfig, stages: Stages) -> dict[str, np.ndarray]:
 
     return stages.run("population", {"n": cfg.population, "seed": cfg.seed, "assets": ANNY_SHA256,
                                      "v": PIPELINE_VERSION}, sample)
+
+
+def _topology(pop: dict[str, np.ndarray], space: ShapeSpace, stages: Stages, builder: TopologyBuilder | None) -> dict:
+    """The mean scan's rigs and measurements (cached): {"faces", "files", "ms", "info"}."""
+    if builder is None:
+        raise ScanError(f"{pop['vertices'].shape[1]} vertices per scan (not MakeHuman's): a scan set of its own "
+                        "topology is trained with its rigs and measurements built by `bodies train`'s topology step")
+    faces = pop["faces"].astype(np.int64)
+    mean = space.mean.reshape(-1, 3).astype(np.float64)
+
+    def build():
+        files, ms, info = builder(mean, faces)
+        return {**{f"file__{name}__{k}": v for name, arrays in files.items() for k, v in arrays.items()},
+                **{f"ms__{k}": v for k, v in ms.to_arrays().items()}, "info": np.array(json.dumps(info))}
+
+    arrays = stages.run("topology", {"pca": stages.keys["pca"], "v": PIPELINE_VERSION}, build)
+    files: dict[str, dict[str, np.ndarray]] = {}
+    for key, value in arrays.items():
+        if key.startswith("file__"):
+            name, field = key[6:].split("__", 1)
+            files.setdefault(name, {})[field] = value
+    return {"faces": faces, "files": files, "info": json.loads(str(arrays["info"])),
+            "ms": MeasurementSet.from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("ms__")})}
 
 
 def _digest(ms: MeasurementSet) -> str:
@@ -138,8 +168,9 @@ def measure_weights(space: ShapeSpace, ms: MeasurementSet, weights: np.ndarray, 
     return out
 
 
-def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
-    """Run (or resume) every stage and write the model folder; returns the manifest."""
+def train(out: str | Path, cfg: TrainConfig = TrainConfig(), topology: TopologyBuilder | None = None) -> dict:
+    """Run (or resume) every stage and write the model folder; returns the manifest. `topology`
+    rigs and measures scans of a topology other than MakeHuman's (the CLI passes it)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(out)
@@ -150,10 +181,11 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
     pca = stages.run("pca", {"pop": stages.keys["population"]}, lambda: fit_pca(pop["vertices"]).to_arrays())
     space = ShapeSpace.from_arrays(pca)
     k = min(cfg.components, len(space.sd))
-    template = load_template()
     # One tape for the population's calibration and the model: defined on MakeHuman's base mesh,
-    # so the measurements the population was solved for are the ones the product reports.
-    ms = define_measurements(template, load_assets().standing_base_vertices())
+    # so the measurements the population was solved for are the ones the product reports. A scan
+    # set of its own topology gets that tape transferred to its mean, and its rigs.
+    topology = _topology(pop, space, stages, topology) if "faces" in pop else None
+    ms = topology["ms"] if topology else define_measurements(load_template(), load_assets().standing_base_vertices())
 
     def samples():
         rng = np.random.default_rng(cfg.seed + 1)
@@ -190,9 +222,11 @@ def train(out: str | Path, cfg: TrainConfig = TrainConfig()) -> dict:
                                  "labelled": stages.keys.get("labelled"), "sets": INPUT_SETS,
                                  "debias": DEBIAS_STEPS}, forests)
     start_export = time.perf_counter()
-    manifest = _write_model(out, cfg, space, k, ms, (w_train, m_train), maps, poly, gaussians, labelled)
+    manifest = _write_model(out, cfg, space, k, ms, (w_train, m_train), maps, poly, gaussians, labelled, topology)
     stages.timings["export"] = time.perf_counter() - start_export
-    if cfg.report:
+    if cfg.report and topology:
+        tqdm.write("[report] skipped: its figures and realism checks render MakeHuman's topology")
+    elif cfg.report:
         start_report = time.perf_counter()
         cols = [ms.names.index(i) for i in INPUT_SETS[FOREST_SET]]
         m_test = m_all[cfg.samples :]
@@ -298,13 +332,18 @@ def _joint_stats(w: np.ndarray, m: np.ndarray, prefix: str = "") -> dict[str, np
 
 def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: MeasurementSet,
                  samples: tuple[np.ndarray, np.ndarray], maps: dict[str, np.ndarray], poly: dict[str, np.ndarray],
-                 gaussians: dict[str, JointGaussian], labelled: dict[str, np.ndarray] | None) -> dict:
+                 gaussians: dict[str, JointGaussian], labelled: dict[str, np.ndarray] | None,
+                 topology: dict | None) -> dict:
     w, m = samples
     np.save(out / "pca_mean.npy", space.mean)
     np.save(out / "pca_components.npy", space.components)
     np.save(out / "pca_sd.npy", space.sd)
     np.save(out / "pca_explained_variance_ratio.npy", space.explained_variance_ratio)
     ms.save(out / "measurements.npz")
+    if topology:
+        np.save(out / FACES_FILE, topology["faces"].astype(np.int32))
+        for name, arrays in topology["files"].items():
+            np.savez(out / name, **arrays)
     np.savez(out / "mass_poly.npz", **poly)
     for name, blob in maps.items():
         (out / f"{name}.onnx").write_bytes(blob.tobytes())
@@ -335,6 +374,10 @@ def _write_model(out: Path, cfg: TrainConfig, space: ShapeSpace, k: int, ms: Mea
                       "python": platform.python_version()},
         "assets": {"anny": "0.6.2", "sha256": ANNY_SHA256, "license": "CC0 (MakeHuman)"},
     }
+    if topology:
+        manifest["topology"] = {"source": "scans", "vertices": space.vertex_count, "faces": len(topology["faces"]),
+                                "measurements": "MakeHuman's definitions transferred to the mean scan",
+                                **topology["info"]}
     digest = hashlib.sha256()
     for f in sorted(out.glob("*")):
         if f.is_file() and f.suffix in (".npy", ".npz", ".onnx"):

@@ -104,7 +104,8 @@ def _write_scans(folder, bodies, scale=1.0):
 
 def test_scans_load_with_unit_detection_and_alignment(pop, tmp_path):
     _write_scans(tmp_path, pop.vertices[:4], scale=100.0)
-    bodies, names = load_scans(tmp_path, align=True)
+    bodies, names, faces = load_scans(tmp_path, align=True)
+    assert faces is None  # hm08 scans: the template's topology
     assert names[0] == "scan_00.ply" and bodies.shape == (4, TOTAL_VERTEX_COUNT, 3)
     np.testing.assert_allclose(bodies[0], pop.vertices[0], atol=1e-5)
 

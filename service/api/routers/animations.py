@@ -48,6 +48,7 @@ from service.api.http import IMMUTABLE, JSON, MULTIPART, etag_matches
 from service.api.problems import PROBLEM_TYPES, ProblemError, problem_type
 from service.api.quotas import client_of
 from service.assembly.animate import MAX_NPZ_FRAMES
+from service.assembly.autorigged import RIG_FILE
 from service.assembly.mesh_input import MAX_FILE_BYTES
 from service.jobs.manager import JobFinished, JobManager, JobNotFound, ManagerClosed, QueueFull, QuotaExceeded
 from service.jobs.store import (CANCELLED, DONE, FAILED, FORMATS, INVALID_BVH, QUEUED, REFUSED, RIG,
@@ -133,7 +134,7 @@ def job_json(job: Job) -> dict:
         extra = {"rig_id": job.id}
         if result is not None:
             result = {**result, "media_type": FORMATS["glb"], "bytes": None}  # the GLB is written when served
-    elif job.kind == RIGGED_ANIMATION:
+    elif job.kind == RIGGED_ANIMATION and job.clip.get("rig_id"):  # a rig's (not a scan model body's)
         links["body"] = f"/rigs/{job.clip.get('rig_id')}.glb"
         extra = {"rig_id": job.clip.get("rig_id")}
     return {"job_id": job.id, "status": job.state, "progress": round(float(job.progress), 4),
@@ -250,6 +251,10 @@ def prepare(bodies: BodyService, jobs: JobManager, library: ClipLibrary, body_id
         _body, weights = bodies.body(canon)
         return bodies.require_model().decode(weights)
 
+    if bodies.topology is not None:  # a scan model's body: animated as a mesh with its placed rig
+        rig_file = bodies.animation_rig(bodies.body(canon)[1], rig)
+        return submit_job(jobs, body_id, rig, clip, opts, vertices, {**info, "kind": RIGGED_ANIMATION},
+                          client=client, clip_sha256=sha256, extra={RIG_FILE: rig_file})
     return submit_job(jobs, body_id, rig, clip, opts, vertices, info, client=client, clip_sha256=sha256)
 
 

@@ -16,7 +16,6 @@ from service.api.openapi import problem_responses
 from service.api.problems import PROBLEM_TYPES, ProblemError
 from service.api.schemas import ModelInfo, Status
 from service.body.model import SOLVERS, BodyModel
-from service.rig.rig import RIG_NAMES
 
 router = APIRouter()
 
@@ -81,6 +80,6 @@ def model_info(bodies: Bodies):
     input sets; the `sex` and `age` conditions; rigs, solvers and output formats offered."""
     model = bodies.require_model()
     return {"model_version": model.version, "measurements": _measurement_infos(model),
-            "input_sets": model.input_sets, "conditions": _conditions(model), "rigs": list(RIG_NAMES), "default_rig": DEFAULT_RIG,
+            "input_sets": model.input_sets, "conditions": _conditions(model), "rigs": bodies.rigs, "default_rig": DEFAULT_RIG,
             "solvers": list(SOLVERS), "default_solver": DEFAULT_SOLVER, "output_formats": list(OUTPUT_FORMATS),
             "units": model.manifest.get("units", DEFAULT_UNITS), "max_request_bytes": MAX_BODY_BYTES}

@@ -1,0 +1,159 @@
+"""MakeHuman's measurement definitions carried onto a scan set of another topology.
+
+The definitions (`service.body.definitions`) find their landmarks and levels on MakeHuman's base
+mesh; most of those searches need hm08's exact midline and landmark vertices. They are therefore
+made once on the base mesh, as always, and transferred to the mean scan:
+
+1. the base mesh is posed onto the mean scan's skeleton: linear blend skinning with MakeHuman's
+   `game_engine` weights, each bone rotated from its direction on the base mesh to its direction
+   in the scan's auto-rig and moved to its head there (limb lengths, arm angles and proportions
+   now match; what is left is the difference in shape), then snapped onto the scan's surface:
+   `SNAPS` times, each body vertex moves to its closest scan point, the moves smoothed over
+   MakeHuman's mesh (`SMOOTHING` Jacobi steps of the umbrella operator), so it wraps the scan
+   without folding;
+2. landmarks (the crotch, acromion, radiale, stylion) go to their closest surface point of the
+   mean scan: three vertices with barycentric weights;
+3. each ring (girth) is cut again on the scan, so the tape is an exact plane section of its
+   surface: the plane through the transferred ring points (horizontal rings stay horizontal at
+   their mean height; tilted ones take the points' least-squares plane), keeping the section's
+   contours that lie on the transferred ring (median distance under `RING_MATCH_M`), so the torso
+   alone at the chest and the torso with both arms at the shoulders as on MakeHuman;
+4. stature and the sole become extremes over all of the scan's vertices, the mass the volume
+   enclosed by its triangles.
+
+Every measurement is again a fixed combination of the shared topology's vertices, so the forests,
+the refinement and the reports work unchanged on every body of the scan model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from service.body.assets import BODY_VERTEX_COUNT
+from service.body.definitions import face_edges, plane_axes, section
+from service.body.measure import Measurement, MeasurementSet
+from service.body.template import Template
+from service.geometry import quat
+from service.rig.rig import Rig
+from service.rig.surface_rig import closest_points
+
+__all__ = ["pose_onto_skeleton", "snap_onto", "transfer_measurements", "RING_MATCH_M"]
+
+RING_MATCH_M = 0.02
+SNAPS = 5
+SMOOTHING = 10
+UP = np.array([0.0, 1.0, 0.0])
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Matrices [B, 3, 3] of the smallest rotations taking directions a [B, 3] to b [B, 3]."""
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    axis = np.cross(a, b)
+    sin, cos = np.linalg.norm(axis, axis=1), np.einsum("bc,bc->b", a, b)
+    half = 0.5 * np.arctan2(sin, cos)
+    unit = axis / np.maximum(sin, 1e-12)[:, None]
+    q = np.concatenate([np.sin(half)[:, None] * unit, np.cos(half)[:, None]], axis=1)  # (x, y, z, w)
+    return quat.to_matrix(q)
+
+
+def pose_onto_skeleton(reference: np.ndarray, rig: Rig, heads: np.ndarray, tails: np.ndarray) -> np.ndarray:
+    """The MakeHuman mesh `reference` [19158, 3] skinned onto another skeleton of `rig`'s bones
+    (`heads`, `tails` [B, 3]): v' = sum_k w_k (R_k (v - h_k) + h'_k)."""
+    h0, t0 = rig.heads(reference), rig.tails(reference)
+    rot = _rotation_between(t0 - h0, tails - heads)  # [B, 3, 3]
+    out = np.zeros_like(reference)
+    for k in range(rig.skin_joints.shape[1]):
+        j, w = rig.skin_joints[:, k], rig.skin_weights[:, k]
+        moved = np.einsum("vab,vb->va", rot[j], reference - h0[j]) + heads[j]
+        out += w[:, None] * moved
+    return out
+
+
+def _umbrella(quads: np.ndarray) -> sp.csr_matrix:
+    """The mean-of-neighbours operator [V, V] of the body quads."""
+    rows = np.concatenate([quads[:, k] for k in range(4)])
+    cols = np.concatenate([quads[:, (k + 1) % 4] for k in range(4)])
+    adjacency = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(BODY_VERTEX_COUNT,) * 2).tocsr()
+    adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64)
+    return sp.diags(1.0 / np.asarray(adjacency.sum(axis=1)).ravel()) @ adjacency
+
+
+def snap_onto(posed: np.ndarray, template: Template, target: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The MakeHuman body of `posed` [19158, 3] wrapped onto the surface `target`, `faces` by
+    smoothed closest-point moves (helpers and joint cubes stay where they are)."""
+    out = posed.copy()
+    smooth = _umbrella(template.quads)
+    for _ in range(SNAPS):
+        tri, bary = closest_points(target, faces, out[:BODY_VERTEX_COUNT])
+        move = np.einsum("pkc,pk->pc", target[tri], bary) - out[:BODY_VERTEX_COUNT]
+        for _ in range(SMOOTHING):
+            move = 0.5 * move + 0.5 * (smooth @ move)
+        out[:BODY_VERTEX_COUNT] += move
+    return out
+
+
+def _barycentric(target: np.ndarray, faces: np.ndarray, points: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Closest surface points as rows of `width` (vertex, weight) pairs, padded with weight 0."""
+    idx, w = closest_points(target, faces, points)
+    pad = width - idx.shape[1]
+    return np.pad(idx, ((0, 0), (0, pad)), mode="edge"), np.pad(w, ((0, 0), (0, pad)))
+
+
+def _vertical(m: Measurement, posed: np.ndarray, target: np.ndarray, faces: np.ndarray) -> Measurement:
+    """Rows that are extremes take all of the scan's vertices; landmark rows its closest point."""
+    count = len(target)
+    idx, w = np.zeros((2, count), np.int32), np.zeros((2, count))
+    for row in range(2):
+        if m.w[row, 0] < 0:
+            idx[row], w[row] = np.arange(count), -1.0
+        else:
+            point = (posed[m.idx[row]] * m.w[row, :, None]).sum(axis=0)
+            idx[row], w[row] = (a[0] for a in _barycentric(target, faces, point[None], count))
+    return Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, idx, w)
+
+
+def _ring(m: Measurement, posed: np.ndarray, target: np.ndarray, faces: np.ndarray, edges) -> Measurement:
+    """The girth's plane section of the scan on the transferred ring (see the module docstring)."""
+    tri, bary = closest_points(target, faces, m.points(posed))
+    on = np.einsum("pkc,pk->pc", target[tri], bary)
+    normal0 = np.cross(m.axes[0], m.axes[1])
+    centre = on.mean(axis=0)
+    if abs(normal0 @ UP) > 0.999:
+        normal = UP.copy()
+    else:
+        normal = np.linalg.svd(on - centre)[2][2]
+        normal *= np.sign(normal @ normal0)
+    pairs, t, pts, labels = section(target, edges, centre, normal)
+    keep = np.zeros(len(t), dtype=bool)
+    for k in range(labels.max() + 1 if len(labels) else 0):
+        member = labels == k
+        gap = np.linalg.norm(pts[member][:, None] - on[None], axis=2).min(axis=1)
+        keep |= member & (np.median(gap) < RING_MATCH_M)
+    if keep.sum() < 3:
+        raise ValueError(f"{m.name}: the transferred ring matches no section of the mean scan")
+    return Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, pairs[keep].astype(np.int32),
+                       np.stack([1 - t[keep], t[keep]], axis=1), axes=plane_axes(normal))
+
+
+def transfer_measurements(ms: MeasurementSet, template: Template, reference: np.ndarray, rig: Rig,
+                          target: np.ndarray, faces: np.ndarray, heads: np.ndarray, tails: np.ndarray) -> MeasurementSet:
+    """`ms` (defined on MakeHuman's `reference` [19158, 3], `rig` its game_engine rig) on the mean
+    scan `target` [V, 3] with triangles `faces` [F, 3] and its auto-rig's game_engine `heads`,
+    `tails` [B, 3]."""
+    posed = snap_onto(pose_onto_skeleton(reference, rig, heads, tails), template, target, faces)
+    edges = face_edges(faces)
+    out = []
+    for m in ms.measurements:
+        if m.kind == "mass":
+            out.append(Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, m.idx, m.w,
+                                   triangles=np.asarray(faces, np.int32)))
+        elif m.kind == "vertical":
+            out.append(_vertical(m, posed, target, faces))
+        elif m.kind == "path":
+            idx, w = _barycentric(target, faces, m.points(posed), 3)
+            out.append(Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, idx.astype(np.int32), w))
+        else:
+            out.append(_ring(m, posed, target, faces, edges))
+    return MeasurementSet(tuple(out), vertex_count=len(target))
