@@ -8,15 +8,18 @@ made once on the base mesh, as always, and transferred to the mean scan:
    `game_engine` weights, each bone rotated from its direction on the base mesh to its direction
    in the scan's auto-rig and moved to its head there (limb lengths, arm angles and proportions
    now match; what is left is the difference in shape), then snapped onto the scan's surface:
-   `SNAPS` times, each body vertex moves to its closest scan point, the moves smoothed over
-   MakeHuman's mesh (`SMOOTHING` Jacobi steps of the umbrella operator), so it wraps the scan
-   without folding;
+   `SNAPS` times, each body vertex moves halfway to its closest scan point and halfway by the pull
+   of the scan vertices it is nearest to (a point-to-point term both ways, so protrusions are
+   reached too), the moves smoothed over MakeHuman's mesh (`SMOOTHING` Jacobi steps of the
+   umbrella operator), so it wraps the scan without folding;
 2. landmarks (the crotch, acromion, radiale, stylion) go to their closest surface point of the
    mean scan: three vertices with barycentric weights;
 3. each ring (girth) is cut again on the scan, so the tape is an exact plane section of its
-   surface: the plane through the transferred ring points (horizontal rings stay horizontal at
-   their mean height; tilted ones take the points' least-squares plane), keeping the section's
-   contours that lie on the transferred ring (median distance under `RING_MATCH_M`), so the torso
+   surface: the plane through the transferred ring points' centre (horizontal rings stay
+   horizontal; a tilted one turns its normal with the ring's best rotation from the base mesh to
+   the posed mesh: a least-squares plane of the points tilts with every bump), keeping the section's
+   contours that lie on the transferred ring (median distance within `RING_MATCH_M` of the best
+   contour's), so the torso
    alone at the chest and the torso with both arms at the shoulders as on MakeHuman;
 4. stature and the sole become extremes over all of the scan's vertices, the mass the volume
    enclosed by its triangles.
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial import cKDTree
 
 from service.body.assets import BODY_VERTEX_COUNT
 from service.body.definitions import face_edges, plane_axes, section
@@ -41,7 +45,7 @@ from service.rig.surface_rig import closest_points
 __all__ = ["pose_onto_skeleton", "snap_onto", "transfer_measurements", "RING_MATCH_M"]
 
 RING_MATCH_M = 0.02
-SNAPS = 5
+SNAPS = 10
 SMOOTHING = 10
 UP = np.array([0.0, 1.0, 0.0])
 
@@ -82,15 +86,21 @@ def _umbrella(quads: np.ndarray) -> sp.csr_matrix:
 
 def snap_onto(posed: np.ndarray, template: Template, target: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """The MakeHuman body of `posed` [19158, 3] wrapped onto the surface `target`, `faces` by
-    smoothed closest-point moves (helpers and joint cubes stay where they are)."""
+    smoothed closest-point moves both ways (helpers and joint cubes stay where they are)."""
     out = posed.copy()
     smooth = _umbrella(template.quads)
+    body = slice(0, BODY_VERTEX_COUNT)
     for _ in range(SNAPS):
-        tri, bary = closest_points(target, faces, out[:BODY_VERTEX_COUNT])
-        move = np.einsum("pkc,pk->pc", target[tri], bary) - out[:BODY_VERTEX_COUNT]
+        tri, bary = closest_points(target, faces, out[body])
+        forward = np.einsum("pkc,pk->pc", target[tri], bary) - out[body]
+        _, nearest = cKDTree(out[body]).query(target)  # each scan vertex pulls its nearest body vertex
+        pull = np.zeros_like(forward)
+        np.add.at(pull, nearest, target - out[nearest])
+        count = np.bincount(nearest, minlength=BODY_VERTEX_COUNT)[:, None]
+        move = np.where(count > 0, 0.5 * forward + 0.5 * pull / np.maximum(count, 1), forward)
         for _ in range(SMOOTHING):
             move = 0.5 * move + 0.5 * (smooth @ move)
-        out[:BODY_VERTEX_COUNT] += move
+        out[body] += move
     return out
 
 
@@ -115,26 +125,20 @@ def _vertical(m: Measurement, posed: np.ndarray, target: np.ndarray, faces: np.n
 
 
 def _ring(m: Measurement, posed: np.ndarray, target: np.ndarray, faces: np.ndarray, edges) -> Measurement:
-    """The girth's plane section of the scan on the transferred ring (see the module docstring)."""
+    """A girth on the scan (see the module docstring): a horizontal ring is cut again, a tilted one
+    (perpendicular to a limb or the neck) is glued to the surface point by point."""
     tri, bary = closest_points(target, faces, m.points(posed))
+    if abs(np.cross(m.axes[0], m.axes[1]) @ UP) < 0.999:
+        return Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, tri.astype(np.int32), bary, axes=m.axes)
     on = np.einsum("pkc,pk->pc", target[tri], bary)
-    normal0 = np.cross(m.axes[0], m.axes[1])
-    centre = on.mean(axis=0)
-    if abs(normal0 @ UP) > 0.999:
-        normal = UP.copy()
-    else:
-        normal = np.linalg.svd(on - centre)[2][2]
-        normal *= np.sign(normal @ normal0)
-    pairs, t, pts, labels = section(target, edges, centre, normal)
-    keep = np.zeros(len(t), dtype=bool)
-    for k in range(labels.max() + 1 if len(labels) else 0):
-        member = labels == k
-        gap = np.linalg.norm(pts[member][:, None] - on[None], axis=2).min(axis=1)
-        keep |= member & (np.median(gap) < RING_MATCH_M)
+    pairs, t, pts, labels = section(target, edges, on.mean(axis=0), UP)
+    gaps = np.array([np.median(np.linalg.norm(pts[labels == k][:, None] - on[None], axis=2).min(axis=1))
+                     for k in range(labels.max() + 1 if len(labels) else 0)])
+    keep = np.isin(labels, np.flatnonzero(gaps < gaps.min() + RING_MATCH_M)) if len(gaps) else labels < 0
     if keep.sum() < 3:
         raise ValueError(f"{m.name}: the transferred ring matches no section of the mean scan")
     return Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, pairs[keep].astype(np.int32),
-                       np.stack([1 - t[keep], t[keep]], axis=1), axes=plane_axes(normal))
+                       np.stack([1 - t[keep], t[keep]], axis=1), axes=plane_axes(UP))
 
 
 def transfer_measurements(ms: MeasurementSet, template: Template, reference: np.ndarray, rig: Rig,
