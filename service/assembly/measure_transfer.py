@@ -104,13 +104,6 @@ def snap_onto(posed: np.ndarray, template: Template, target: np.ndarray, faces: 
     return out
 
 
-def _barycentric(target: np.ndarray, faces: np.ndarray, points: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Closest surface points as rows of `width` (vertex, weight) pairs, padded with weight 0."""
-    idx, w = closest_points(target, faces, points)
-    pad = width - idx.shape[1]
-    return np.pad(idx, ((0, 0), (0, pad)), mode="edge"), np.pad(w, ((0, 0), (0, pad)))
-
-
 def _vertical(m: Measurement, posed: np.ndarray, target: np.ndarray, faces: np.ndarray) -> Measurement:
     """Rows that are extremes take all of the scan's vertices; landmark rows its closest point."""
     count = len(target)
@@ -119,8 +112,9 @@ def _vertical(m: Measurement, posed: np.ndarray, target: np.ndarray, faces: np.n
         if m.w[row, 0] < 0:
             idx[row], w[row] = np.arange(count), -1.0
         else:
-            point = (posed[m.idx[row]] * m.w[row, :, None]).sum(axis=0)
-            idx[row], w[row] = (a[0] for a in _barycentric(target, faces, point[None], count))
+            tri, bary = closest_points(target, faces, (posed[m.idx[row]] * m.w[row, :, None]).sum(axis=0)[None])
+            idx[row] = tri[0, 0]  # padding with weight 0
+            idx[row, :3], w[row, :3] = tri[0], bary[0]
     return Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, idx, w)
 
 
@@ -156,8 +150,8 @@ def transfer_measurements(ms: MeasurementSet, template: Template, reference: np.
         elif m.kind == "vertical":
             out.append(_vertical(m, posed, target, faces))
         elif m.kind == "path":
-            idx, w = _barycentric(target, faces, m.points(posed), 3)
-            out.append(Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, idx.astype(np.int32), w))
+            tri, bary = closest_points(target, faces, m.points(posed))
+            out.append(Measurement(m.name, m.kind, m.unit, m.description, m.iso_term, tri.astype(np.int32), bary))
         else:
             out.append(_ring(m, posed, target, faces, edges))
     return MeasurementSet(tuple(out), vertex_count=len(target))

@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from service.assembly.autorigged import rigged_glb
 from service.assembly.body_glb import body_glb
+from service.assembly.scan_bodies import ScanTopology, load_scan_topology
 from service.body.assets import BODY_VERTEX_COUNT, AssetError, ensure_assets, load_assets
 from service.body.definitions import define_measurements
 from service.body.measure import MeasurementSet
@@ -131,17 +133,28 @@ def cmd_make(args) -> int:
         errors = [{"field": f"measurements.{name}", "reason": f"not met by {r:+.2f}"} for name, r in sol.unmet.items()]
         print(json.dumps({"errors": errors, **report}, indent=2), file=sys.stderr)
         return 3
-    _write_body(model.decode(sol.weights), args.output, args.rig)
+    topology = load_scan_topology(model.path)
+    if topology is not None and args.rig not in topology.rigs:
+        print(json.dumps({"errors": [{"field": "rig", "reason": f"this model's bodies carry {sorted(topology.rigs)}"}]},
+                         indent=2), file=sys.stderr)
+        return 2
+    _write_body(model.decode(sol.weights), args.output, args.rig, topology)
     print(json.dumps(report, indent=2))
     return 0
 
 
-def _write_body(vertices: np.ndarray, output: str, rig: str) -> None:
-    if Path(output).suffix.lower() == ".glb":
+def _write_body(vertices: np.ndarray, output: str, rig: str, topology: ScanTopology | None) -> None:
+    """The body as GLB (rigged) or OBJ/PLY; a scan model's on its own topology with its carried rig."""
+    glb = Path(output).suffix.lower() == ".glb"
+    if topology is not None and glb:
+        Path(output).write_bytes(rigged_glb(vertices, topology.faces, topology.rig(rig).autorig(vertices)))
+    elif topology is not None:
+        trimesh.Trimesh(vertices, topology.faces, process=False).export(output)
+    elif glb:
         Path(output).write_bytes(body_glb(vertices, rig))
-        return
-    template = load_template()
-    trimesh.Trimesh(vertices[: template.body_vertex_count], template.triangles, process=False).export(output)
+    else:
+        template = load_template()
+        trimesh.Trimesh(vertices[: template.body_vertex_count], template.triangles, process=False).export(output)
 
 
 __all__ = ["cmd_assets", "cmd_population", "cmd_measure", "cmd_train", "cmd_make", "load_mesh_vertices",

@@ -22,16 +22,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.body.model import SURFACE_RIGS_FILE
 from service.rig.autorig.pipeline import AutoRig
 
-__all__ = ["SurfaceRig", "surface_combination", "save_surface_rigs", "load_surface_rigs", "SURFACE_RIGS_FILE"]
+__all__ = ["SurfaceRig", "surface_combination", "closest_points", "save_surface_rigs", "load_surface_rigs"]
 
 CHORDS = 4
-_CANDIDATES = 16
-_RAY_CHUNK = 64
-_ARRAYS = ("parents", "head_idx", "head_w", "tail_idx", "tail_w", "head_offset", "tail_offset", "head_floor", "tail_floor", "skin_joints",
-           "skin_weights")
+_CANDIDATES = 16  # triangles (nearest centroids) searched for a closest surface point
+_RAY_CHUNK = 64  # rays tested against every triangle at once (64 x 10k triangles: ~15 MB a temporary)
+_ARRAYS = ("parents", "head_idx", "head_w", "tail_idx", "tail_w", "head_offset", "tail_offset", "head_floor",
+           "tail_floor", "skin_joints", "skin_weights")
 
 
 def _first_hits(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray):
