@@ -127,7 +127,8 @@ def _topology(pop: dict[str, np.ndarray], space: ShapeSpace, stages: Stages, bui
         return {**{f"file__{name}__{k}": v for name, arrays in files.items() for k, v in arrays.items()},
                 **{f"ms__{k}": v for k, v in ms.to_arrays().items()}, "info": np.array(json.dumps(info))}
 
-    arrays = stages.run("topology", {"pca": stages.keys["pca"], "v": PIPELINE_VERSION}, build)
+    arrays = stages.run("topology", {"pca": stages.keys["pca"], "v": PIPELINE_VERSION,
+                                     "builder": f"{builder.__module__}.{builder.__qualname__}"}, build)
     files: dict[str, dict[str, np.ndarray]] = {}
     for key, value in arrays.items():
         if key.startswith("file__"):
