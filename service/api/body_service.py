@@ -123,9 +123,9 @@ class BodyService:
 
     def canonical(self, measurements: dict[str, float], rig: str, solver: str, strict: bool,
                   sex: str | None = None, age: float | None = None) -> dict:
-        self.require_model()
+        version = self.require_model().version  # 503 first: the rigs are known once the model is
         self.check_rig(rig)
-        return canonical_request(measurements, rig, solver, strict, self.require_model().version, sex, age)
+        return canonical_request(measurements, rig, solver, strict, version, sex, age)
 
     def canon_of(self, body_id: str) -> dict:
         """The canonical request a body id encodes; ProblemError 404 for malformed or foreign ids."""

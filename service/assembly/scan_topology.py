@@ -30,9 +30,15 @@ from service.rig.rig import load_rig
 from service.rig.surface_rig import SurfaceRig, save_surface_rigs
 from service.assembly.measure_transfer import transfer_measurements
 
-__all__ = ["rig_topology", "measure_topology", "scan_topology", "MEASURE_RIG"]
+__all__ = ["rig_topology", "measure_topology", "scan_topology", "limb_warnings", "MEASURE_RIG"]
 
 MEASURE_RIG = "game_engine"  # the rig whose MakeHuman weights pose the base mesh onto the scan
+LIMB_BONES = tuple(f"{b}_{s}" for b in ("thigh", "calf") for s in "lr")
+# Leg bone lengths over the stature, against MakeHuman's rig on its base mesh: outside this range
+# the embedding missed (a crotch found 15 cm low shortens the thighs to 0.3-0.75 of the artist's;
+# well-rigged remeshed bodies stay within it). Arms are not checked: the auto-rig's upper arms are
+# 1.25-1.32 of the artist's on well-rigged bodies too (where the two rigs put the shoulder differs).
+LIMB_RATIO = (0.8, 1.25)
 
 
 def rig_topology(mean: np.ndarray, faces: np.ndarray) -> tuple[dict[str, SurfaceRig], dict]:
@@ -55,6 +61,21 @@ def rig_topology(mean: np.ndarray, faces: np.ndarray) -> tuple[dict[str, Surface
                   "penalty": round(float(embedded.embedding.penalty), 4)}
 
 
+def limb_warnings(bones: tuple[str, ...], heads: np.ndarray, tails: np.ndarray, stature: float) -> list[str]:
+    """Limb bones (`LIMB_BONES`) whose length over the stature is outside `LIMB_RATIO` of MakeHuman's
+    `game_engine` rig on its base mesh: a sign that the auto-rigger misplaced the mean scan's joints."""
+    artist, base = load_rig(MEASURE_RIG), load_assets().standing_base_vertices()
+    reference = np.linalg.norm(artist.tails(base) - artist.heads(base), axis=1) / np.ptp(base[:, 1])
+    out = []
+    for bone in LIMB_BONES:
+        j = bones.index(bone)
+        ratio = np.linalg.norm(tails[j] - heads[j]) / stature / reference[artist.index(bone)]
+        if not LIMB_RATIO[0] <= ratio <= LIMB_RATIO[1]:
+            out.append(f"{bone} is {ratio:.2f} of MakeHuman's length for the stature: the auto-rig of the mean scan "
+                       "is probably wrong (check a body's GLB)")
+    return out
+
+
 def measure_topology(mean: np.ndarray, faces: np.ndarray, rigs: dict[str, SurfaceRig]) -> MeasurementSet:
     """MakeHuman's measurements (defined on its base mesh) on the mean scan."""
     template, assets = load_template(), load_assets()
@@ -66,7 +87,10 @@ def measure_topology(mean: np.ndarray, faces: np.ndarray, rigs: dict[str, Surfac
 
 
 def scan_topology(mean: np.ndarray, faces: np.ndarray) -> tuple[dict[str, dict[str, np.ndarray]], MeasurementSet, dict]:
-    """The trainer's topology step: (model files {name: arrays}, measurements, info) of a mean scan."""
+    """The trainer's topology step: (model files {name: arrays}, measurements, info) of a mean scan;
+    `info["warnings"]` names limb bones of implausible length (`limb_warnings`)."""
     rigs, info = rig_topology(mean, faces)
     files = {SURFACE_RIGS_FILE: save_surface_rigs(rigs)}
-    return files, measure_topology(mean, faces, rigs), {**info, "rigs": sorted(rigs)}
+    rig = rigs[MEASURE_RIG]
+    warnings = limb_warnings(rig.bones, rig.heads(mean), rig.tails(mean), float(np.ptp(mean[:, 1])))
+    return files, measure_topology(mean, faces, rigs), {**info, "rigs": sorted(rigs), "warnings": warnings}

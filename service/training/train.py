@@ -129,12 +129,15 @@ def _topology(pop: dict[str, np.ndarray], space: ShapeSpace, stages: Stages, bui
 
     arrays = stages.run("topology", {"pca": stages.keys["pca"], "v": PIPELINE_VERSION,
                                      "builder": f"{builder.__module__}.{builder.__qualname__}"}, build)
+    info = json.loads(str(arrays["info"]))
+    for warning in info.get("warnings", []):
+        tqdm.write(f"[topology] warning: {warning}")
     files: dict[str, dict[str, np.ndarray]] = {}
     for key, value in arrays.items():
         if key.startswith("file__"):
             name, field = key[6:].split("__", 1)
             files.setdefault(name, {})[field] = value
-    return {"faces": faces, "files": files, "info": json.loads(str(arrays["info"])),
+    return {"faces": faces, "files": files, "info": info,
             "ms": MeasurementSet.from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("ms__")})}
 
 

@@ -21,7 +21,7 @@ from live_server import REPO, LiveServer
 
 from service.assembly.autorig_eval import remeshed
 from service.assembly.scan_bodies import load_scan_topology
-from service.assembly.scan_topology import scan_topology
+from service.assembly.scan_topology import limb_warnings, scan_topology
 from service.body.assets import BODY_VERTEX_COUNT, load_assets
 from service.body.definitions import define_measurements
 from service.body.model import BodyModel
@@ -59,7 +59,7 @@ def scan_model_dir(population, tmp_path_factory):
     out = tmp_path_factory.mktemp("scan_model") / "model"
     manifest = train(out, TrainConfig(scans=str(folder), samples=300, test_targets=0, trees=2, depth=4, min_leaf=30,
                                       report=False), topology=scan_topology)
-    assert manifest["topology"]["vertices"] == len(population[2][0])
+    assert manifest["topology"]["vertices"] == len(population[2][0]) and manifest["topology"]["warnings"] == []
     return out
 
 
@@ -114,6 +114,19 @@ def test_every_body_carries_its_skeleton_near_the_artist_rig(population, scan_mo
     # The skeleton follows the body: the spread of the error over bodies is smaller than the error.
     assert np.mean(np.std(error, axis=0)) < 0.01
     np.testing.assert_allclose(rig.skin_weights.sum(axis=1), 1.0, atol=1e-9)
+
+
+def test_a_misplaced_crotch_is_flagged_by_the_leg_lengths(population, scan_model_dir):
+    """The failure seen on 5,000-vertex remeshes (thighs crossing below the crotch, the pelvis
+    15 cm low) shortens the thighs; `limb_warnings` names them."""
+    mean = population[2].mean(axis=0)
+    rig = load_scan_topology(scan_model_dir).rig("game_engine")
+    heads, tails = rig.heads(mean), rig.tails(mean)
+    stature = float(np.ptp(mean[:, 1]))
+    assert limb_warnings(rig.bones, heads, tails, stature) == []
+    for side in "lr":
+        heads[rig.bones.index(f"thigh_{side}"), 1] -= 0.15
+    assert [w.split()[0] for w in limb_warnings(rig.bones, heads, tails, stature)] == ["thigh_l", "thigh_r"]
 
 
 def test_transferred_measurements_follow_makehuman_s_tape(population, scan_model_dir):
