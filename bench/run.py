@@ -129,6 +129,7 @@ def main() -> int:
                 "autorig": lambda: __import__("bench.autorig", fromlist=["run"]).run()}
     sections["uploads"] = lambda: __import__("bench.uploads", fromlist=["run"]).run(args.model, MOCAP)
     sections["deploy"] = lambda: __import__("bench.deploy", fromlist=["run"]).run(args.model)
+    sections["scan_topology"] = lambda: __import__("bench.scan_topology", fromlist=["run"]).run()
     for name in args.only:
         print(f"running {name} ...", flush=True)
         results[name] = sections[name]()

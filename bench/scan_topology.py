@@ -13,7 +13,7 @@ scan is a MakeHuman body, MakeHuman's artist rig and tape on the same body are t
 
 Writes docs/figures/scan_topology.json (other vertex counts: scan_topology_<count>.json).
 
-    python -m bench.scan_topology [--bodies 20] [--vertices 4000]
+    python -m bench.scan_topology [--bodies 20] [--vertices 4000]   # or bench/run.py --only scan_topology
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def run(bodies: int = 20, vertices: int = VERTICES, seed: int = 7) -> dict:
     result = {
         "bodies": bodies, "seed": seed, "vertices": int(scans.shape[1]), "faces": int(len(faces)),
         "train_s": round(train_s, 2), "stages_s": {k: round(v, 2) for k, v in timings.items()},
-        "topology_step_s": manifest["topology"]["timings_s"],
+        "topology_step_s": manifest["topology"]["timings_s"], "warnings": manifest["topology"]["warnings"],
         "joints_vs_artist_rig": {
             "carried_by_topology": {**_cm(carried_error), "elbows": _cm(pick(carried_error, ELBOWS)),
                                     "knees": _cm(pick(carried_error, KNEES)),
