@@ -35,7 +35,7 @@ __all__ = ["rig_topology", "measure_topology", "scan_topology", "limb_warnings",
 MEASURE_RIG = "game_engine"  # the rig whose MakeHuman weights pose the base mesh onto the scan
 LIMB_BONES = tuple(f"{b}_{s}" for b in ("thigh", "calf") for s in "lr")
 # Leg bone lengths over the stature, against MakeHuman's rig on its base mesh: outside this range
-# the embedding missed (a crotch found 15 cm low shortens the thighs to 0.3-0.75 of the artist's;
+# the embedding missed (a crotch found 15 cm low shortens the thighs to 0.3-0.78 of the artist's;
 # well-rigged remeshed bodies stay within it). Arms are not checked: the auto-rig's upper arms are
 # 1.25-1.32 of the artist's on well-rigged bodies too (where the two rigs put the shoulder differs).
 LIMB_RATIO = (0.8, 1.25)
