@@ -48,6 +48,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobResponse'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: Unknown or malformed body id.
           content:
@@ -306,6 +308,8 @@ paths:
                   - cmu_mb
                   - default
                   type: string
+      security:
+      - bearerAuth: []
   /jobs/{job_id}:
     get:
       tags:
@@ -338,6 +342,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobResponse'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: No job has this id.
           content:
@@ -366,6 +372,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
     delete:
       tags:
       - animations
@@ -390,6 +398,8 @@ paths:
       responses:
         '204':
           description: Cancelled (or already cancelled).
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: No job has this id.
           content:
@@ -432,6 +442,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /animations/{anim_id}.glb:
     get:
       tags:
@@ -467,6 +479,8 @@ paths:
                 type: string
         '304':
           description: Not modified (`If-None-Match` matched the ETag).
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: No animation has this id in this format.
           content:
@@ -527,6 +541,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /animations/{anim_id}.npz:
     get:
       tags:
@@ -562,6 +578,8 @@ paths:
                 type: string
         '304':
           description: Not modified (`If-None-Match` matched the ETag).
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: No animation has this id in this format.
           content:
@@ -622,6 +640,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /rigs:
     post:
       tags:
@@ -697,6 +717,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobResponse'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '413':
           description: Upload over 16777216 bytes.
           content:
@@ -785,6 +807,8 @@ paths:
                 instance: /bodies/0123456789abeyJtIjp7fX0/animations
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /rigs/{rig_id}.glb:
     get:
       tags:
@@ -811,6 +835,8 @@ paths:
                 format: binary
         '304':
           description: Not modified.
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: No rig has this id (or it is another key's).
           content:
@@ -876,6 +902,8 @@ paths:
                   max: 190.01
                   unit: cm
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /rigs/{rig_id}/animations:
     post:
       tags:
@@ -908,6 +936,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobResponse'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: No rig has this id (or it is another key's).
           content:
@@ -1198,6 +1228,8 @@ paths:
                   - cmu_mb
                   - default
                   type: string
+      security:
+      - bearerAuth: []
   /clips:
     get:
       tags:
@@ -1215,6 +1247,10 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ClipList'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+      security:
+      - bearerAuth: []
   /clips/{clip_id}.bvh:
     get:
       tags:
@@ -1241,6 +1277,8 @@ paths:
               example: "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0.95 0\n  ..."
         '304':
           description: Not modified.
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: No library clip has this id.
           content:
@@ -1269,6 +1307,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /healthz:
     get:
       tags:
@@ -1285,6 +1325,7 @@ paths:
                 $ref: '#/components/schemas/Status'
               example:
                 status: ok
+      security: []
   /readyz:
     get:
       tags:
@@ -1316,6 +1357,7 @@ paths:
                 instance: /model
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security: []
   /metrics:
     get:
       tags:
@@ -1339,6 +1381,11 @@ paths:
                 bodies_http_requests_total{method="POST",route="/bodies",status="201"} 3
 
                 '
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+      security:
+      - metricsKey: []
+      - bearerAuth: []
   /model:
     get:
       tags:
@@ -1356,6 +1403,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ModelInfo'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '503':
           description: The model is not loaded yet.
           content:
@@ -1370,6 +1419,8 @@ paths:
                 instance: /model
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /bodies:
     post:
       tags:
@@ -1455,6 +1506,8 @@ paths:
               schema:
                 type: string
                 format: binary
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '406':
           description: The Accept header allows no media type this route produces.
           content:
@@ -1544,6 +1597,8 @@ paths:
                 instance: /model
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /bodies/{body_id}.glb:
     get:
       tags:
@@ -1599,6 +1654,8 @@ paths:
                 type: string
         '304':
           description: Not modified (`If-None-Match` matched the ETag).
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: Unknown or malformed body id.
           content:
@@ -1666,6 +1723,8 @@ paths:
                 instance: /model
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /bodies/{body_id}:
     get:
       tags:
@@ -1700,6 +1759,8 @@ paths:
                 format: binary
         '304':
           description: Not modified (`If-None-Match` matched the ETag).
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: Unknown or malformed body id.
           content:
@@ -1767,6 +1828,8 @@ paths:
                 instance: /model
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
   /bodies:batch:
     post:
       tags:
@@ -1804,6 +1867,8 @@ paths:
             application/x-ndjson:
               schema:
                 $ref: '#/components/schemas/BatchLine'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '413':
           description: Request body over 65536 bytes.
           content:
@@ -1874,6 +1939,8 @@ paths:
                 instance: /model
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+      security:
+      - bearerAuth: []
 components:
   schemas:
     AgeInfo:
@@ -2762,6 +2829,40 @@ components:
       - msg
       - type
       title: ValidationError
+  securitySchemes:
+    bearerAuth:
+      type: http
+      scheme: bearer
+      description: 'An API key, sent as `Authorization: Bearer <key>`. Required by every operation but
+        `/healthz` and `/readyz` when the server is given keys (`BODIES_API_KEYS`, `BODIES_API_KEYS_FILE`);
+        a server without keys ignores it. Jobs belong to the key that made them; quotas count per key.'
+    metricsKey:
+      type: http
+      scheme: bearer
+      description: 'The `/metrics` key (`BODIES_METRICS_KEY`), as `Authorization: Bearer <key>`; without
+        one, `/metrics` takes an API key like any other route.'
+  responses:
+    Unauthorized:
+      description: No API key, or not one the server was given (only when the server has keys).
+      headers:
+        WWW-Authenticate:
+          description: '`Bearer realm="semantic-bodies"`'
+          schema:
+            type: string
+      content:
+        application/problem+json:
+          schema:
+            $ref: '#/components/schemas/Problem'
+          example:
+            type: /problems/unauthorized
+            title: Unauthorized
+            status: 401
+            detail: 'this route needs `Authorization: Bearer <key>` (missing)'
+            instance: /bodies
+            errors:
+            - field: Authorization
+              reason: missing
+            request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
 tags:
 - name: bodies
   description: Make and fetch bodies.

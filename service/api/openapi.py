@@ -1,6 +1,10 @@
-"""The OpenAPI document's error responses: routes declare them with `problem_responses(*codes)`,
-and `install_openapi` documents every 4xx/5xx as `application/problem+json` with an example. The
-document is generated once and does not depend on the model."""
+"""The OpenAPI document's error responses and security: routes declare their errors with
+`problem_responses(*codes)`, and `install_openapi` documents every 4xx/5xx as
+`application/problem+json` with an example, and the API keys as HTTP bearer schemes: every
+operation but the public ones (`security.PUBLIC_PATHS`: liveness, readiness) requires
+`bearerAuth` and documents its 401; `/metrics` takes `metricsKey` or `bearerAuth`. One document
+whether or not this server has keys (a server without keys ignores the header). The document is
+generated once and does not depend on the model."""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ from fastapi import FastAPI
 
 from service.api.http import JSON, MAX_BODY_BYTES, NDJSON, OUTPUT_FORMATS, PROBLEM_JSON
 from service.api.problems import PROBLEM_TYPES, Problem, problem_type
+from service.api.security import METRICS_PATH, is_public
 
 EXAMPLE_REQUEST_ID = "5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a"
 
@@ -20,7 +25,21 @@ DESCRIPTIONS = {
     422: "Invalid request: out-of-range or unknown measurement, wrong type, NaN/infinity, unknown "
          "rig or solver, or (strict) unmet measurements.",
     503: "The model is not loaded yet.",
+    401: "No API key, or not one the server was given (only when the server has keys).",
 }
+BEARER, METRICS_BEARER, UNAUTHORIZED = "bearerAuth", "metricsKey", "Unauthorized"
+SECURITY_SCHEMES = {
+    BEARER: {"type": "http", "scheme": "bearer",
+             "description": "An API key, sent as `Authorization: Bearer <key>`. Required by every operation but "
+                            "`/healthz` and `/readyz` when the server is given keys (`BODIES_API_KEYS`, "
+                            "`BODIES_API_KEYS_FILE`); a server without keys ignores it. Jobs belong to the key that "
+                            "made them; quotas count per key."},
+    METRICS_BEARER: {"type": "http", "scheme": "bearer",
+                     "description": "The `/metrics` key (`BODIES_METRICS_KEY`), as `Authorization: Bearer <key>`; "
+                                    "without one, `/metrics` takes an API key like any other route."},
+}
+WWW_AUTHENTICATE = {"WWW-Authenticate": {"description": "`Bearer realm=\"semantic-bodies\"`",
+                                         "schema": {"type": "string"}}}
 
 # status -> (slug, detail, instance, errors) of the example problem documented for it
 EXAMPLES = {
@@ -35,6 +54,8 @@ EXAMPLES = {
           [{"field": "measurements.height", "reason": "250.0 cm is outside the valid range", "min": 148.96,
             "max": 190.01, "unit": "cm"}]),
     503: ("not-ready", "the body model is loading", "/model", []),
+    401: ("unauthorized", "this route needs `Authorization: Bearer <key>` (missing)", "/bodies",
+          [{"field": "Authorization", "reason": "missing"}]),
 }
 
 
@@ -68,13 +89,40 @@ def _as_problems(schema: dict) -> dict:
     return schema
 
 
+def _inserted(responses: dict, code: str, response: dict) -> dict:
+    """`responses` with `code` before the first higher status (the others keep their order)."""
+    items = list(responses.items())
+    at = next((i for i, (c, _) in enumerate(items) if c.isdigit() and int(c) > int(code)), len(items))
+    return dict([*items[:at], (code, response), *items[at:]])
+
+
+def _secured(schema: dict) -> dict:
+    """The bearer schemes, each operation's `security` (empty for the public ones) and its 401
+    (one shared response, referenced)."""
+    components = schema.setdefault("components", {})
+    components["securitySchemes"] = copy.deepcopy(SECURITY_SCHEMES)
+    components["responses"] = {UNAUTHORIZED: {
+        "description": DESCRIPTIONS[401], "headers": copy.deepcopy(WWW_AUTHENTICATE),
+        "content": {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"},
+                                   "example": problem_example(401)}}}}
+    for path, item in schema.get("paths", {}).items():
+        for operation in item.values():
+            if is_public(path):
+                operation["security"] = []
+                continue
+            operation["security"] = [{METRICS_BEARER: []}, {BEARER: []}] if path == METRICS_PATH else [{BEARER: []}]
+            operation["responses"] = _inserted(operation.get("responses", {}), "401",
+                                               {"$ref": f"#/components/responses/{UNAUTHORIZED}"})
+    return schema
+
+
 def install_openapi(app: FastAPI) -> None:
-    """`app.openapi()` with the error responses as problem+json; generated once."""
+    """`app.openapi()` with the error responses as problem+json and the key schemes; generated once."""
     base = app.openapi
 
     def openapi() -> dict:
         if app.openapi_schema is None:
-            app.openapi_schema = _as_problems(base())
+            app.openapi_schema = _secured(_as_problems(base()))
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

@@ -43,6 +43,17 @@ def test_file_matches_served_document(served):
     assert (REPO / "openapi.yaml").read_text() == export_openapi.render(), "openapi.yaml is not the exporter's output"
 
 
+def resolved(document: dict, item: dict) -> dict:
+    """`item`, or what its local `$ref` points to."""
+    ref = item.get("$ref")
+    if ref is None:
+        return item
+    node = document
+    for part in ref.removeprefix("#/").split("/"):
+        node = node[part]
+    return node
+
+
 def test_document_independent_of_model(served, small_model_dir, tmp_path):
     app = create_app(Settings(model=small_model_dir, data=tmp_path))
     app.state.bodies.load()
@@ -72,6 +83,7 @@ def test_every_route_documented_with_examples(served):
             ok = {c: r for c, r in op["responses"].items() if c.startswith("2") and c != "204"}  # 204: no body
             assert not ok and "204" in op["responses"] or any(has_example(r.get("content", {})) or "format" in str(r) for r in ok.values()), (method, path)
             for code, response in op["responses"].items():
+                response = resolved(served, response)
                 if int(code) >= 400:
                     assert list(response["content"]) == ["application/problem+json"], (method, path, code)
                     assert has_example(response["content"])
@@ -80,3 +92,18 @@ def test_every_route_documented_with_examples(served):
     description = schemas["BodyRequest"]["properties"]["measurements"]["description"]
     assert "cm" in description and "kg" in description
     assert set(paths["/bodies"]["post"]["responses"]) >= {"200", "201", "406", "413", "415", "422"}
+
+
+def test_key_security_documented_on_every_operation_but_the_probes(served):
+    schemes = served["components"]["securitySchemes"]
+    assert {s["type"] for s in schemes.values()} == {"http"} and {s["scheme"] for s in schemes.values()} == {"bearer"}
+    for path, item in served["paths"].items():
+        for method, op in item.items():
+            if path in ("/healthz", "/readyz"):
+                assert op["security"] == [] and "401" not in op["responses"], (method, path)
+                continue
+            assert {"bearerAuth": []} in op["security"], (method, path)
+            unauthorized = resolved(served, op["responses"]["401"])
+            assert "WWW-Authenticate" in unauthorized["headers"], (method, path)
+            assert unauthorized["content"]["application/problem+json"]["example"]["status"] == 401
+    assert served["paths"]["/metrics"]["get"]["security"] == [{"metricsKey": []}, {"bearerAuth": []}]

@@ -84,6 +84,18 @@ def test_every_route_but_the_public_ones_needs_a_key(client):
         assert client.get("/model", headers=auth(key)).status_code == 200, key
 
 
+def test_the_documented_security_is_what_the_guard_does(client):
+    """Each operation of the OpenAPI document, called without a key: 401 exactly where it says
+    `bearerAuth` is required (path parameters filled with well-formed placeholders)."""
+    paths = client.get("/openapi.json").json()["paths"]
+    for path, item in paths.items():
+        url = path.replace("{body_id}", "0" * 32).replace("{job_id}", "0" * 32).replace("{anim_id}", "0" * 32)
+        url = url.replace("{rig_id}", "0" * 32).replace("{clip_id}", "walk")
+        for method, op in item.items():
+            r = client.request(method.upper(), url)
+            assert (r.status_code == 401) == bool(op["security"]), (method, path, r.status_code)
+
+
 def test_metrics_takes_its_own_key(client):
     assert_401(client.get("/metrics"), "missing")
     assert_401(client.get("/metrics", headers=auth(KEY_A)), "not a valid key")
