@@ -1,7 +1,9 @@
 // Semantic Bodies Studio: one page over the public API (GET /model, POST /bodies, /clips, animation
 // jobs). Everything the controls show (names, units, ranges, the mean body, rigs, solvers, sex/age)
 // comes from GET /model at run time. The view renders on demand (a frame per change, or per tick
-// while an animation plays) so an idle page costs nothing.
+// while an animation plays) so an idle page costs nothing. A server with API keys gets the key of
+// the header's field as `Authorization: Bearer` on every call (downloads too: fetched, then saved
+// from a blob); the key stays in this tab's sessionStorage, never in a URL.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
@@ -10,6 +12,7 @@ const DEBOUNCE_MS = 40; // while a slider moves; its release sends at once
 const POLL_MS = 150; // animation job progress
 const GLB = 'model/gltf-binary';
 const $ = (id) => document.getElementById(id);
+const KEY_STORE = 'semantic-bodies.api-key';
 
 const state = {
   model: null, rows: new Map(), extra: new Map(), abort: null, timer: null, inflightKey: null,
@@ -222,16 +225,63 @@ function send(immediate) {
   update();
 }
 
+// ---------------------------------------------------------------- API calls and the key
+
+class KeyError extends Error {}
+
+const apiKey = () => sessionStorage.getItem(KEY_STORE) ?? '';
+
+// every API call of the page: the stored key, when there is one, as a bearer token
+function api(url, options = {}) {
+  const key = apiKey();
+  if (!key) return fetch(url, options);
+  return fetch(url, { ...options, headers: { ...options.headers, Authorization: `Bearer ${key}` } });
+}
+
 async function problemError(response) {
   let detail = `${response.status} ${response.statusText}`;
   try { const p = await response.json(); detail = p.detail ?? p.title ?? detail; } catch { /* not JSON */ }
-  return new Error(detail);
+  if (response.status !== 401) return new Error(detail);
+  return new KeyError(apiKey() ? 'API key refused (401): the server does not know this key; enter another above.'
+    : 'This server needs an API key (401): enter it in the "API key" field above.');
 }
 
 async function fetchOk(url, options) {
-  const response = await fetch(url, options);
+  const response = await api(url, options);
   if (!response.ok) throw await problemError(response);
   return response;
+}
+
+function showError(error) {
+  $('key-form').classList.toggle('needs-key', error instanceof KeyError);
+  if (error instanceof KeyError) $('api-key').focus();
+  showStatus(error.message, true);
+}
+
+function useKey() {
+  const key = $('api-key').value.trim();
+  if (key) sessionStorage.setItem(KEY_STORE, key); else sessionStorage.removeItem(KEY_STORE);
+  $('key-form').classList.remove('needs-key');
+  if (!window.studio.ready) { begin(); return; }
+  state.drawnKey = null; // redraw with the key
+  update();
+}
+
+// A download link cannot carry a header: with a key, the file is fetched and saved from a blob.
+async function download(event) {
+  const link = event.target.closest('a[href]');
+  if (!link || !apiKey()) return;
+  event.preventDefault();
+  try {
+    const url = URL.createObjectURL(await (await fetchOk(link.href)).blob());
+    const save = Object.assign(document.createElement('a'), { href: url, download: link.download, hidden: true });
+    document.body.append(save);
+    save.click();
+    save.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 60_000);
+  } catch (error) {
+    showError(error);
+  }
 }
 
 async function update() {
@@ -264,7 +314,7 @@ async function update() {
     // the numbers after the drawing: the GLB does not wait behind the JSON on the server
     showNumbers(await (await post('application/json')).json(), spec);
   } catch (error) {
-    if (error.name !== 'AbortError') showStatus(error.message, true);
+    if (error.name !== 'AbortError') showError(error);
   } finally {
     if (state.abort === ctrl) state.inflightKey = null;
   }
@@ -375,7 +425,7 @@ async function animate(source) {
     const gltf = await loader.parseAsync(await (await fetchOk(job.links.result)).arrayBuffer(), '');
     showAnimation(gltf, job, source.clip ?? source.file.name);
   } catch (error) {
-    showStatus(error.message, true);
+    showError(error);
   }
 }
 
@@ -402,21 +452,37 @@ function showStatus(text, error = false) {
 
 async function loadModel() {
   for (;;) {
-    const response = await fetch('/model');
+    const response = await api('/model');
     if (response.ok) return response.json();
     if (response.status !== 503) throw await problemError(response);
     await sleep(500); // the model is still loading
   }
 }
 
+// Run again after a 401 once a key is given: the controls are built once.
 async function start() {
-  state.model = await loadModel();
-  const { clips } = await (await fetchOk('/clips')).json();
-  buildControls(state.model, clips);
-  const shared = new URLSearchParams(window.location.search).get('body');
-  if (shared) await openShared(shared);
+  if (!state.model) {
+    const model = await loadModel();
+    const { clips } = await (await fetchOk('/clips')).json();
+    state.model = model;
+    buildControls(model, clips);
+    const shared = new URLSearchParams(window.location.search).get('body');
+    if (shared) await openShared(shared);
+  }
+  showStatus('drawing the body...');
   await update();
-  window.studio.ready = true;
+  window.studio.ready = state.drawnKey !== null;
 }
 
-start().catch((error) => showStatus(`cannot start: ${error.message}`, true));
+let starting = null; // one start at a time (a key may be given while the model still loads)
+
+function begin() {
+  starting ??= start()
+    .catch((error) => (error instanceof KeyError ? showError(error) : showStatus(`cannot start: ${error.message}`, true)))
+    .finally(() => { starting = null; });
+}
+
+$('api-key').value = apiKey();
+$('key-form').addEventListener('submit', useKey);
+$('downloads').addEventListener('click', download);
+begin();
