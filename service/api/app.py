@@ -18,7 +18,7 @@ from service.api.quotas import RateGuard
 from service.api.security import install_security
 from service.api.routers import animations, batch, bodies as body_routes, clips, operations, rigs, studio
 from service.motion.library import ClipLibrary
-from service.jobs import JobManager, Retention
+from service.jobs import JobManager, Retention, SharedRate, rate_database
 from service.settings import Settings
 
 API_VERSION = "1.0.0"
@@ -51,6 +51,13 @@ def job_manager(settings: Settings) -> JobManager:
                       scheduler=settings.scheduler)
 
 
+def rate_limit(settings: Settings) -> SharedRate | None:
+    """The request-rate quota, counted where every process and replica sees it (None: off)."""
+    if settings.quota_rate <= 0:
+        return None
+    return SharedRate(rate_database(settings.job_store, settings.data), settings.quota_rate, 2 * settings.quota_rate)
+
+
 def create_app(settings: Settings | None = None, *, bodies: BodyService | None = None,
                jobs: JobManager | None = None, library: ClipLibrary | None = None) -> FastAPI:
     """The API app; what is not given is built from `settings` (default: `Settings()`, the environment)."""
@@ -66,7 +73,7 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
     app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)
     # Outermost last: request context > CORS > key guard > rate quota > body guard > routes.
     app.add_middleware(BodyGuard, body_timeout=settings.body_timeout)
-    app.add_middleware(RateGuard, rate=settings.quota_rate)
+    app.add_middleware(RateGuard, limit=rate_limit(settings))
     app.state.keys = install_security(app, settings)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     install_handlers(app)

@@ -3,44 +3,26 @@ requests per second, in bursts of up to `2 * rate`; more are answered 429 with t
 `Retry-After`. The job quota (unfinished jobs per key) is the job manager's (`QuotaExceeded`),
 since only the shared store knows every replica's jobs.
 
-A token bucket per client, in this process: with several worker processes a client's effective
-rate is up to `rate` times their number (said in the README). Liveness, readiness and metrics are
-never limited (orchestrators probe them), nor are the studio's static files.
+The count is shared by every worker process and replica (`service.jobs.rates`: one atomic
+statement per request in `<data>/rates.sqlite3`, or in the job store's PostgreSQL), so N workers
+still allow a client `rate`, not N times it. If that database cannot answer, the request goes
+through (a logged `rate_store_error`): the limit protects the service and must not take it down.
+Liveness, readiness and metrics are never limited (orchestrators probe them), nor are the
+studio's static files.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from collections import OrderedDict
 
+from starlette.concurrency import run_in_threadpool
+
+from service.api.logs import log
 from service.api.problems import problem_response, request_id_of
 from service.api.security import is_public
+from service.jobs.rates import SharedRate
 
 UNLIMITED = frozenset({"/healthz", "/readyz", "/metrics"})
-MAX_CLIENTS = 10_000  # buckets kept; the least recently seen client is forgotten first (it had a full bucket)
-
-
-class TokenBuckets:
-    """`take(client)`: 0 when the request may go, else the seconds until it could."""
-
-    def __init__(self, rate: float, burst: float, clock=time.monotonic):
-        self.rate, self.burst, self.clock = rate, burst, clock
-        self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()  # client -> (tokens, at)
-
-    def take(self, client: str) -> float:
-        now = self.clock()
-        tokens, at = self._buckets.pop(client, (self.burst, now))
-        tokens = min(self.burst, tokens + (now - at) * self.rate)
-        wait = 0.0
-        if tokens >= 1.0:
-            tokens -= 1.0
-        else:
-            wait = (1.0 - tokens) / self.rate
-        self._buckets[client] = (tokens, now)
-        if len(self._buckets) > MAX_CLIENTS:
-            self._buckets.popitem(last=False)
-        return wait
 
 
 def client_of(scope) -> str:
@@ -55,23 +37,31 @@ def client_of(scope) -> str:
 class RateGuard:
     """Pure ASGI middleware (inside the key guard, which names the principal)."""
 
-    def __init__(self, app, rate: float):
-        self.app = app
-        self.buckets = TokenBuckets(rate, 2 * rate) if rate > 0 else None
+    def __init__(self, app, limit: SharedRate | None):
+        self.app, self.limit = app, limit
+
+    @staticmethod
+    async def _wait(limit: SharedRate, client: str) -> float:
+        """The limit's answer (inline for SQLite: tens of microseconds; a thread for a networked database)."""
+        try:
+            return await run_in_threadpool(limit.take, client) if limit.blocking else limit.take(client)
+        except Exception as exc:  # noqa: BLE001 - any database error: let the request through, say so
+            log.warning("rate store error", extra={"fields": {"event": "rate_store_error", "error": repr(exc)}})
+            return 0.0
 
     async def __call__(self, scope, receive, send):
-        path = scope.get("path", "")
-        if scope["type"] != "http" or self.buckets is None or path in UNLIMITED or is_public(path):
+        path, limit = scope.get("path", ""), self.limit
+        if scope["type"] != "http" or limit is None or path in UNLIMITED or is_public(path):
             return await self.app(scope, receive, send)
-        wait = self.buckets.take(client_of(scope))
+        wait = await self._wait(limit, client_of(scope))
         if wait <= 0:
             return await self.app(scope, receive, send)
         retry = max(1, math.ceil(wait))
-        response = problem_response(429, "rate-limited", f"more than {self.buckets.rate:g} requests per second; "
+        response = problem_response(429, "rate-limited", f"more than {limit.rate:g} requests per second; "
                                     f"retry in {retry} s", path, request_id_of(scope),
-                                    [{"field": "Authorization", "reason": "rate", "max": self.buckets.rate,
+                                    [{"field": "Authorization", "reason": "rate", "max": limit.rate,
                                       "unit": "requests/s"}], headers={"Retry-After": str(retry)})
         await response(scope, receive, send)
 
 
-__all__ = ["TokenBuckets", "RateGuard", "client_of"]
+__all__ = ["RateGuard", "client_of"]

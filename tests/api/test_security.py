@@ -14,7 +14,6 @@ from fastapi.testclient import TestClient
 from service.api.app import create_app
 from service.api.body_service import BodyService
 from service.api.deps import get_bodies, get_jobs
-from service.api.quotas import TokenBuckets
 from service.api.security import KeyRing, read_keys_file
 from service.jobs.manager import JobManager
 from service.settings import Settings
@@ -168,16 +167,6 @@ def test_keys_file_errors_name_the_line(tmp_path):
     assert not KeyRing.from_settings(Settings()).enabled
 
 
-def test_token_buckets_give_the_exact_wait():
-    now = [0.0]
-    buckets = TokenBuckets(rate=2.0, burst=4.0, clock=lambda: now[0])
-    assert [buckets.take("a") for _ in range(4)] == [0.0] * 4  # the burst
-    assert buckets.take("a") == pytest.approx(0.5)
-    assert buckets.take("b") == 0.0, "clients have their own buckets"
-    now[0] += 0.5
-    assert buckets.take("a") == 0.0 and buckets.take("a") == pytest.approx(0.5)
-
-
 def test_rate_quota_answers_429_with_retry_after(small_model_dir, tmp_path):
     app = create_app(Settings(model=small_model_dir, data=tmp_path, api_keys=f"{KEY_A},{KEY_B}", quota_rate=2))
     c = TestClient(app, raise_server_exceptions=False)
@@ -187,3 +176,11 @@ def test_rate_quota_answers_429_with_retry_after(small_model_dir, tmp_path):
     assert r.status_code == 429 and r.json()["type"] == "/problems/rate-limited" and int(r.headers["retry-after"]) >= 1
     assert c.get("/clips", headers=auth(KEY_B)).status_code == 200, "another key is not limited"
     assert all(c.get("/healthz").status_code == 200 for _ in range(10)), "probes are never limited"
+
+
+def test_rate_quota_lets_requests_through_when_its_database_fails(small_model_dir, tmp_path, caplog):
+    (tmp_path / "rates.sqlite3").mkdir()  # not a database: every count fails
+    app = create_app(Settings(model=small_model_dir, data=tmp_path, api_keys=KEY_A, quota_rate=1))
+    c = TestClient(app, raise_server_exceptions=False)
+    assert [c.get("/clips", headers=auth(KEY_A)).status_code for _ in range(4)] == [200] * 4
+    assert "rate_store_error" in caplog.text or any("rate store error" in r.message for r in caplog.records)

@@ -39,3 +39,27 @@ def test_two_replicas_share_jobs_and_results(small_model_dir, tmp_path):
                 assert replica.client.get(f"/jobs/{jobs[0]}", headers=theirs).status_code == 404
             logs = (tmp_path / "a.log").read_text() + (tmp_path / "b.log").read_text()
             assert logs.count('"event": "job_done"') == 2
+
+
+def test_two_processes_enforce_one_request_rate(small_model_dir, tmp_path):
+    """Two API processes on one data folder (as `--workers 2` or two replicas of one host): a
+    client alternating between them gets one `BODIES_QUOTA_RATE`, not one per process."""
+    rate = 10
+    env = {"BODIES_DATA": str(tmp_path / "shared"), "BODIES_API_KEYS": f"{KEY},{OTHER}", "BODIES_QUOTA_RATE": str(rate),
+           "BODIES_ANIMATION_WORKERS": "1"}
+    mine = {"Authorization": f"Bearer {KEY}"}
+    with LiveServer(small_model_dir, tmp_path / "a.log", env=env) as a, \
+            LiveServer(small_model_dir, tmp_path / "b.log", env=env) as b:
+        for server in (a, b):  # the connection, the route, the rate store: warm (under another key's quota)
+            assert server.client.get("/clips", headers={"Authorization": f"Bearer {OTHER}"}).status_code == 200
+        codes: dict[str, list[int]] = {"a": [], "b": []}
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            for name, server in (("a", a), ("b", b)):
+                codes[name].append(server.client.get("/clips", headers=mine).status_code)
+        elapsed = time.monotonic() - t0
+    allowed = sum(c.count(200) for c in codes.values())
+    expected = 2 * rate + rate * elapsed  # the burst, then the rate
+    assert all(200 in c and 429 in c for c in codes.values()), "both processes answered and refused"
+    assert set(codes["a"] + codes["b"]) == {200, 429}
+    assert expected - 3 <= allowed <= expected + 2, f"{allowed} allowed in {elapsed:.2f} s; one rate allows {expected:.0f}"
