@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import shutil
+import tempfile
 import threading
 import time
 
 import numpy as np
 
-from bench.run import _Connection, _start_server, _warm
+from bench.http import _Connection, _warm, start_server
 
 CLIENTS = 8
 KEYS = [f"bench-key-{i}" for i in range(CLIENTS)]
@@ -33,12 +34,9 @@ def _request(kind: int, i: int, auth: bytes, glb: str, etag: str) -> bytes:
 
 
 def _one_run(model_path: str, keys: bool, seconds: float) -> dict:
-    os.environ["BODIES_QUOTA_RATE"] = "1000"
-    if keys:
-        os.environ["BODIES_API_KEYS"] = ",".join(KEYS)
-    else:
-        os.environ.pop("BODIES_API_KEYS", None)
-    proc, port = _start_server(model_path, 2)
+    data = tempfile.mkdtemp(prefix="bench-deploy-")  # its own job store and rate store
+    env = {"BODIES_QUOTA_RATE": "1000", "BODIES_API_KEYS": ",".join(KEYS) if keys else "", "BODIES_DATA": data}
+    proc, port = start_server(model_path, 2, env)
     try:
         _warm(port)
         auth = f"Authorization: Bearer {KEYS[0]}\r\n".encode() if keys else b""
@@ -78,8 +76,7 @@ def _one_run(model_path: str, keys: bool, seconds: float) -> dict:
     finally:
         proc.terminate()
         proc.wait(10)
-        os.environ.pop("BODIES_API_KEYS", None)
-        os.environ.pop("BODIES_QUOTA_RATE", None)
+        shutil.rmtree(data, ignore_errors=True)
 
 
 def run(model_path: str, seconds: float = 60.0) -> dict:

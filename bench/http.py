@@ -44,9 +44,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(model_path: str, workers: int) -> tuple[subprocess.Popen, int]:
+def start_server(model_path: str, workers: int, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, int]:
+    """`bodies serve` on a free port, once ready; the rate quota off unless `env` sets it."""
     port = _free_port()
-    env = {**os.environ, "BODIES_QUOTA_RATE": "0"}  # the service's speed, not the per-client rate limit
+    env = {**os.environ, "BODIES_QUOTA_RATE": "0", **(env or {})}  # the service's speed, not the per-client rate limit
     proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--port", str(port), "--workers", str(workers),
                              "--model", model_path], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     deadline = time.time() + 60

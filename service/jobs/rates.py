@@ -9,10 +9,11 @@ decides and records at once (the row is locked for the statement in both databas
 concurrent processes never both take the last token. A row with `tat < now` is a full bucket,
 the same as no row: those are deleted now and then.
 
-Where: PostgreSQL, the job store's database (the table `rate_buckets` beside `jobs`); with SQLite,
+Where: PostgreSQL, the job store's database (the table `rate_buckets` beside `jobs`, UNLOGGED and
+committed without waiting for the WAL: an fsync per request cost 7.6 ms here); with SQLite,
 `<data>/rates.sqlite3`, a file of its own next to the job store, so a request's write never waits
-behind a job-store transaction; it is written without fsync (`synchronous=OFF`: limits are
-ephemeral) and waits at most `BUSY_MS` for the lock. Time is the wall clock (`time.time`), the
+behind a job-store transaction, written without fsync (`synchronous=OFF`) and waiting at most
+`BUSY_MS` for the lock. Limits are ephemeral: losing them in a crash only refills every bucket. Time is the wall clock (`time.time`), the
 one clock processes and hosts share.
 """
 
@@ -30,7 +31,7 @@ BUSY_MS = 200  # the longest a request waits for another process's write (then: 
 PRUNE_S = 60.0
 EPSILON = 1e-6  # float slack: `burst` requests at the same instant all pass
 
-SCHEMA = "CREATE TABLE IF NOT EXISTS rate_buckets (client TEXT PRIMARY KEY, tat REAL NOT NULL, granted INTEGER NOT NULL)"
+SCHEMA = "CREATE {}TABLE IF NOT EXISTS rate_buckets (client TEXT PRIMARY KEY, tat REAL NOT NULL, granted INTEGER NOT NULL)"
 # ? parameters: now, now + interval (a new client), then (tat', now, tau, tat' + interval) twice,
 # with tat' = max(tat, now) written as a CASE (both dialects)
 _LATER = "CASE WHEN rate_buckets.tat > ? THEN rate_buckets.tat ELSE ? END"
@@ -67,11 +68,14 @@ class SharedRate:
 
     def _connection(self) -> Any:
         if self._con is None:
-            self.database.create(SCHEMA, (), ())
+            sqlite = isinstance(self.database, SqliteDatabase)
+            self.database.create(SCHEMA.format("" if sqlite else "UNLOGGED "), (), ())
             con = self.database.connect()
-            if isinstance(self.database, SqliteDatabase):
+            if sqlite:
                 con.execute("PRAGMA synchronous=OFF")
                 con.execute(f"PRAGMA busy_timeout={BUSY_MS}")
+            else:
+                con.execute("SET synchronous_commit = off")
             self._con = con
         return self._con
 
