@@ -16,6 +16,7 @@ from threadpoolctl import threadpool_limits
 
 from service.api.app import create_app
 from service.api.edge import PROTOCOL
+from service.api.memory import fix_malloc_thresholds
 from service.settings import Settings, export_model_path
 
 FACTORY = "service.api.server:app_factory"
@@ -25,8 +26,10 @@ def app_factory() -> FastAPI:
     """The app for one worker, configured by `Settings()` (uvicorn `--factory`).
 
     BLAS is limited to one thread per worker: the server scales by processes, and two BLAS threads
-    per worker on 2 cores made a body 3.6x slower (15.9 vs 4.4 ms, measured under load)."""
+    per worker on 2 cores made a body 3.6x slower (15.9 vs 4.4 ms, measured under load). glibc's
+    thresholds are fixed so that uploads' memory is handed back (`memory`)."""
     threadpool_limits(1)
+    fix_malloc_thresholds()
     return create_app(Settings())
 
 

@@ -24,12 +24,9 @@ here: its kind is the problem type, and this module gives it its HTTP status.
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import hashlib
 import json
 import re
-import sys
 from datetime import datetime, timezone
 from pathlib import Path
 from collections.abc import Callable
@@ -45,6 +42,7 @@ from service.api.animation_schemas import (DOCS, MAX_UPLOAD_BYTES, AnimationRequ
 from service.api.body_service import BodyService
 from service.api.deps import Bodies, Library, get_jobs
 from service.api.http import IMMUTABLE, JSON, MULTIPART, etag_matches
+from service.api.memory import release_memory
 from service.api.problems import PROBLEM_TYPES, ProblemError, problem_type
 from service.api.quotas import client_of
 from service.assembly.animate import MAX_NPZ_FRAMES
@@ -65,7 +63,6 @@ MESH_PATH = "/rigs"  # mesh uploads (`routers.rigs`): up to MESH_UPLOAD_BYTES
 POLL_AFTER_S = "1"
 ERROR_STATUS = {INVALID_BVH: 422, REFUSED: 422, RIG_REFUSED: 422, TIMED_OUT: 504}  # any other kind of job error: 500
 MESH_UPLOAD_BYTES = MAX_FILE_BYTES + 64 * 1024  # the mesh file and the form around it
-_LIBC = ctypes.CDLL(ctypes.util.find_library("c")) if sys.platform.startswith("linux") else None
 _durations: dict[str, float] = {}  # library clip content hash -> duration (s); content never changes
 
 
@@ -148,13 +145,6 @@ def _job_response(job: Job, status: int = 200, headers: dict[str, str] | None = 
 
 
 # ----------------------------------------------------------------------------- submitting
-
-def release_memory() -> None:
-    """Hand freed heap back to the OS after an upload: glibc keeps the freed chunks of each thread's
-    arena, so RSS stayed at its peak (~12 MiB per parallel upload) although Python had freed it."""
-    if _LIBC is not None:
-        _LIBC.malloc_trim(0)
-
 
 def clip_duration(data: bytes, clip_id: str | None) -> float:
     """The clip's length in seconds; 422 `invalid-bvh` when it cannot be read within CLIP_LIMITS,

@@ -31,10 +31,11 @@ from service.api.animation_schemas import DOCS, EXAMPLE_JOB, AnimationRequest, J
 from service.api.deps import Library
 from service.api.http import IMMUTABLE, MULTIPART, etag_matches
 from service.api.problems import ProblemError
+from service.api.memory import release_memory
 from service.api.quotas import client_of
 from service.api.routers.animations import (MESH_UPLOAD_BYTES, POLL_AFTER_S, REQUEST_BODY, Jobs, _iso, _job_response,
                                             _library_clip, animation_job_response, check_range, check_upload,
-                                            clip_duration, release_memory, submit_job, visible_job)
+                                            clip_duration, submit_job, visible_job)
 from service.assembly.autorigged import AUTORIG_RIGS, RIG_FILE, load_rig_npz, rigged_glb
 from service.assembly.mesh_input import AXES, MAX_FILE_BYTES, MESH_FORMATS, UNITS, LoadedMesh, load_mesh
 from service.errors import InputRejected
