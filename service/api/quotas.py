@@ -42,9 +42,10 @@ class RateGuard:
 
     @staticmethod
     async def _wait(limit: SharedRate, client: str) -> float:
-        """The limit's answer (inline for SQLite: tens of microseconds; a thread for a networked database)."""
+        """The limit's answer, in a thread: a wait for another process's lock (SQLite) or the network
+        (PostgreSQL) must not stall the event loop (inline, the load run lost throughput to it)."""
         try:
-            return await run_in_threadpool(limit.take, client) if limit.blocking else limit.take(client)
+            return await run_in_threadpool(limit.take, client)
         except Exception as exc:  # noqa: BLE001 - any database error: let the request through, say so
             log.warning("rate store error", extra={"fields": {"event": "rate_store_error", "error": repr(exc)}})
             return 0.0

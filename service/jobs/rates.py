@@ -61,7 +61,6 @@ class SharedRate:
             raise ValueError(f"rate must be > 0 and burst >= 1, got {rate}, {burst}")
         self.database, self.rate, self.burst, self.clock = database, rate, burst, clock
         self.interval, self.tau = 1.0 / rate, (burst - 1.0) / rate
-        self.blocking = not isinstance(database, SqliteDatabase)  # a network round trip: run it off the loop
         self._con: Any = None
         self._lock = threading.Lock()
         self._pruned = 0.0
