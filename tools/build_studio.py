@@ -28,7 +28,7 @@ FILES = {
     "swagger-ui/favicon-32x32.png": "swagger-ui-dist/favicon-32x32.png",
     "swagger-ui/LICENSE": "swagger-ui-dist/LICENSE",
 }
-PAGE = ["index.html", "studio.js", "studio.css", *(f for f in FILES if f.startswith("three/") and f.endswith(".js"))]
+PAGE = ["index.html", "studio.js", "api.js", "studio.css", *(f for f in FILES if f.startswith("three/") and f.endswith(".js"))]
 
 
 def build() -> None:

@@ -1,18 +1,17 @@
 // Semantic Bodies Studio: one page over the public API (GET /model, POST /bodies, /clips, animation
 // jobs). Everything the controls show (names, units, ranges, the mean body, rigs, solvers, sex/age)
 // comes from GET /model at run time. The view renders on demand (a frame per change, or per tick
-// while an animation plays) so an idle page costs nothing. A server with API keys gets the key of
-// the header's field as `Authorization: Bearer` on every call (downloads too: fetched, then saved
-// from a blob); the key stays in this tab's sessionStorage, never in a URL.
+// while an animation plays) so an idle page costs nothing. Every API call goes through api.js
+// (the header's API key, when given, as `Authorization: Bearer`; downloads fetched with it).
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { KeyError, api, apiKey, fetchOk, problemError, saveWithKey, setApiKey } from './api.js';
 
 const DEBOUNCE_MS = 40; // while a slider moves; its release sends at once
 const POLL_MS = 150; // animation job progress
 const GLB = 'model/gltf-binary';
 const $ = (id) => document.getElementById(id);
-const KEY_STORE = 'semantic-bodies.api-key';
 
 const state = {
   model: null, rows: new Map(), extra: new Map(), abort: null, timer: null, inflightKey: null,
@@ -225,33 +224,6 @@ function send(immediate) {
   update();
 }
 
-// ---------------------------------------------------------------- API calls and the key
-
-class KeyError extends Error {}
-
-const apiKey = () => sessionStorage.getItem(KEY_STORE) ?? '';
-
-// every API call of the page: the stored key, when there is one, as a bearer token
-function api(url, options = {}) {
-  const key = apiKey();
-  if (!key) return fetch(url, options);
-  return fetch(url, { ...options, headers: { ...options.headers, Authorization: `Bearer ${key}` } });
-}
-
-async function problemError(response) {
-  let detail = `${response.status} ${response.statusText}`;
-  try { const p = await response.json(); detail = p.detail ?? p.title ?? detail; } catch { /* not JSON */ }
-  if (response.status !== 401) return new Error(detail);
-  return new KeyError(apiKey() ? 'API key refused (401): the server does not know this key; enter another above.'
-    : 'This server needs an API key (401): enter it in the "API key" field above.');
-}
-
-async function fetchOk(url, options) {
-  const response = await api(url, options);
-  if (!response.ok) throw await problemError(response);
-  return response;
-}
-
 function showError(error) {
   $('key-form').classList.toggle('needs-key', error instanceof KeyError);
   if (error instanceof KeyError) $('api-key').focus();
@@ -260,7 +232,7 @@ function showError(error) {
 
 function useKey() {
   const key = $('api-key').value.trim();
-  if (key) sessionStorage.setItem(KEY_STORE, key); else sessionStorage.removeItem(KEY_STORE);
+  setApiKey(key);
   $('key-form').classList.remove('needs-key');
   if (!window.studio.ready) { begin(); return; }
   state.drawnKey = null; // redraw with the key
@@ -268,20 +240,11 @@ function useKey() {
 }
 
 // A download link cannot carry a header: with a key, the file is fetched and saved from a blob.
-async function download(event) {
+function download(event) {
   const link = event.target.closest('a[href]');
   if (!link || !apiKey()) return;
   event.preventDefault();
-  try {
-    const url = URL.createObjectURL(await (await fetchOk(link.href)).blob());
-    const save = Object.assign(document.createElement('a'), { href: url, download: link.download, hidden: true });
-    document.body.append(save);
-    save.click();
-    save.remove();
-    setTimeout(() => URL.revokeObjectURL(url), 60_000);
-  } catch (error) {
-    showError(error);
-  }
+  saveWithKey(link).catch(showError);
 }
 
 async function update() {
@@ -477,8 +440,7 @@ async function start() {
 let starting = null; // one start at a time (a key may be given while the model still loads)
 
 function begin() {
-  starting ??= start()
-    .catch((error) => (error instanceof KeyError ? showError(error) : showStatus(`cannot start: ${error.message}`, true)))
+  starting ??= start().catch((e) => showError(e instanceof KeyError ? e : new Error(`cannot start: ${e.message}`)))
     .finally(() => { starting = null; });
 }
 
