@@ -115,6 +115,23 @@ def _add_http_overhead(results: dict) -> None:
         profile["HTTP: routing, send, httpx client"] = client["median_ms"] - results["in_process"]["fresh_glb"]["median_ms"]
 
 
+def _cpu_ticks() -> list[int] | None:
+    """The machine's CPU time counters (/proc/stat: user ... steal), None where there is none."""
+    try:
+        return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def _steal_share(before: list[int] | None, after: list[int] | None) -> float | None:
+    """The share of CPU time a virtual machine's host took for other guests during a section: on a
+    shared host every figure is slower by about that much, so the figures say when it was high."""
+    if not before or not after or len(before) < 8:
+        return None
+    spent = [b - a for a, b in zip(before, after)]
+    return round(spent[7] / max(sum(spent), 1), 3)
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--model", default="model_store/default")
@@ -130,12 +147,16 @@ def main() -> int:
     sections["uploads"] = lambda: __import__("bench.uploads", fromlist=["run"]).run(args.model, MOCAP)
     sections["deploy"] = lambda: __import__("bench.deploy", fromlist=["run"]).run(args.model)
     sections["scan_topology"] = lambda: __import__("bench.scan_topology", fromlist=["run"]).run()
+    steal = dict(results.get("machine", {}).get("steal_share", {}))
     for name in args.only:
         print(f"running {name} ...", flush=True)
+        before = _cpu_ticks()
         results[name] = sections[name]()
+        steal[name] = _steal_share(before, _cpu_ticks())
     _add_http_overhead(results)
     results["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0],
-                          "bench_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+                          "bench_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+                          "steal_share": steal}
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))
     print(_table(results))

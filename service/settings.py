@@ -92,4 +92,11 @@ def export_model_path(model: str | Path) -> None:
     os.environ["BODIES_MODEL"] = str(Path(model).resolve())
 
 
-__all__ = ["Settings", "DEFAULT_WORK", "export_model_path"]
+def single_thread_llvmpipe() -> None:
+    """Mesa's CPU rasteriser (llvmpipe) on the calling thread unless the environment says
+    otherwise: a dataset worker is one process per core, and llvmpipe's own thread per CPU only
+    contends with the other workers (read by Mesa when the first GL context is made)."""
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+
+
+__all__ = ["Settings", "DEFAULT_WORK", "export_model_path", "single_thread_llvmpipe"]

@@ -63,6 +63,15 @@ def _load_row(figure: dict) -> str:
     return f"{figure['per_s']:.0f} /s; {_latency(figure)}; {figure['errors']} errors"
 
 
+def _steal_note(machine: dict) -> str:
+    """The host's steal share during the body sections, when the bench recorded it."""
+    steal = {k: v for k, v in machine.get("steal_share", {}).items() if k in ("in_process", "http") and v is not None}
+    if not steal:
+        return ""
+    shares = ", ".join(f"{k} {v:.0%}" for k, v in steal.items())
+    return f" CPU time taken by the virtual machine's host (steal) during the runs: {shares}."
+
+
 def performance_table(bench: dict) -> str:
     rows: list[tuple[str, str]] = []
     pop = bench.get("population")
@@ -122,7 +131,7 @@ def performance_table(bench: dict) -> str:
                   "httpx figure minus the in-process one):", "", "| stage | ms |", "|---|---|"]
         lines += [f"| {stage} | {ms:.3f} |" for stage, ms in profile.items()]
     lines += ["", f"Measured on {machine.get('cpus', '?')} CPUs, Python {machine.get('python', '?')}; "
-              "the load client runs on the same cores as the server."]
+              "the load client runs on the same cores as the server." + _steal_note(machine)]
     return "\n".join(lines)
 
 

@@ -18,10 +18,11 @@ worker is one core, so unless LP_NUM_THREADS is set it rasterises on the calling
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
+
+from service.settings import single_thread_llvmpipe
 
 NEAR, FAR = 0.05, 100.0  # metres
 DEPTH_MAX_MM = 65535  # depth beyond 65.535 m is written as this
@@ -80,7 +81,7 @@ class Rasterizer:
 
     def __init__(self, width: int, height: int, triangles: np.ndarray, labels: np.ndarray,
                  albedo: tuple[float, float, float], backend: str = "egl", cameras: int = 1):
-        os.environ.setdefault("LP_NUM_THREADS", "0")  # read by Mesa when the first context is made
+        single_thread_llvmpipe()
         import moderngl  # loaded only where something is rendered
 
         self.width, self.height = int(width), int(height)

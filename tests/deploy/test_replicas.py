@@ -4,6 +4,7 @@ served through the other (each replica's workers claim from the one queue)."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import httpx
@@ -37,8 +38,9 @@ def test_two_replicas_share_jobs_and_results(small_model_dir, tmp_path):
                 r = replica.client.get(f"/animations/{jobs[0]}.glb", headers=mine)
                 assert r.status_code == 200 and r.content[:4] == b"glTF"
                 assert replica.client.get(f"/jobs/{jobs[0]}", headers=theirs).status_code == 404
-            logs = (tmp_path / "a.log").read_text() + (tmp_path / "b.log").read_text()
-            assert logs.count('"event": "job_done"') == 2
+            lines = ((tmp_path / "a.log").read_text() + (tmp_path / "b.log").read_text()).splitlines()
+            events = [json.loads(line).get("event") for line in lines if line.startswith("{")]
+            assert events.count("job_done") == 2
 
 
 def test_two_processes_enforce_one_request_rate(small_model_dir, tmp_path):
