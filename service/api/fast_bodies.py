@@ -19,23 +19,15 @@ from starlette.datastructures import Headers
 from starlette.responses import Response
 
 from service.api.body_service import BodyService
-from service.api.http import JSON, OUTPUT_FORMATS, negotiate
+from service.api.http import BODIES_PATH, OUTPUT_FORMATS, is_json_media, negotiate
 from service.api.problems import ProblemError, problem_response
 from service.api.routers.bodies import created_body
 from service.api.schemas import BodyRequest
 
-PATH = "/bodies"
-
-
-def _is_json(content_type: str) -> bool:
-    media = content_type.split(";")[0].strip().lower()
-    return media == JSON or (media.startswith("application/") and media.endswith("+json"))
-
-
 def answer(bodies: BodyService, scope: dict, body: bytes, headers: Headers) -> Response | None:
     """The answer of a well-formed `POST /bodies` (`body`: the whole request body), or None to leave
     the request to the route."""
-    if scope.get("query_string") or bodies.model is None or not _is_json(headers.get("content-type", "")):
+    if scope.get("query_string") or bodies.model is None or not is_json_media(headers.get("content-type", "")):
         return None
     media = negotiate(headers.get("accept"), OUTPUT_FORMATS)
     if media is None:
@@ -47,8 +39,8 @@ def answer(bodies: BodyService, scope: dict, body: bytes, headers: Headers) -> R
     try:
         return created_body(bodies, spec, media)
     except ProblemError as exc:
-        return problem_response(exc.status, exc.slug, exc.detail, PATH, scope.get("request_id", ""), exc.errors,
+        return problem_response(exc.status, exc.slug, exc.detail, BODIES_PATH, scope.get("request_id", ""), exc.errors,
                                 exc.headers)
 
 
-__all__ = ["answer", "PATH"]
+__all__ = ["answer"]

@@ -15,7 +15,14 @@ NDJSON = "application/x-ndjson"
 MAX_BODY_BYTES = 64 * 1024  # request bodies (JSON); larger ones are answered 413
 BATCH_PATH = "/bodies:batch"
 MAX_BATCH_BYTES = 1024 * 1024  # 1,000 body requests of ~1 KB at most
-JSON_BODY_PATHS = ("/bodies", BATCH_PATH)  # POST bodies checked for JSON before routing
+BODIES_PATH = "/bodies"
+JSON_BODY_PATHS = (BODIES_PATH, BATCH_PATH)  # POST bodies checked for JSON before routing
+
+
+def is_json_media(content_type: str) -> bool:
+    """Whether a Content-Type names JSON (`application/json` or any `application/*+json`)."""
+    media = content_type.split(";")[0].strip().lower()
+    return media == JSON or (media.startswith("application/") and media.endswith("+json"))
 
 
 def _quality(params: list[str]) -> float:
@@ -75,5 +82,5 @@ def etag_matches(if_none_match: str | None, etag: str) -> bool:
 
 
 __all__ = ["JSON", "GLB", "MULTIPART", "PROBLEM_JSON", "NDJSON", "IMMUTABLE", "OUTPUT_FORMATS", "MAX_BODY_BYTES",
-           "BATCH_PATH", "MAX_BATCH_BYTES", "JSON_BODY_PATHS",
+           "BATCH_PATH", "MAX_BATCH_BYTES", "JSON_BODY_PATHS", "BODIES_PATH", "is_json_media",
            "negotiate", "etag_matches"]

@@ -22,13 +22,13 @@ from starlette.datastructures import Headers, MutableHeaders
 from starlette.responses import Response
 
 from service.api.routers.animations import is_upload, request_body_limit
-from service.api.http import BATCH_PATH, JSON, JSON_BODY_PATHS, MAX_BATCH_BYTES, MAX_BODY_BYTES
+from service.api.http import (BATCH_PATH, BODIES_PATH, JSON, JSON_BODY_PATHS, MAX_BATCH_BYTES, MAX_BODY_BYTES,
+                              is_json_media)
 from service.api.logs import log
 from service.api.metrics import Metrics
 from service.api.problems import ProblemError, problem_response
 
 REQUEST_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
-FAST_PATH = "/bodies"
 FastAnswer = Callable[[dict, bytes, Headers], "Response | None"]  # (scope, body, headers) -> answer or None
 BODY_METHODS = ("POST", "PUT", "PATCH")
 
@@ -91,8 +91,7 @@ def _json_body_problem(body: bytes, headers: Headers, path: str, request_id: str
     """415 for a body that is not JSON; 422 for what the JSON parser would choke on beyond syntax
     (bad UTF-8, absurd nesting). Syntax errors are left to the route, which reports the position."""
     ctype = headers.get("content-type", "")
-    media = ctype.split(";")[0].strip().lower()
-    if media != JSON and not (media.startswith("application/") and media.endswith("+json")):
+    if not is_json_media(ctype):
         return problem_response(415, "unsupported-media-type", f"request body must be {JSON}, got "
                                 f"{ctype or 'no Content-Type'}", path, request_id,
                                 [{"field": "Content-Type", "reason": "unsupported media type", "allowed": [JSON]}],
@@ -175,7 +174,7 @@ async def checked_body(scope, receive, headers: Headers, request_id: str, timeou
         return _too_slow(path, request_id, timeout)
     if body is None:
         return receive  # disconnected: let the app see it
-    if fast is not None and path == FAST_PATH and body:
+    if fast is not None and path == BODIES_PATH and body:
         answer = fast(scope, body, headers)
         if answer is not None:
             return answer
