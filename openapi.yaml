@@ -122,7 +122,9 @@ paths:
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '429':
           description: 'This key has too many unfinished jobs (`quota-exceeded`) or the queue is full
-            (`queue-full`): retry after `Retry-After` seconds.'
+            (`queue-full`): retry after `Retry-After` seconds; or more requests per second than this client''s
+            rate (`rate-limited`; per key, or per address without keys; `BODIES_QUOTA_RATE`, 0: off):
+            retry after `Retry-After` seconds.'
           content:
             application/problem+json:
               schema:
@@ -138,6 +140,12 @@ paths:
                   reason: quota
                   max: 8
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+          headers:
+            Retry-After:
+              description: Seconds to wait before retrying.
+              schema:
+                type: integer
+                minimum: 1
         '503':
           description: The model is not loaded yet.
           content:
@@ -372,6 +380,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
       security:
       - bearerAuth: []
     delete:
@@ -442,6 +452,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
       security:
       - bearerAuth: []
   /animations/{anim_id}.glb:
@@ -541,6 +553,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
       security:
       - bearerAuth: []
   /animations/{anim_id}.npz:
@@ -640,6 +654,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
       security:
       - bearerAuth: []
   /rigs:
@@ -777,7 +793,9 @@ paths:
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '429':
           description: 'This key has too many unfinished jobs (`quota-exceeded`) or the queue is full
-            (`queue-full`): retry after `Retry-After` seconds.'
+            (`queue-full`): retry after `Retry-After` seconds; or more requests per second than this client''s
+            rate (`rate-limited`; per key, or per address without keys; `BODIES_QUOTA_RATE`, 0: off):
+            retry after `Retry-After` seconds.'
           content:
             application/problem+json:
               schema:
@@ -793,6 +811,12 @@ paths:
                   reason: quota
                   max: 8
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+          headers:
+            Retry-After:
+              description: Seconds to wait before retrying.
+              schema:
+                type: integer
+                minimum: 1
         '503':
           description: The model is not loaded yet.
           content:
@@ -902,6 +926,8 @@ paths:
                   max: 190.01
                   unit: cm
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
       security:
       - bearerAuth: []
   /rigs/{rig_id}/animations:
@@ -1042,7 +1068,9 @@ paths:
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
         '429':
           description: 'This key has too many unfinished jobs (`quota-exceeded`) or the queue is full
-            (`queue-full`): retry after `Retry-After` seconds.'
+            (`queue-full`): retry after `Retry-After` seconds; or more requests per second than this client''s
+            rate (`rate-limited`; per key, or per address without keys; `BODIES_QUOTA_RATE`, 0: off):
+            retry after `Retry-After` seconds.'
           content:
             application/problem+json:
               schema:
@@ -1058,6 +1086,12 @@ paths:
                   reason: quota
                   max: 8
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+          headers:
+            Retry-After:
+              description: Seconds to wait before retrying.
+              schema:
+                type: integer
+                minimum: 1
         '503':
           description: The model is not loaded yet.
           content:
@@ -1249,6 +1283,8 @@ paths:
                 $ref: '#/components/schemas/ClipList'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '429':
+          $ref: '#/components/responses/RateLimited'
       security:
       - bearerAuth: []
   /clips/{clip_id}.bvh:
@@ -1307,6 +1343,8 @@ paths:
                 instance: /jobs/3f9c1e0b7a5d4c2e8b6a1d3f0e9c8b7a
                 errors: []
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
       security:
       - bearerAuth: []
   /healthz:
@@ -1405,6 +1443,8 @@ paths:
                 $ref: '#/components/schemas/ModelInfo'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '429':
+          $ref: '#/components/responses/RateLimited'
         '503':
           description: The model is not loaded yet.
           content:
@@ -1583,6 +1623,8 @@ paths:
                   max: 190.01
                   unit: cm
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
         '503':
           description: The model is not loaded yet.
           content:
@@ -1709,6 +1751,8 @@ paths:
                   max: 190.01
                   unit: cm
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
         '503':
           description: The model is not loaded yet.
           content:
@@ -1814,6 +1858,8 @@ paths:
                   max: 190.01
                   unit: cm
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
         '503':
           description: The model is not loaded yet.
           content:
@@ -1925,6 +1971,8 @@ paths:
                   max: 190.01
                   unit: cm
                 request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+        '429':
+          $ref: '#/components/responses/RateLimited'
         '503':
           description: The model is not loaded yet.
           content:
@@ -2862,6 +2910,31 @@ components:
             errors:
             - field: Authorization
               reason: missing
+            request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
+    RateLimited:
+      description: 'More requests per second than this client''s rate (`rate-limited`; per key, or per
+        address without keys; `BODIES_QUOTA_RATE`, 0: off): retry after `Retry-After` seconds.'
+      headers:
+        Retry-After:
+          description: Seconds to wait before retrying.
+          schema:
+            type: integer
+            minimum: 1
+      content:
+        application/problem+json:
+          schema:
+            $ref: '#/components/schemas/Problem'
+          example:
+            type: /problems/rate-limited
+            title: Too many requests
+            status: 429
+            detail: more than 50 requests per second; retry in 1 s
+            instance: /bodies
+            errors:
+            - field: Authorization
+              reason: rate
+              max: 50
+              unit: requests/s
             request_id: 5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a
 tags:
 - name: bodies

@@ -55,8 +55,8 @@ class Settings(BaseSettings):
                               "empty: no CORS headers")
     quota_jobs: int = Field(8, ge=0, description="unfinished animation jobs per key (or client address without keys); 0: no limit")
     quota_rate: float = Field(50.0, ge=0, description="requests per second per key (or client address), bursts of "
-                              "twice that, counted across every process and replica (`$BODIES_DATA/rates.sqlite3`, or "
-                              "the PostgreSQL job store); 0: no limit")
+                              "twice that (at least one), counted across every process and replica "
+                              "(`$BODIES_DATA/rates.sqlite3`, or the PostgreSQL job store); 0: no limit")
     result_ttl: float = Field(7 * 86400.0, gt=0, description="seconds animation results and uploads are kept")
     data_max_bytes: int = Field(0, ge=0, description="bytes the result files may take in all (oldest removed first); 0: no limit")
     sweep_interval: float = Field(300.0, gt=0, description="seconds between two retention sweeps")

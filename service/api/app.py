@@ -57,7 +57,7 @@ def rate_limit(settings: Settings) -> SharedRate | None:
     """The request-rate quota, counted where every process and replica sees it (None: off)."""
     if settings.quota_rate <= 0:
         return None
-    return SharedRate(rate_database(settings.job_store, settings.data), settings.quota_rate, 2 * settings.quota_rate)
+    return SharedRate(rate_database(settings.job_store, settings.data), settings.quota_rate, max(1.0, 2 * settings.quota_rate))
 
 
 def create_app(settings: Settings | None = None, *, bodies: BodyService | None = None,

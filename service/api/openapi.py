@@ -14,6 +14,7 @@ from fastapi import FastAPI
 
 from service.api.http import JSON, MAX_BODY_BYTES, NDJSON, OUTPUT_FORMATS, PROBLEM_JSON
 from service.api.problems import PROBLEM_TYPES, Problem, problem_type
+from service.api.quotas import UNLIMITED
 from service.api.security import METRICS_PATH, is_public
 
 EXAMPLE_REQUEST_ID = "5f0c3b1e9a7d4c2e8b6a1d3f0e9c8b7a"
@@ -26,8 +27,10 @@ DESCRIPTIONS = {
          "rig or solver, or (strict) unmet measurements.",
     503: "The model is not loaded yet.",
     401: "No API key, or not one the server was given (only when the server has keys).",
+    429: "More requests per second than this client's rate (`rate-limited`; per key, or per address "
+         "without keys; `BODIES_QUOTA_RATE`, 0: off): retry after `Retry-After` seconds.",
 }
-BEARER, METRICS_BEARER, UNAUTHORIZED = "bearerAuth", "metricsKey", "Unauthorized"
+BEARER, METRICS_BEARER, UNAUTHORIZED, RATE_LIMITED = "bearerAuth", "metricsKey", "Unauthorized", "RateLimited"
 SECURITY_SCHEMES = {
     BEARER: {"type": "http", "scheme": "bearer",
              "description": "An API key, sent as `Authorization: Bearer <key>`. Required by every operation but "
@@ -38,6 +41,8 @@ SECURITY_SCHEMES = {
                      "description": "The `/metrics` key (`BODIES_METRICS_KEY`), as `Authorization: Bearer <key>`; "
                                     "without one, `/metrics` takes an API key like any other route."},
 }
+RETRY_AFTER = {"Retry-After": {"description": "Seconds to wait before retrying.",
+                               "schema": {"type": "integer", "minimum": 1}}}
 WWW_AUTHENTICATE = {"WWW-Authenticate": {"description": "`Bearer realm=\"semantic-bodies\"`",
                                          "schema": {"type": "string"}}}
 
@@ -56,6 +61,8 @@ EXAMPLES = {
     503: ("not-ready", "the body model is loading", "/model", []),
     401: ("unauthorized", "this route needs `Authorization: Bearer <key>` (missing)", "/bodies",
           [{"field": "Authorization", "reason": "missing"}]),
+    429: ("rate-limited", "more than 50 requests per second; retry in 1 s", "/bodies",
+          [{"field": "Authorization", "reason": "rate", "max": 50, "unit": "requests/s"}]),
 }
 
 
@@ -96,15 +103,32 @@ def _inserted(responses: dict, code: str, response: dict) -> dict:
     return dict([*items[:at], (code, response), *items[at:]])
 
 
+def _problem_component(status: int, headers: dict) -> dict:
+    """A shared error response (referenced by the operations, so the document states it once)."""
+    return {"description": DESCRIPTIONS[status], "headers": copy.deepcopy(headers),
+            "content": {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"},
+                                       "example": problem_example(status)}}}
+
+
+def _rate_limited(operation: dict) -> None:
+    """The rate quota's 429 on a limited operation: the shared response, or, where the route already
+    documents a 429 (the job quota, a full queue), that one with the rate's case and `Retry-After`."""
+    responses = operation.get("responses", {})
+    if "429" not in responses:
+        operation["responses"] = _inserted(responses, "429", {"$ref": f"#/components/responses/{RATE_LIMITED}"})
+        return
+    own = responses["429"]
+    own["description"] = f"{own['description'].rstrip('.')}; or {DESCRIPTIONS[429][0].lower()}{DESCRIPTIONS[429][1:]}"
+    own["headers"] = copy.deepcopy(RETRY_AFTER)
+
+
 def _secured(schema: dict) -> dict:
-    """The bearer schemes, each operation's `security` (empty for the public ones) and its 401
-    (one shared response, referenced)."""
+    """The bearer schemes, each operation's `security` (empty for the public ones) and its 401, and
+    the rate quota's 429 on every operation it limits (shared responses, referenced)."""
     components = schema.setdefault("components", {})
     components["securitySchemes"] = copy.deepcopy(SECURITY_SCHEMES)
-    components["responses"] = {UNAUTHORIZED: {
-        "description": DESCRIPTIONS[401], "headers": copy.deepcopy(WWW_AUTHENTICATE),
-        "content": {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"},
-                                   "example": problem_example(401)}}}}
+    components["responses"] = {UNAUTHORIZED: _problem_component(401, WWW_AUTHENTICATE),
+                               RATE_LIMITED: _problem_component(429, RETRY_AFTER)}
     for path, item in schema.get("paths", {}).items():
         for operation in item.values():
             if is_public(path):
@@ -113,6 +137,8 @@ def _secured(schema: dict) -> dict:
             operation["security"] = [{METRICS_BEARER: []}, {BEARER: []}] if path == METRICS_PATH else [{BEARER: []}]
             operation["responses"] = _inserted(operation.get("responses", {}), "401",
                                                {"$ref": f"#/components/responses/{UNAUTHORIZED}"})
+            if path not in UNLIMITED:
+                _rate_limited(operation)
     return schema
 
 

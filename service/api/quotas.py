@@ -1,5 +1,5 @@
 """Request-rate quotas: each API key (or, without keys, each client address) may send `rate`
-requests per second, in bursts of up to `2 * rate`; more are answered 429 with the exact wait in
+requests per second, in bursts of up to `2 * rate` (at least one); more are answered 429 with the exact wait in
 `Retry-After`. The job quota (unfinished jobs per key) is the job manager's (`QuotaExceeded`),
 since only the shared store knows every replica's jobs.
 

@@ -86,13 +86,36 @@ def test_every_route_but_the_public_ones_needs_a_key(client):
 def test_the_documented_security_is_what_the_guard_does(client):
     """Each operation of the OpenAPI document, called without a key: 401 exactly where it says
     `bearerAuth` is required (path parameters filled with well-formed placeholders)."""
-    paths = client.get("/openapi.json").json()["paths"]
+    for method, path, url, op in _placeholder_urls(client.get("/openapi.json").json()["paths"]):
+        r = client.request(method.upper(), url)
+        assert (r.status_code == 401) == bool(op["security"]), (method, path, r.status_code)
+
+
+def _placeholder_urls(paths: dict):
+    """(method, path, url, operation) of every documented operation, path parameters well-formed."""
     for path, item in paths.items():
         url = path.replace("{body_id}", "0" * 32).replace("{job_id}", "0" * 32).replace("{anim_id}", "0" * 32)
         url = url.replace("{rig_id}", "0" * 32).replace("{clip_id}", "walk")
         for method, op in item.items():
-            r = client.request(method.upper(), url)
-            assert (r.status_code == 401) == bool(op["security"]), (method, path, r.status_code)
+            yield method, path, url, op
+
+
+def test_the_documented_rate_limit_is_what_the_guard_does(small_model_dir, tmp_path):
+    """With the rate spent, each documented operation answers the rate quota's 429 exactly where its
+    document lists a 429, with `Retry-After` documented there too; probes and metrics never."""
+    app = create_app(Settings(model=small_model_dir, data=tmp_path, api_keys=KEY_A, quota_rate=0.01))
+    c = TestClient(app, raise_server_exceptions=False)
+    paths = c.get("/openapi.json", headers=auth(KEY_A)).json()["paths"]
+    c.get("/clips", headers=auth(KEY_A))  # spends the burst (at most one request at this rate)
+    doc = app.openapi()["components"]["responses"]
+    for method, path, url, op in _placeholder_urls(paths):
+        r = c.request(method.upper(), url, headers=auth(KEY_A))
+        documented = op["responses"].get("429")
+        limited = r.status_code == 429 and r.json()["type"] == "/problems/rate-limited"
+        assert limited == (documented is not None), (method, path, r.status_code)
+        if documented is not None:
+            documented = doc[documented["$ref"].rsplit("/", 1)[1]] if "$ref" in documented else documented
+            assert "Retry-After" in documented["headers"] and "rate-limited" in documented["description"], path
 
 
 def test_metrics_takes_its_own_key(client):
