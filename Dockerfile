@@ -2,7 +2,8 @@
 # Two stages: `build` makes everything with the project's own make targets (venv with the trainer,
 # MakeHuman assets, the default model, the Studio's vendored files); the runtime stage gets only
 # what serving needs: a venv of the main dependencies (no pytest, matplotlib, onnx, scikit-learn),
-# the parsed asset cache (not the wheel it was read from), the model and the source.
+# the parsed asset cache without the morph targets only training reads (not the wheel it was read
+# from), the model without PCA components it does not use (tools/serving_data.py), and the source.
 # The dependency layers come before the sources, so a rebuild after a code change reuses them.
 # CI builds it with podman on a debootstrapped Debian bookworm base (.ci/image.sh).
 ARG BASE_IMAGE=python:3.11-slim
@@ -37,7 +38,7 @@ RUN if [ -n "$HOST_CA" ]; then export NODE_EXTRA_CA_CERTS="$HOST_CA"; fi \
     && npm install --no-audit --no-fund --silent && touch node_modules/.installed
 COPY README.md Makefile ./
 COPY service ./service
-COPY tools/build_studio.py ./tools/build_studio.py
+COPY tools/build_studio.py tools/serving_data.py ./tools/
 COPY model_store ./model_store
 # The project itself (deps already in), the assets, the Studio's files, the model unless given.
 RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA"; fi \
@@ -46,7 +47,8 @@ RUN if [ -n "$HOST_CA" ]; then export PIP_CERT="$HOST_CA"; fi \
     && (test -f model_store/default/manifest.json || .venv/bin/bodies train --out model_store/default $TRAIN_ARGS) \
     && rm -rf model_store/default/.stages model_store/default/figures \
     && /opt/runtime/bin/python -m compileall -q -j 0 /opt/runtime service >/dev/null \
-    && mkdir -p /app/runtime-cache && cp .cache/semantic-bodies/makehuman-*.npz /app/runtime-cache/
+    && cache=$(ls .cache/semantic-bodies/makehuman-*.npz) \
+    && .venv/bin/python tools/serving_data.py model_store/default "$cache" "/app/runtime-cache/$(basename "$cache")"
 
 FROM ${BASE_IMAGE}
 RUN useradd --create-home --uid 10001 bodies

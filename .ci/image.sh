@@ -4,24 +4,18 @@
 # These machines have no Docker daemon, so the image is built with podman on a Debian bookworm
 # base made by debootstrap (python3 + python3-venv), imported into podman once and cached under
 # $SB_CI_CACHE with pip's, npm's and the MakeHuman assets' caches; podman's layer cache keeps the
-# dependency layers between runs (the Dockerfile installs them before copying the sources). `podman run` fails here on cgroups, so the image's
-# entrypoint is started with chroot in a container's mounted root (/proc mounted), as the image's
-# user, and probed with curl: /readyz within 10 s, a body (JSON and GLB), an animation.
+# dependency layers between runs (the Dockerfile installs them before copying the sources). Then
+# `podman run` starts it as users do (its own command, user and port; .ci/podman-env.sh) and curl
+# probes it: /readyz within 10 s, a body (JSON and GLB), an animation.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-CACHE=${SB_CI_CACHE:-/var/cache/semantic-bodies-ci}
-BASE=localhost/sb-base:bookworm
-IMAGE=localhost/semantic-bodies:ci
+. .ci/podman-env.sh
 PORT=${SB_CI_PORT:-18123}
 MAX_MB=600
 TRAIN_ARGS=${SB_CI_TRAIN_ARGS:---population 40 --samples 1200 --test-targets 60 --trees 4 --depth 8 --no-report}
 started=$(date +%s)
 say() { echo "image: $* ($(($(date +%s) - started)) s)"; }
 
-if ! command -v podman >/dev/null || ! command -v debootstrap >/dev/null; then
-  [ "$(id -u)" = 0 ] || { echo "image: needs podman and debootstrap (apt-get install -y podman debootstrap)"; exit 1; }
-  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman debootstrap curl
-fi
 mkdir -p "$CACHE/pip" "$CACHE/npm" "$CACHE/assets"
 
 if ! podman image exists "$BASE"; then
@@ -38,37 +32,34 @@ if ! podman image exists "$BASE"; then
   say "base image $BASE ready"
 fi
 
-podman build --isolation=chroot --format docker -q -t "$IMAGE" --build-arg BASE_IMAGE="$BASE" \
-  --build-arg HOST_CA=/run/host-ca.crt --build-arg TRAIN_ARGS="$TRAIN_ARGS" \
-  -v /etc/ssl/certs/ca-certificates.crt:/run/host-ca.crt:ro \
-  -v "$CACHE/pip:/root/.cache/pip" -v "$CACHE/npm:/root/.npm" -v "$CACHE/assets:/app/.cache/semantic-bodies" . \
-  >/dev/null
+build() {
+  podman build --isolation=chroot --format docker -q --build-arg BASE_IMAGE="$BASE" \
+    --build-arg HOST_CA=/run/host-ca.crt --build-arg TRAIN_ARGS="$TRAIN_ARGS" \
+    -v /etc/ssl/certs/ca-certificates.crt:/run/host-ca.crt:ro \
+    -v "$CACHE/pip:/root/.cache/pip" -v "$CACHE/npm:/root/.npm" -v "$CACHE/assets:/app/.cache/semantic-bodies" \
+    "$@" . >/dev/null
+}
+# The build stage is tagged so that its layers (the dependencies) outlive the prune below and the next
+# run reuses them; the second build finds every build-stage layer cached.
+build --target build -t "$IMAGE-build"
+build -t "$IMAGE"
 size_mb=$(( $(podman image inspect "$IMAGE" --format '{{.Size}}') / 1000000 ))
 say "built $IMAGE: $size_mb MB"
 
-cid=$(podman create "$IMAGE")
-root=$(podman mount "$cid")
-server=""
+name=sb-ci-smoke-$$  # a run of its own: a container left by a killed run never blocks this one
 cleanup() {
   local rc=$?
-  if [ -n "$server" ]; then kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true; fi
-  umount "$root/proc" 2>/dev/null || true
-  podman umount "$cid" >/dev/null 2>&1 || true
-  podman rm -f "$cid" >/dev/null 2>&1 || true
-  podman image prune -f >/dev/null 2>&1 || true  # the build stage's layers
+  [ "$rc" = 0 ] || podman logs --tail 40 "$name" 2>&1 | cut -c1-400
+  podman rm -f -v "$name" >/dev/null 2>&1 || true
+  podman image prune -f >/dev/null 2>&1 || true  # layers of earlier builds (this one's are tagged)
   exit "$rc"
 }
 trap cleanup EXIT
-mount -t proc proc "$root/proc"
 t0=$(date +%s%N)
-chroot --userspec=10001:10001 "$root" /usr/bin/env -i HOME=/home/bodies PATH=/opt/runtime/bin:/usr/bin:/bin \
-  PYTHONPATH=/app BODIES_CACHE=/app/.cache/semantic-bodies BODIES_DATA=/data \
-  sh -c "cd /app && exec python -m service serve --host 127.0.0.1 --port $PORT --workers 1 --model model_store/default" \
-  >"$CACHE/server.log" 2>&1 &
-server=$!
+podman run -d --name "$name" -p "127.0.0.1:$PORT:8000" "$IMAGE" >/dev/null
 url=http://127.0.0.1:$PORT
 until curl -sf "$url/readyz" >/dev/null; do
-  kill -0 "$server" 2>/dev/null || { cat "$CACHE/server.log"; echo "image: the server exited"; exit 1; }
+  [ "$(podman inspect -f '{{.State.Running}}' "$name")" = true ] || { echo "image: the container exited"; exit 1; }
   [ $(( ($(date +%s%N) - t0) / 1000000 )) -gt 60000 ] && { echo "image: not ready after 60 s"; exit 1; }
   sleep 0.1
 done
@@ -85,7 +76,7 @@ for _ in $(seq 600); do
   [ "$status" = done ] || [ "$status" = failed ] && break
   sleep 0.2
 done
-[ "$status" = done ] || { cat "$CACHE/server.log"; echo "image: animation $status"; exit 1; }
+[ "$status" = done ] || { echo "image: animation $status"; exit 1; }
 curl -sf "$url/animations/$job.glb" -o "$CACHE/walk.glb" && [ "$(head -c 4 "$CACHE/walk.glb")" = glTF ]
 say "body $id and animation $job served"
 

@@ -35,6 +35,7 @@ TARGET_FAMILIES = (
 BODY_VERTEX_COUNT = 13380
 TOTAL_VERTEX_COUNT = 19158
 DM_TO_M = 0.1  # MakeHuman models in decimetres; everything here is metres
+TRAINING_ONLY_ARRAYS = ("target_indices", "target_deltas_dm")  # the morph targets: the service image leaves them out
 
 
 class AssetError(RuntimeError):
@@ -217,6 +218,9 @@ class _LazyArrays:
     def __getitem__(self, key: str) -> np.ndarray:
         if key not in self._loaded:
             with np.load(self.path, allow_pickle=False) as z:
+                if key not in z.files and key in TRAINING_ONLY_ARRAYS:
+                    raise AssetError(f"{self.path} is a serving copy without the morph targets (the service "
+                                     "image's): training needs the full cache; delete it and run `bodies assets`")
                 self._loaded[key] = z[key]
         return self._loaded[key]
 
