@@ -19,22 +19,36 @@ from service.motion.skeleton import Motion, ancestors, levels
 def forward_kinematics(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
     """World positions ``[F, J, 3]`` and rotations ``[F, J, 4]``, one tree level at a time."""
     frames, count = motion.num_frames, motion.num_joints
-    positions = np.empty((frames, count, 3))
     rotations = np.empty((frames, count, 4))
-    positions[:, 0] = motion.root_positions
     rotations[:, 0] = motion.rotations[:, 0]
+    steps = levels(motion.parents)
+    for level in steps:
+        rotations[:, level] = quat.multiply(rotations[:, motion.parents[level]], motion.rotations[:, level])
+    return joint_positions(motion.parents, steps, motion.root_positions, rotations, _bones(motion)), rotations
+
+
+def _bones(motion: Motion) -> np.ndarray:
+    """Every joint's offset from its parent [J, 3], or per frame [F, J, 3] where some joint has
+    its own translations (the root's entry is unused)."""
     offsets = np.asarray(motion.offsets, dtype=float)
-    for level in levels(motion.parents):
-        p = motion.parents[level]
-        local = offsets[level]
-        if any(int(j) in motion.translations for j in level):
-            local = np.broadcast_to(local, (frames, *local.shape)).copy()
-            for i, j in enumerate(level):
-                if int(j) in motion.translations:
-                    local[:, i] = motion.translations[int(j)]
-        positions[:, level] = positions[:, p] + quat.rotate(rotations[:, p], local)
-        rotations[:, level] = quat.multiply(rotations[:, p], motion.rotations[:, level])
-    return positions, rotations
+    if not motion.translations:
+        return offsets
+    local = np.broadcast_to(offsets, (motion.num_frames, *offsets.shape)).copy()
+    for j, t in motion.translations.items():
+        local[:, j] = t
+    return local
+
+
+def joint_positions(parents: np.ndarray, steps: list[np.ndarray], root: np.ndarray, rotations: np.ndarray,
+               bones: np.ndarray) -> np.ndarray:
+    """Joint positions [F, J, 3] from the root's [F, 3], world rotations [F, J, 4] and the bones
+    (`_bones`): every bone turned by its parent's rotation in one call, then summed level by level."""
+    turned = quat.rotate(rotations[:, parents[1:]], bones[..., 1:, :])
+    positions = np.empty(turned.shape[:1] + (len(parents), 3))
+    positions[:, 0] = root
+    for level in steps:
+        positions[:, level] = positions[:, parents[level]] + turned[:, level - 1]
+    return positions
 
 
 def world_position(motion: Motion, joint: int) -> np.ndarray:
@@ -158,5 +172,5 @@ def resample(
     return out, times, t0
 
 
-__all__ = ["forward_kinematics", "world_position", "end_site_positions", "chain_offsets", "rest_positions",
+__all__ = ["forward_kinematics", "joint_positions", "world_position", "end_site_positions", "chain_offsets", "rest_positions",
            "rest_end_sites", "reorient", "take_frames", "resample"]

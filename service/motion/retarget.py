@@ -49,7 +49,7 @@ from service.motion.anatomy import CHAIN_ROLES, Anatomy
 from service.motion.contact import apply_contact
 from service.motion.penetration import limit_penetration
 from service.motion.match import Mapping, chain_correspondence, segment_at
-from service.motion.ops import forward_kinematics, resample, take_frames, world_position
+from service.motion.ops import joint_positions, forward_kinematics, resample, world_position
 from service.motion.skeleton import Motion, ancestors, levels
 
 __all__ = ["TargetSkeleton", "RetargetOptions", "Retargeted", "retarget", "detect_tpose", "hip_height"]
@@ -122,7 +122,7 @@ def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
     """True when frame 0 is a calibration pose: arms horizontal and far from frame 1's pose."""
     if motion.num_frames < 3:
         return False
-    pos, _ = forward_kinematics(take_frames(motion, slice(0, 2)))
+    pos = _arm_positions(motion, anatomy)
     horizontal, jump = True, 0.0
     for role in ("upperarm_l", "upperarm_r", "forearm_l", "forearm_r"):
         joints = anatomy.chains[role].joints
@@ -134,40 +134,57 @@ def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
     return horizontal and jump > _TPOSE_JUMP_DEG
 
 
+def _arm_positions(motion: Motion, anatomy: Anatomy) -> np.ndarray:
+    """Joint positions [2, J, 3] of the first two frames, filled in for the arm chains' joints
+    and their ancestors only (forward kinematics along those paths)."""
+    arms = [j for s in ("l", "r") for r in ("upperarm", "forearm") for j in anatomy.chains[f"{r}_{s}"].joints]
+    needed = sorted({a for j in arms for a in ancestors(motion.parents, j)})
+    rot, pos = motion.rotations[:2], np.zeros((2, motion.num_joints, 3))
+    world = np.zeros((2, motion.num_joints, 4))
+    pos[:, 0], world[:, 0] = motion.root_positions[:2], rot[:, 0]
+    for j in needed[1:]:  # parents first
+        p = motion.parents[j]
+        bone = motion.translations[j][:2] if j in motion.translations else motion.offsets[j]
+        pos[:, j] = pos[:, p] + quat.rotate(world[:, p], bone)
+        world[:, j] = quat.multiply(world[:, p], rot[:, j])
+    return pos
+
+
 # --------------------------------------------------------------------------- plan
 
 
-@dataclass
-class _Joint:
-    kind: int
-    source: int = -1  # S_ref joint
-    correction: np.ndarray | None = None  # C_j
-    rest_dir: np.ndarray | None = None  # u_j (source rest direction)
-    role: str = ""
-    a: tuple[int, float] = (0, 0.0)  # source chain point segment and fraction at the bone start
-    b: tuple[int, float] = (0, 0.0)  # ... at the bone end
+@dataclass(frozen=True)
+class _Plan:
+    """What drives each target joint [J]: its kind, S_ref source joint (-1: none) and C_j; for
+    the joints following a source bone (`chained` [C]), that bone's rest direction u_j [C, 3], its
+    chain, and the source chain segments and fractions at its start (`a`) and end (`b`)."""
+
+    kind: np.ndarray
+    source: np.ndarray
+    correction: np.ndarray
+    chained: np.ndarray
+    roles: list[str]
+    rest_dir: np.ndarray
+    a: np.ndarray  # [C] segment index
+    fa: np.ndarray  # [C] fraction along it
+    b: np.ndarray
+    fb: np.ndarray
 
 
-def _frame(left: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Orthonormal columns (left, up, forward) from a left and a rough up vector."""
-    x = left / np.sqrt(left @ left)
-    y = up - (up @ x) * x
-    y = y / np.sqrt(y @ y)
-    z = np.array([x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0]])
-    return np.stack([x, y, z], axis=1)
+def _frames(left: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Orthonormal columns (left, up, forward) [n, 3, 3] from left and rough up vectors [n, 3]."""
+    x = left / np.sqrt(np.einsum("ni,ni->n", left, left))[:, None]
+    y = up - np.einsum("ni,ni->n", up, x)[:, None] * x
+    y = y / np.sqrt(np.einsum("ni,ni->n", y, y))[:, None]
+    return np.stack([x, y, np.cross(x, y)], axis=2)
 
 
-def _hub_frames(anatomy: Anatomy) -> dict[str, np.ndarray]:
+def _hub_frames(anatomy: Anatomy) -> np.ndarray:
+    """Frames [2, 3, 3] of the hips and the chest (`_frames`)."""
     rest, ch = anatomy.rest, anatomy.chains
     first = lambda role: rest[ch[role].joints[0]]  # noqa: E731
-    return {
-        "hips": _frame(first("thigh_l") - first("thigh_r"), rest[anatomy.chest] - rest[anatomy.hips]),
-        "chest": _frame(first("upperarm_l") - first("upperarm_r"), rest[anatomy.head] - rest[anatomy.chest]),
-    }
-
-
-def _chain_points(anatomy: Anatomy, role: str) -> np.ndarray:
-    return anatomy.chains[role].points(anatomy.rest)
+    return _frames(np.stack([first("thigh_l") - first("thigh_r"), first("upperarm_l") - first("upperarm_r")]),
+                   np.stack([rest[anatomy.chest] - rest[anatomy.hips], rest[anatomy.head] - rest[anatomy.chest]]))
 
 
 def _lerp_point(points: np.ndarray, at: tuple[int, float]) -> np.ndarray:
@@ -175,47 +192,66 @@ def _lerp_point(points: np.ndarray, at: tuple[int, float]) -> np.ndarray:
     return points[..., k, :] * (1.0 - f) + points[..., k + 1, :] * f
 
 
-def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> list[_Joint]:
+def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> _Plan:
+    """The plan of the module doc. The rest corrections are propagated down the target tree one
+    level at a time (all joints of a level at once: this runs on every retarget)."""
     src, tgt = mapping.source, mapping.target
-    count = len(target_parents)
-    plan = [_Joint(_FOLLOW) for _ in range(count)]
-    hub_src = {tgt.hips: src.hips, tgt.chest: src.chest}
-    frames_s, frames_t = _hub_frames(src), _hub_frames(tgt)
-    hub_frame = {tgt.hips: "hips", tgt.chest: "chest"}
+    parents = np.asarray(target_parents)
+    count = len(parents)
+    kind = np.full(count, _FOLLOW)
+    source = np.full(count, -1)
+    hubs = np.array([tgt.hips, tgt.chest])
+    rows = {}  # chain joint: (role, u_j unnormalised, a, b); a later chain's claim wins
     for role in CHAIN_ROLES:
-        s_pts, s_arc = _chain_points(src, role), src.arc(role)
+        s_pts, s_arc = src.chains[role].points(src.rest), src.arc(role)
         for j, s, lo, hi in chain_correspondence(src, tgt, role):
-            if j in hub_src or s is None:
+            if j in hubs or s is None:
                 continue
+            source[j] = s
+            rows.pop(j, None)
             if np.isnan(lo):  # rotation only: no source bone direction to follow
-                plan[j] = _Joint(_ROTATE, source=s, role=role)
+                kind[j] = _ROTATE
                 continue
             a, b = segment_at(s_arc, lo), segment_at(s_arc, hi)
-            u = _lerp_point(s_pts, b) - _lerp_point(s_pts, a)
-            plan[j] = _Joint(_CHAIN, source=s, rest_dir=u / np.linalg.norm(u), role=role, a=a, b=b)
-    for j, s in hub_src.items():
-        name = hub_frame[j]
-        plan[j] = _Joint(_HUB, source=s, correction=quat.from_matrix(frames_s[name] @ frames_t[name].T), role=name)
-    # Rest corrections, parents first (the rig is topologically ordered).
-    rest = tgt.rest
-    child_on_chain = _bone_ends(tgt)
+            kind[j] = _CHAIN
+            rows[j] = (role, _lerp_point(s_pts, b) - _lerp_point(s_pts, a), (*a, *b))
+    kind[hubs], source[hubs] = _HUB, [src.hips, src.chest]
+    roles = [r[0] for r in rows.values()]
+    rest_dir, ends = np.array([r[1] for r in rows.values()]).reshape(-1, 3), [r[2] for r in rows.values()]
+    rest_dir = rest_dir / np.linalg.norm(rest_dir, axis=1)[:, None]
+    ends = np.array(ends, dtype=float).reshape(-1, 4)
+    correction = np.empty((count, 4))
+    fixed = np.zeros(count, dtype=bool)  # corrections that do not come from the parent's
+    correction[hubs] = quat.from_matrix(_hub_frames(src) @ _hub_frames(tgt).transpose(0, 2, 1))
+    fixed[hubs] = True
+    # Chain joints: bone v_j (rest, to the next chain point) onto u_j; upper arms and thighs with
+    # a known hinge on both sides: bone onto bone and elbow (knee) hinge onto hinge.
+    chained = np.array(list(rows), dtype=np.int64)
+    bone = np.array([_bone_end(tgt, r, j) for j, r in zip(chained, roles)]).reshape(-1, 3) - tgt.rest[chained]
     hinges = _hinges(motion, src, tgt)
-    for j in range(count):
-        p = int(target_parents[j])
-        parent_c = quat.identity() if p < 0 else plan[p].correction
-        if plan[j].kind == _CHAIN:
-            v = child_on_chain[j] - rest[j]
-            hinge = hinges.get(plan[j].role)
-            if hinge is not None and abs(quat.unit(v) @ hinge[0]) < 0.9:
-                # Upper arm / thigh: bone onto bone and elbow (knee) hinge onto hinge.
-                target_frame, source_frame = _frame(hinge[0], v), _frame(hinge[1], plan[j].rest_dir)
-                plan[j].correction = quat.from_matrix(source_frame @ target_frame.T)
-            else:
-                arc = quat.between(quat.rotate(parent_c, v), plan[j].rest_dir)  # between() normalises
-                plan[j].correction = quat.multiply(arc, parent_c)
-        elif plan[j].kind in (_FOLLOW, _ROTATE):
-            plan[j].correction = parent_c
-    return plan
+    hinged = [i for i, r in enumerate(roles) if r in hinges and abs(quat.unit(bone[i]) @ hinges[r][0]) < 0.9]
+    if hinged:
+        t_hinge, s_hinge = (np.array([hinges[roles[i]][k] for i in hinged]) for k in (0, 1))
+        target_frame, source_frame = _frames(t_hinge, bone[hinged]), _frames(s_hinge, rest_dir[hinged])
+        correction[chained[hinged]] = quat.from_matrix(source_frame @ target_frame.transpose(0, 2, 1))
+        fixed[chained[hinged]] = True
+    along = np.full(count, -1)  # row in `chained` of each chain joint whose correction comes from its parent's
+    free = np.ones(len(chained), dtype=bool)
+    free[hinged] = False
+    along[chained[free]] = np.flatnonzero(free)
+    for level in [np.array([0]), *levels(parents)]:
+        level = level[~fixed[level]]
+        if not len(level):
+            continue
+        parent_c = np.where((parents[level] < 0)[:, None], quat.identity(), correction[np.maximum(parents[level], 0)])
+        correction[level] = parent_c
+        row = along[level]
+        on = row >= 0
+        if on.any():
+            arc = quat.between(quat.rotate(parent_c[on], bone[row[on]]), rest_dir[row[on]])  # between() normalises
+            correction[level[on]] = quat.multiply(arc, parent_c[on])
+    return _Plan(kind, source, correction, chained, roles, rest_dir, ends[:, 0].astype(np.int64), ends[:, 1],
+                 ends[:, 2].astype(np.int64), ends[:, 3])
 
 
 def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -224,62 +260,63 @@ def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.nd
     Target: the rest bend (MakeHuman's A-pose bends elbows ~40 deg, knees ~8 deg), oriented so
     flexion is a positive turn. Source: the principal axis of the elbow's (knee's) rotation over
     the clip, expressed in the upper bone's rest frame (= world rest frame), flexion positive.
-    Without a clear axis on either side the shortest-arc propagation is kept.
+    Without a clear axis on either side the shortest-arc propagation is kept. The source limbs
+    are analysed all at once (`_source_hinges`).
     """
-    out = {}
-    limbs = (("upperarm", "forearm"), ("thigh", "shin"))
-    for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in limbs):
+    limbs, bends = [], []
+    for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in (("upperarm", "forearm"),
+                                                                                  ("thigh", "shin"))):
         t_up, t_low = tgt.chains[upper].points(tgt.rest), tgt.chains[lower].points(tgt.rest)
         bend = np.cross(quat.unit(t_up[-1] - t_up[0]), quat.unit(t_low[-1] - t_low[0]))
-        if np.linalg.norm(bend) < _MIN_REST_BEND:
-            continue
-        h_s = _source_hinge(motion, src, upper, lower)
-        if h_s is not None:
-            out[upper] = (quat.unit(bend), h_s)
-    return out
+        if np.linalg.norm(bend) >= _MIN_REST_BEND:
+            limbs.append((upper, lower))
+            bends.append(quat.unit(bend))
+    found = _source_hinges(motion, src, limbs)
+    return {upper: (bend, found[upper]) for (upper, _), bend in zip(limbs, bends) if upper in found}
 
 
-def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.ndarray | None:
-    if not src.chains[upper].owners or not src.chains[lower].owners:
-        return None
-    top, joint = src.chains[upper].owners[-1], src.chains[lower].owners[0]
-    above = ancestors(motion.parents, joint)
-    if top not in above[1:]:
-        return None
-    below = above[: above.index(top)][::-1]  # from the child of `top` down to the elbow (knee)
+def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -> dict[str, np.ndarray]:
+    """{upper role: the source hinge axis} of the limbs (upper, lower) where the clip shows one."""
     step = max(1, motion.num_frames // _HINGE_SAMPLES)
-    q = motion.rotations[::step, below[0]]
-    for j in below[1:]:
-        q = quat.multiply(q, motion.rotations[::step, j])
-    q = np.where(q[:, 3:4] < 0, -q, q)
-    sin = np.linalg.norm(q[:, :3], axis=1)
-    angle = 2.0 * np.arctan2(sin, q[:, 3])
-    if angle.max() < np.radians(_MIN_SOURCE_BEND_DEG):
-        return None
-    axis_angle = q[:, :3] / np.maximum(sin, 1e-12)[:, None] * angle[:, None]
-    values, vectors = np.linalg.eigh(axis_angle.T @ axis_angle)
-    if values[-1] <= 0 or values[-2] / values[-1] > _MAX_HINGE_SPREAD:
-        return None
-    axis = vectors[:, -1]
+    uppers, turns, dirs = [], [], []
+    for upper, lower in limbs:
+        if not src.chains[upper].owners or not src.chains[lower].owners:
+            continue
+        top, joint = src.chains[upper].owners[-1], src.chains[lower].owners[0]
+        above = ancestors(motion.parents, joint)
+        if top not in above[1:]:
+            continue
+        below = above[: above.index(top)][::-1]  # from the child of `top` down to the elbow (knee)
+        q = motion.rotations[::step, below[0]]
+        for j in below[1:]:
+            q = quat.multiply(q, motion.rotations[::step, j])
+        up, low = src.chains[upper].points(src.rest), src.chains[lower].points(src.rest)
+        uppers.append(upper)
+        turns.append(q)
+        dirs.append((quat.unit(up[-1] - up[0]), quat.unit(low[-1] - low[0])))
+    if not uppers:
+        return {}
+    q = np.stack(turns)  # [L, n, 4]
+    q = np.where(q[..., 3:4] < 0, -q, q)
+    sin = np.linalg.norm(q[..., :3], axis=-1)
+    angle = 2.0 * np.arctan2(sin, q[..., 3])
+    axis_angle = q[..., :3] / np.maximum(sin, 1e-12)[..., None] * angle[..., None]
+    values, vectors = np.linalg.eigh(np.matmul(axis_angle.transpose(0, 2, 1), axis_angle))
+    axis = vectors[..., -1]  # [L, 3]
     # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
-    rest_up = src.chains[upper].points(src.rest)
-    up_dir = quat.unit(rest_up[-1] - rest_up[0])
-    low = src.chains[lower].points(src.rest)
-    low_dir = quat.unit(low[-1] - low[0])
-    posed = quat.rotate(q, low_dir)
-    flex = (up_dir[[1, 2, 0]] * posed[:, [2, 0, 1]] - up_dir[[2, 0, 1]] * posed[:, [1, 2, 0]]) @ axis
-    return axis if np.sum(flex * angle) >= 0 else -axis
+    up_dir, low_dir = (np.array([d[k] for d in dirs]) for k in (0, 1))
+    posed = quat.rotate(q, low_dir[:, None])
+    flex = np.einsum("lni,li->ln", np.cross(up_dir[:, None], posed), axis)
+    sign = np.where(np.sum(flex * angle, axis=1) >= 0, 1.0, -1.0)
+    clear = ((angle.max(axis=1) >= np.radians(_MIN_SOURCE_BEND_DEG)) & (values[:, -1] > 0)
+             & (values[:, -2] <= _MAX_HINGE_SPREAD * values[:, -1]))
+    return {u: axis[i] * sign[i] for i, u in enumerate(uppers) if clear[i]}
 
 
-def _bone_ends(anatomy: Anatomy) -> dict[int, np.ndarray]:
-    """Rest end point of every chain joint's bone: the next point of its chain."""
-    ends = {}
-    for role in CHAIN_ROLES:
-        chain = anatomy.chains[role]
-        pts = chain.points(anatomy.rest)
-        for i, j in enumerate(chain.owners):
-            ends[j] = pts[i + 1]
-    return ends
+def _bone_end(anatomy: Anatomy, role: str, joint: int) -> np.ndarray:
+    """Rest end point of a chain joint's bone: the next point of its chain."""
+    chain = anatomy.chains[role]
+    return chain.points(anatomy.rest)[chain.owners.index(joint) + 1]
 
 
 # --------------------------------------------------------------------------- heights
@@ -318,7 +355,7 @@ def retarget(
     parents = np.asarray(target.parents)
     world = _world_rotations(clip, mapping, plan, parents)
     count = len(parents)
-    animated = np.array([p.kind != _FOLLOW for p in plan])
+    animated = plan.kind != _FOLLOW
 
     # Root: hips follow the scaled source hips.
     sole_y = None if target.sole_points is None else float(target.sole_points[:, 1].min())
@@ -332,11 +369,7 @@ def retarget(
     # Joints between the root and the hips stay at rest, so hips = root + (rest hips - rest root).
     root_translation = hips - (rest[mapping.target.hips] - rest[0])
 
-    positions = np.empty((len(times), count, 3))
-    positions[:, 0] = root_translation
-    for level in levels(parents):
-        p = parents[level]
-        positions[:, level] = positions[:, p] + quat.rotate(world[:, p], rest[level] - rest[p])
+    positions = joint_positions(parents, levels(parents), root_translation, world, rest - rest[np.maximum(parents, 0)])
 
     lift = -_lowest_point(positions, world, target, mapping.target)
     root_translation[:, 1] += lift
@@ -351,9 +384,8 @@ def retarget(
     local[:] = quat.identity()
     driven = np.flatnonzero(animated)
     top, below = driven[parents[driven] < 0], driven[parents[driven] >= 0]
-    local[:, top] = world[:, top]
-    local[:, below] = quat.conjugate_multiply(world[:, parents[below]], world[:, below])
-    local = quat.normalize(local)
+    local[:, top] = quat.normalize(world[:, top])
+    local[:, below] = quat.normalize(quat.conjugate_multiply(world[:, parents[below]], world[:, below]))
     return Retargeted(
         times=times,
         rotations=local,
@@ -369,14 +401,14 @@ def retarget(
     )
 
 
-def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents: np.ndarray) -> np.ndarray:
+def _world_rotations(clip: Motion, mapping: Mapping, plan: _Plan, parents: np.ndarray) -> np.ndarray:
     """World rotations [F, J, 4] of every target joint: the driven ones all at once (each depends
     on the source only), then the followers from their nearest driven ancestor."""
     src_pos, src_rot = forward_kinematics(clip)
-    frames = clip.num_frames
+    frames, count = clip.num_frames, len(plan.kind)
     src = mapping.source
     parts, at, taken = [], {}, 0  # every followed chain's posed points (and tip) side by side
-    for role in sorted({p.role for p in plan if p.kind == _CHAIN}):
+    for role in sorted(set(plan.roles)):
         chain = src.chains[role]
         at[role] = taken
         parts.append(src_pos[:, list(chain.joints)])
@@ -384,30 +416,23 @@ def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents
             last = chain.joints[-1]
             parts.append((src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last]))[:, None])
         taken += len(chain.joints) + (chain.tip is not None)
-    points = np.concatenate(parts, axis=1) if parts else np.zeros((frames, 0, 3))
-    world = np.empty((frames, len(plan), 4))
-    driven = np.array([j for j, p in enumerate(plan) if p.kind != _FOLLOW], dtype=np.int64)
-    if len(driven):
-        ref = src_rot[:, [plan[j].source for j in driven]]
-        base = quat.multiply(ref, np.array([plan[j].correction for j in driven]))
-        world[:, driven] = base
-        chained = np.flatnonzero([plan[j].kind == _CHAIN for j in driven])
-        if len(chained):
-            joints = [plan[j] for j in driven[chained]]
-            ends = [[at[p.role] + p.a[0], at[p.role] + p.b[0]] for p in joints]
-            a0, b0 = np.array(ends).T
-            fa = np.array([p.a[1] for p in joints])[:, None]
-            fb = np.array([p.b[1] for p in joints])[:, None]
-            d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
-            current = quat.rotate(ref[:, chained], np.array([p.rest_dir for p in joints]))
-            degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
-            if np.any(degenerate):
-                d = np.where(degenerate, current, d)
-            world[:, driven[chained]] = quat.multiply(quat.between(current, d), base[:, chained])
-    anchor = np.full(len(plan), -1)
-    for j, p in enumerate(plan):  # parents first: the nearest driven joint at or above j
-        anchor[j] = j if p.kind != _FOLLOW else (anchor[parents[j]] if parents[j] >= 0 else -1)
-    follow = np.array([j for j, p in enumerate(plan) if p.kind == _FOLLOW], dtype=np.int64)
+    world = np.empty((frames, count, 4))
+    driven = np.flatnonzero(plan.kind != _FOLLOW)
+    world[:, driven] = quat.multiply(src_rot[:, plan.source[driven]], plan.correction[driven])
+    if len(plan.chained):
+        points = np.concatenate(parts, axis=1)
+        start = np.array([at[r] for r in plan.roles])
+        a0, b0, fa, fb = start + plan.a, start + plan.b, plan.fa[:, None], plan.fb[:, None]
+        d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
+        current = quat.rotate(src_rot[:, plan.source[plan.chained]], plan.rest_dir)
+        degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
+        if np.any(degenerate):
+            d = np.where(degenerate, current, d)
+        world[:, plan.chained] = quat.multiply(quat.between(current, d), world[:, plan.chained])
+    anchor = np.full(count, -1)
+    for j in range(count):  # parents first: the nearest driven joint at or above j
+        anchor[j] = j if plan.kind[j] != _FOLLOW else (anchor[parents[j]] if parents[j] >= 0 else -1)
+    follow = np.flatnonzero(plan.kind == _FOLLOW)
     free = follow[anchor[follow] < 0]
     world[:, free] = quat.identity()
     held = follow[anchor[follow] >= 0]
