@@ -115,44 +115,68 @@ def _root_offset(masks: np.ndarray, heights: np.ndarray, floor: np.ndarray, sigm
 
 @dataclass(frozen=True)
 class _Leg:
-    """Hip, knee and ankle joints, and the joints that turn with the thigh only, with the shin,
-    and with the foot (which keeps its world rotation)."""
+    """Hip, knee and ankle joints, the leg's joints (`joints`: first those that turn with the thigh
+    only, then with the shin, then with the foot, which keeps its world rotation, `sizes` of
+    each group), the rest lengths of thigh and shin and the rest bend's normal."""
 
     hip: int
     knee: int
     ankle: int
-    thigh_side: np.ndarray
-    shin_side: np.ndarray
-    foot_side: np.ndarray
+    joints: np.ndarray
+    sizes: tuple[int, int, int]
+    upper: float
+    lower: float
+    rest_normal: np.ndarray
 
     @classmethod
-    def of(cls, anatomy: Anatomy, kids: list[list[int]], side: str) -> "_Leg":
+    def of(cls, anatomy: Anatomy, kids: list[list[int]], rest: np.ndarray, side: str) -> "_Leg":
         hip, knee = anatomy.chains[f"thigh_{side}"].joints[0], anatomy.chains[f"shin_{side}"].joints[0]
         ankle = anatomy.chains[f"foot_{side}"].joints[0]
         below_knee, below_ankle = set(subtree(kids, knee)), set(subtree(kids, ankle))
-        every = subtree(kids, hip)
-        pick = lambda keep: np.array(sorted(j for j in every if keep(j)), dtype=np.int64)  # noqa: E731
-        return cls(hip, knee, ankle, pick(lambda j: j not in below_knee),
-                   pick(lambda j: j in below_knee and j not in below_ankle), pick(lambda j: j in below_ankle))
+        every = sorted(subtree(kids, hip))
+        groups = ([j for j in every if j not in below_knee], [j for j in every if j in below_knee and j not in below_ankle],
+                  [j for j in every if j in below_ankle])
+        thigh, shin = rest[knee] - rest[hip], rest[ankle] - rest[knee]
+        return cls(hip, knee, ankle, np.array(sum(groups, []), dtype=np.int64), tuple(len(g) for g in groups),
+                   float(np.linalg.norm(thigh)), float(np.linalg.norm(shin)), np.cross(thigh, shin))
 
 
-def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, leg: _Leg, target: np.ndarray,
-              frames: np.ndarray) -> np.ndarray:
-    """Move the ankle of `leg` (hip, knee, ankle joints) to `target` [f, 3] at `frames`, in place:
-    the knee bends in its current plane (the rest bend's when straight), the thigh swings by the
-    shortest arc, the foot keeps its world rotation. Returns how far each target was out of reach."""
-    hip, knee, ankle = leg.hip, leg.knee, leg.ankle
-    joints = np.concatenate([leg.thigh_side, leg.shin_side, leg.foot_side])  # the leg only, not the rig
-    thigh_side, shin, foot_side = np.split(np.arange(len(joints)), np.cumsum([len(leg.thigh_side), len(leg.shin_side)]))
-    sub = np.ix_(frames, joints)
+def _two_bone(world: np.ndarray, positions: np.ndarray, legs: list[_Leg], targets: list[np.ndarray],
+              frames: list[np.ndarray]) -> list[np.ndarray]:
+    """Move the ankle of each of `legs` to its `targets` [f, 3] at its `frames`, in place: the knee
+    bends in its current plane (the rest bend's when straight), the thigh swings by the shortest
+    arc, the foot keeps its world rotation. Returns per leg how far each target was out of reach.
+    Legs with groups of the same sizes (left and right) are moved in one batch, one row per
+    (frame, leg)."""
+    out: list[np.ndarray] = [np.zeros(0)] * len(legs)
+    for sizes in dict.fromkeys(leg.sizes for leg in legs):
+        batch = [i for i, leg in enumerate(legs) if leg.sizes == sizes and len(frames[i])]
+        if not batch:
+            continue
+        count = [len(frames[i]) for i in batch]
+        each = lambda value: np.repeat(np.array([value(legs[i]) for i in batch]), count, axis=0)  # noqa: E731
+        rows = np.concatenate([frames[i] for i in batch])
+        sub = (rows[:, None], each(lambda leg: leg.joints))
+        hip, knee, ankle = (each(lambda leg, k=k: getattr(leg, k)) for k in ("hip", "knee", "ankle"))
+        upper, lower = each(lambda leg: leg.upper), each(lambda leg: leg.lower)
+        reached = _bend_and_swing(world, positions, sub, sizes, (rows, hip, knee, ankle), upper, lower,
+                                  each(lambda leg: leg.rest_normal), np.concatenate([targets[i] for i in batch]))
+        for i, part in zip(batch, np.split(reached, np.cumsum(count)[:-1])):
+            out[i] = part
+    return out
+
+
+def _bend_and_swing(world: np.ndarray, positions: np.ndarray, sub: tuple, sizes: tuple[int, int, int],
+                    joints: tuple, upper: np.ndarray, lower: np.ndarray, rest_normal: np.ndarray,
+                    target: np.ndarray) -> np.ndarray:
+    """`_two_bone` on rows: `sub` indexes each row's leg joints (frame, joint), `joints` holds the
+    rows' frames and their hip, knee and ankle joints, the rest are per row."""
+    rows, hip, knee, ankle = joints
     w, p = world[sub], positions[sub]
-    h, k, a = positions[frames, hip], positions[frames, knee], positions[frames, ankle]
-    w_hip = world[frames, hip]
-    upper, lower = np.linalg.norm(rest[knee] - rest[hip]), np.linalg.norm(rest[ankle] - rest[knee])
+    h, k, a = positions[rows, hip], positions[rows, knee], positions[rows, ankle]
     u, v = k - h, a - k
     normal = np.cross(u, v)
-    rest_normal = np.cross(rest[knee] - rest[hip], rest[ankle] - rest[knee])
-    fallback = quat.rotate(w_hip, np.broadcast_to(rest_normal, u.shape))
+    fallback = quat.rotate(world[rows, hip], rest_normal)
     small = np.linalg.norm(normal, axis=1) < 1e-3 * upper * lower
     normal = quat.unit(np.where(small[:, None], fallback, normal))
     wanted_reach = np.linalg.norm(target - h, axis=1)
@@ -163,10 +187,11 @@ def _two_bone(world: np.ndarray, positions: np.ndarray, rest: np.ndarray, leg: _
     a_bent = k + quat.rotate(bend, v)
     swing = quat.between(a_bent - h, target - h)
     new_a = h + quat.rotate(swing, a_bent - h)
-    p[:, foot_side] += (new_a - a)[:, None]
+    shin = slice(sizes[0], sizes[0] + sizes[1])
+    p[:, sizes[0] + sizes[1]:] += (new_a - a)[:, None]
     w[:, shin] = quat.multiply(bend[:, None], w[:, shin])
     p[:, shin] = k[:, None] + quat.rotate(bend[:, None], p[:, shin] - k[:, None])
-    turned = np.concatenate([thigh_side, shin])
+    turned = slice(0, sizes[0] + sizes[1])
     w[:, turned] = quat.multiply(swing[:, None], w[:, turned])
     p[:, turned] = h[:, None] + quat.rotate(swing[:, None], p[:, turned] - h[:, None])
     world[sub], positions[sub] = w, p
@@ -206,7 +231,7 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
     positions[..., 1] += offset[:, None]
     root_translation[:, 1] += offset
     heights += offset[None]
-    legs = [_Leg.of(anatomy, kids, side) for side in ("l", "r")]
+    legs = [_Leg.of(anatomy, kids, rest, side) for side in ("l", "r")]
     passes = 2  # the second pins what the first left (soles weighted to the shin moved with the knee)
     attempt = 0
     while attempt < passes:
@@ -214,13 +239,14 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
             tracks = foot_tracks()
             heights = np.stack([t[0] for t in tracks])
         short = np.zeros(len(offset))
+        frames, targets = [], []
         for i, leg in enumerate(legs):
             slide = tracks[i][1] if pin_slide else np.zeros_like(tracks[i][1])
             pin = _corrections(masks[i], heights[i], slide, settings.blend_s * fps)
-            frames = np.flatnonzero(np.abs(pin).max(axis=1) > 1e-6)
-            if len(frames):
-                target = positions[frames, leg.ankle] + pin[frames]
-                short[frames] = np.maximum(short[frames], _two_bone(world, positions, rest, leg, target, frames))
+            frames.append(np.flatnonzero(np.abs(pin).max(axis=1) > 1e-6))
+            targets.append(positions[frames[i], leg.ankle] + pin[frames[i]])
+        for at, reached in zip(frames, _two_bone(world, positions, legs, targets, frames)):
+            short[at] = np.maximum(short[at], reached)
         attempt += 1
         if attempt == 1 and short.max() > 1e-4:  # a planted foot out of reach: lower the root there
             size = max(1, int(round(settings.blend_s * fps)))

@@ -115,23 +115,40 @@ def reorient(motion: Motion, rotation: np.ndarray, scale: float = 1.0) -> Motion
     )
 
 
-def take_frames(motion: Motion, idx: np.ndarray | slice) -> Motion:
-    """The motion at frames ``idx`` (indices or a slice); the frame time is kept."""
+def take_frames(motion: Motion, idx: np.ndarray | slice, joints: np.ndarray | None = None) -> Motion:
+    """The motion at frames ``idx`` (indices or a slice); the frame time is kept. With ``joints``
+    (sorted, each one's parent among them: a subtree's top part) only those joints, renumbered."""
+    if joints is None:
+        return dataclasses.replace(
+            motion,
+            rotations=motion.rotations[idx],
+            root_positions=motion.root_positions[idx],
+            translations={j: t[idx] for j, t in motion.translations.items()},
+        )
+    number = np.full(motion.num_joints, -1)
+    number[joints] = np.arange(len(joints))
+    rows = np.arange(motion.num_frames)[idx]
     return dataclasses.replace(
         motion,
-        rotations=motion.rotations[idx],
+        names=[motion.names[j] for j in joints],
+        parents=np.where(motion.parents[joints] >= 0, number[motion.parents[joints]], -1),
+        offsets=np.asarray(motion.offsets)[joints],
+        rotations=motion.rotations[rows[:, None], joints],
         root_positions=motion.root_positions[idx],
-        translations={j: t[idx] for j, t in motion.translations.items()},
+        end_sites={int(number[j]): e for j, e in motion.end_sites.items() if number[j] >= 0},
+        translations={int(number[j]): t[idx] for j, t in motion.translations.items() if number[j] >= 0},
     )
 
 
 def resample(
-    motion: Motion, fps: float | None, start: float | None = None, end: float | None = None, first: int = 0
+    motion: Motion, fps: float | None, start: float | None = None, end: float | None = None, first: int = 0,
+    joints: np.ndarray | None = None,
 ) -> tuple[Motion, np.ndarray, float]:
     """The motion from frame `first` on, cut to [start, end] s and sampled at `fps` (None: the
     source frames themselves; else local rotations by slerp, translations linearly). Returns the
     new motion, its times from 0 and where it starts (seconds after frame `first`). A range or
-    rate the clip cannot give is the caller's input: `InputRejected`."""
+    rate the clip cannot give is the caller's input: `InputRejected`. With `joints`, only those
+    (as `take_frames`): a retarget interpolates only the joints it reads."""
     frames = motion.num_frames - first
     if frames < 1:
         raise InputRejected("the clip has no frames left")
@@ -147,7 +164,7 @@ def resample(
     if fps is None:
         idx = np.arange(int(np.ceil(t0 / ft - 1e-9)), int(np.floor(t1 / ft + 1e-9)) + 1)
         idx = idx[idx < frames] if len(idx) else np.array([0])
-        return take_frames(motion, idx + first), idx * ft - idx[0] * ft, float(idx[0] * ft)
+        return take_frames(motion, idx + first, joints), idx * ft - idx[0] * ft, float(idx[0] * ft)
     if not (fps > 0 and np.isfinite(fps)):
         raise InputRejected(f"fps must be positive, got {fps}")
     count = int(np.floor((t1 - t0) * fps + 1e-6)) + 1
@@ -156,18 +173,19 @@ def resample(
     i0 = np.clip(np.floor(x + 1e-9).astype(np.int64), 0, frames - 1) + first
     i1 = np.minimum(i0 + 1, frames - 1 + first)
     f = np.clip(x - (i0 - first), 0.0, 1.0)[:, None]
-    if np.allclose(f, 0.0, atol=1e-6):
-        return take_frames(motion, i0), times, t0
+    if np.abs(f).max() <= 1e-6:
+        return take_frames(motion, i0, joints), times, t0
 
     def lerp(a: np.ndarray) -> np.ndarray:
         return a[i0] + (a[i1] - a[i0]) * f
 
+    at, after = take_frames(motion, i0, joints), take_frames(motion, i1, joints)
     out = dataclasses.replace(
-        motion,
+        at,
         frame_time=1.0 / fps,
-        rotations=quat.slerp(motion.rotations[i0], motion.rotations[i1], f),
+        rotations=quat.slerp(at.rotations, after.rotations, f),
         root_positions=lerp(motion.root_positions),
-        translations={j: lerp(t) for j, t in motion.translations.items()},
+        translations={j: t + (after.translations[j] - t) * f for j, t in at.translations.items()},
     )
     return out, times, t0
 

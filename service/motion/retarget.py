@@ -350,17 +350,20 @@ def retarget(
         raise InputRejected("end must not come before start")
     skipped = bool(options.skip_tpose and detect_tpose(motion, mapping.source))
     first = 1 if skipped else 0
-    clip, times, offset = resample(motion, options.fps, options.start, options.end, first=first)
     plan = _plan(mapping, target.parents, motion)
+    read = _source_joints(plan, mapping.source, motion.parents)
+    clip, times, offset = resample(motion, options.fps, options.start, options.end, first=first, joints=read)
+    number = np.full(motion.num_joints, -1)
+    number[read] = np.arange(len(read))
     parents = np.asarray(target.parents)
-    world = _world_rotations(clip, mapping, plan, parents)
+    world = _world_rotations(clip, number, mapping.source, plan, parents)
     count = len(parents)
     animated = plan.kind != _FOLLOW
 
     # Root: hips follow the scaled source hips.
     sole_y = None if target.sole_points is None else float(target.sole_points[:, 1].min())
     scale = hip_height(mapping.target, sole_y) / hip_height(mapping.source)
-    hips = scale * world_position(clip, mapping.source.hips)
+    hips = scale * world_position(clip, int(number[mapping.source.hips]))
     hips[:, [0, 2]] -= hips[0, [0, 2]]  # start over the rest spot
     if options.in_place:
         hips[:, [0, 2]] = 0.0
@@ -401,43 +404,51 @@ def retarget(
     )
 
 
-def _world_rotations(clip: Motion, mapping: Mapping, plan: _Plan, parents: np.ndarray) -> np.ndarray:
+def _source_joints(plan: _Plan, src: Anatomy, parents: np.ndarray) -> np.ndarray:
+    """The source joints the retarget reads (rotations, followed chains, the hips) and their
+    ancestors, sorted: fingers and the like are neither interpolated nor posed."""
+    read = {src.hips, *plan.source[plan.source >= 0].tolist()}
+    for role in set(plan.roles):
+        read.update(src.chains[role].joints)
+    return np.array(sorted({a for j in read for a in ancestors(parents, int(j))}), dtype=np.int64)
+
+
+def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: _Plan, parents: np.ndarray) -> np.ndarray:
     """World rotations [F, J, 4] of every target joint: the driven ones all at once (each depends
-    on the source only), then the followers from their nearest driven ancestor."""
+    on the source only), then the followers from their nearest driven ancestor. `clip` holds the
+    source joints read (`_source_joints`), `number` maps a source joint to its index there."""
     src_pos, src_rot = forward_kinematics(clip)
     frames, count = clip.num_frames, len(plan.kind)
-    src = mapping.source
     parts, at, taken = [], {}, 0  # every followed chain's posed points (and tip) side by side
     for role in sorted(set(plan.roles)):
         chain = src.chains[role]
         at[role] = taken
-        parts.append(src_pos[:, list(chain.joints)])
+        parts.append(src_pos[:, number[list(chain.joints)]])
         if chain.tip is not None:
-            last = chain.joints[-1]
-            parts.append((src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last]))[:, None])
+            last, j = chain.joints[-1], number[chain.joints[-1]]
+            parts.append((src_pos[:, j] + quat.rotate(src_rot[:, j], chain.tip - src.rest[last]))[:, None])
         taken += len(chain.joints) + (chain.tip is not None)
-    world = np.empty((frames, count, 4))
     driven = np.flatnonzero(plan.kind != _FOLLOW)
-    world[:, driven] = quat.multiply(src_rot[:, plan.source[driven]], plan.correction[driven])
+    slot = np.full(count, len(driven))  # per target joint, its nearest driven joint at or above (last: none)
+    slot[driven] = np.arange(len(driven))
+    for j in range(count):  # parents first
+        if plan.kind[j] == _FOLLOW and parents[j] >= 0:
+            slot[j] = slot[parents[j]]
+    world = np.empty((frames, len(driven) + 1, 4))  # the driven joints, then the identity
+    world[:, :-1] = quat.multiply(src_rot[:, number[plan.source[driven]]], plan.correction[driven])
+    world[:, -1] = quat.identity()
     if len(plan.chained):
         points = np.concatenate(parts, axis=1)
         start = np.array([at[r] for r in plan.roles])
         a0, b0, fa, fb = start + plan.a, start + plan.b, plan.fa[:, None], plan.fb[:, None]
         d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
-        current = quat.rotate(src_rot[:, plan.source[plan.chained]], plan.rest_dir)
+        current = quat.rotate(src_rot[:, number[plan.source[plan.chained]]], plan.rest_dir)
         degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
         if np.any(degenerate):
             d = np.where(degenerate, current, d)
-        world[:, plan.chained] = quat.multiply(quat.between(current, d), world[:, plan.chained])
-    anchor = np.full(count, -1)
-    for j in range(count):  # parents first: the nearest driven joint at or above j
-        anchor[j] = j if plan.kind[j] != _FOLLOW else (anchor[parents[j]] if parents[j] >= 0 else -1)
-    follow = np.flatnonzero(plan.kind == _FOLLOW)
-    free = follow[anchor[follow] < 0]
-    world[:, free] = quat.identity()
-    held = follow[anchor[follow] >= 0]
-    world[:, held] = world[:, anchor[held]]
-    return world
+        chained = slot[plan.chained]
+        world[:, chained] = quat.multiply(quat.between(current, d), world[:, chained])
+    return np.take(world, slot, axis=1)
 
 
 def _lowest_point(positions: np.ndarray, world: np.ndarray, target: TargetSkeleton, anatomy: Anatomy) -> float:
