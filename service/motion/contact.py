@@ -73,12 +73,18 @@ def _nearest(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _foot_tracks(soles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lowest height [F] and material slide [F, 3] (horizontal, from the previous frame) of one foot."""
-    lowest = np.argmin(soles[..., 1], axis=1)
-    frames = np.arange(len(soles))
-    height = soles[frames, lowest, 1]
-    slide = np.zeros((len(soles), 3))
-    slide[1:] = soles[frames[1:], lowest[1:]] - soles[frames[:-1], lowest[1:]]
+    """Lowest height [F] and material slide [F, 3] (horizontal, from the previous frame) of one
+    foot's skinned sole points [F, N, 3]."""
+    return _plane_tracks(soles.transpose(0, 2, 1))
+
+
+def _plane_tracks(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_foot_tracks` of sole points given as planes [F, 3, N] (x, y, z rows, as skinned)."""
+    lowest = np.argmin(planes[:, 1], axis=1)
+    frames = np.arange(len(planes))
+    height = planes[frames, 1, lowest]
+    slide = np.zeros((len(planes), 3))
+    slide[1:] = planes[frames[1:], :, lowest[1:]] - planes[frames[:-1], :, lowest[1:]]
     slide[:, 1] = 0.0
     return height, slide
 
@@ -215,8 +221,8 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
         sides.append((used, blend_of(sole_points[side_of == sign], sole_weights[side_of == sign], rest, used)))
 
     def foot_tracks() -> list[tuple[np.ndarray, np.ndarray]]:
-        return [_foot_tracks((skin_matrices(world, positions, used) @ blend).reshape(len(world), 3, -1)
-                             .transpose(0, 2, 1)) for used, blend in sides]
+        return [_plane_tracks((skin_matrices(world, positions, used) @ blend).reshape(len(world), 3, -1))
+                for used, blend in sides]
 
     tracks = foot_tracks()
     heights = np.stack([t[0] for t in tracks])

@@ -139,14 +139,14 @@ def _arm_positions(motion: Motion, anatomy: Anatomy) -> np.ndarray:
     and their ancestors only (forward kinematics along those paths)."""
     arms = [j for s in ("l", "r") for r in ("upperarm", "forearm") for j in anatomy.chains[f"{r}_{s}"].joints]
     needed = sorted({a for j in arms for a in ancestors(motion.parents, j)})
-    rot, pos = motion.rotations[:2], np.zeros((2, motion.num_joints, 3))
-    world = np.zeros((2, motion.num_joints, 4))
-    pos[:, 0], world[:, 0] = motion.root_positions[:2], rot[:, 0]
-    for j in needed[1:]:  # parents first
+    local = quat.to_matrix(motion.rotations[:2, needed])  # [2, n, 3, 3]: 3 x 3 products cost little on 2 frames
+    pos, world = np.zeros((2, motion.num_joints, 3)), np.zeros((2, motion.num_joints, 3, 3))
+    pos[:, 0], world[:, 0] = motion.root_positions[:2], local[:, 0]
+    for i, j in enumerate(needed[1:], 1):  # parents first
         p = motion.parents[j]
-        bone = motion.translations[j][:2] if j in motion.translations else motion.offsets[j]
-        pos[:, j] = pos[:, p] + quat.rotate(world[:, p], bone)
-        world[:, j] = quat.multiply(world[:, p], rot[:, j])
+        bone = motion.translations[j][:2] if j in motion.translations else np.broadcast_to(motion.offsets[j], (2, 3))
+        pos[:, j] = pos[:, p] + np.matmul(world[:, p], bone[..., None])[..., 0]
+        world[:, j] = np.matmul(world[:, p], local[:, i])
     return pos
 
 
@@ -263,16 +263,13 @@ def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.nd
     Without a clear axis on either side the shortest-arc propagation is kept. The source limbs
     are analysed all at once (`_source_hinges`).
     """
-    limbs, bends = [], []
-    for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in (("upperarm", "forearm"),
-                                                                                  ("thigh", "shin"))):
-        t_up, t_low = tgt.chains[upper].points(tgt.rest), tgt.chains[lower].points(tgt.rest)
-        bend = np.cross(quat.unit(t_up[-1] - t_up[0]), quat.unit(t_low[-1] - t_low[0]))
-        if np.linalg.norm(bend) >= _MIN_REST_BEND:
-            limbs.append((upper, lower))
-            bends.append(quat.unit(bend))
-    found = _source_hinges(motion, src, limbs)
-    return {upper: (bend, found[upper]) for (upper, _), bend in zip(limbs, bends) if upper in found}
+    limbs = [(f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in (("upperarm", "forearm"), ("thigh", "shin"))]
+    bones = [[tgt.chains[r].points(tgt.rest)[[0, -1]] for r in limb] for limb in limbs]
+    up, low = (quat.unit(np.array([b[k][1] - b[k][0] for b in bones])) for k in (0, 1))
+    bend = np.cross(up, low)
+    bent = np.linalg.norm(bend, axis=1) >= _MIN_REST_BEND
+    found = _source_hinges(motion, src, [limb for limb, b in zip(limbs, bent) if b])
+    return {upper: (quat.unit(bend[i]), found[upper]) for i, (upper, _) in enumerate(limbs) if upper in found}
 
 
 def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -> dict[str, np.ndarray]:
@@ -293,7 +290,7 @@ def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -
         up, low = src.chains[upper].points(src.rest), src.chains[lower].points(src.rest)
         uppers.append(upper)
         turns.append(q)
-        dirs.append((quat.unit(up[-1] - up[0]), quat.unit(low[-1] - low[0])))
+        dirs.append((up[-1] - up[0], low[-1] - low[0]))
     if not uppers:
         return {}
     q = np.stack(turns)  # [L, n, 4]
@@ -304,7 +301,7 @@ def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -
     values, vectors = np.linalg.eigh(np.matmul(axis_angle.transpose(0, 2, 1), axis_angle))
     axis = vectors[..., -1]  # [L, 3]
     # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
-    up_dir, low_dir = (np.array([d[k] for d in dirs]) for k in (0, 1))
+    up_dir, low_dir = (quat.unit(np.array([d[k] for d in dirs])) for k in (0, 1))
     posed = quat.rotate(q, low_dir[:, None])
     flex = np.einsum("lni,li->ln", np.cross(up_dir[:, None], posed), axis)
     sign = np.where(np.sum(flex * angle, axis=1) >= 0, 1.0, -1.0)
@@ -419,15 +416,14 @@ def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: _Plan
     source joints read (`_source_joints`), `number` maps a source joint to its index there."""
     src_pos, src_rot = forward_kinematics(clip)
     frames, count = clip.num_frames, len(plan.kind)
-    parts, at, taken = [], {}, 0  # every followed chain's posed points (and tip) side by side
+    at, columns, tips = {}, [], []  # every followed chain's posed points (and tip) side by side
     for role in sorted(set(plan.roles)):
         chain = src.chains[role]
-        at[role] = taken
-        parts.append(src_pos[:, number[list(chain.joints)]])
-        if chain.tip is not None:
-            last, j = chain.joints[-1], number[chain.joints[-1]]
-            parts.append((src_pos[:, j] + quat.rotate(src_rot[:, j], chain.tip - src.rest[last]))[:, None])
-        taken += len(chain.joints) + (chain.tip is not None)
+        at[role] = len(columns)
+        columns.extend(number[list(chain.joints)])
+        if chain.tip is not None:  # the tip: a column of its own, filled in below
+            tips.append((len(columns), chain.joints[-1], chain.tip - src.rest[chain.joints[-1]]))
+            columns.append(number[chain.joints[-1]])
     driven = np.flatnonzero(plan.kind != _FOLLOW)
     slot = np.full(count, len(driven))  # per target joint, its nearest driven joint at or above (last: none)
     slot[driven] = np.arange(len(driven))
@@ -438,7 +434,10 @@ def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: _Plan
     world[:, :-1] = quat.multiply(src_rot[:, number[plan.source[driven]]], plan.correction[driven])
     world[:, -1] = quat.identity()
     if len(plan.chained):
-        points = np.concatenate(parts, axis=1)
+        points = src_pos[:, columns]
+        if tips:
+            tip_at, last, offset = (np.array(x) for x in zip(*tips))
+            points[:, tip_at] += quat.rotate(src_rot[:, number[last]], offset)
         start = np.array([at[r] for r in plan.roles])
         a0, b0, fa, fb = start + plan.a, start + plan.b, plan.fa[:, None], plan.fb[:, None]
         d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
