@@ -48,10 +48,12 @@ class ContactSettings:
 
 @dataclass
 class Contacts:
-    """What `apply_contact` did: contact masks [2, F] (left, right), the root height offset [F] (m)."""
+    """What `apply_contact` did: contact masks [2, F] (left, right), the root height offset [F] (m)
+    after the whole clip was lifted by `lift` (m)."""
 
     mask: np.ndarray
     root_offset: np.ndarray
+    lift: float
 
 
 def _hysteresis(on: np.ndarray, off: np.ndarray) -> np.ndarray:
@@ -207,7 +209,9 @@ def _bend_and_swing(world: np.ndarray, positions: np.ndarray, sub: tuple, sizes:
 def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np.ndarray, rest: np.ndarray,
                   parents: np.ndarray, anatomy: Anatomy, sole_points: np.ndarray, sole_weights: np.ndarray,
                   fps: float, settings: ContactSettings = ContactSettings(), pin_slide: bool = True) -> Contacts:
-    """Contacts, root heights and leg IK on a retargeted clip, in place (see module doc).
+    """Contacts, root heights and leg IK on a retargeted clip, in place (see module doc), after
+    lifting the whole clip so that its lowest sole point touches y = 0 (`Contacts.lift`; the
+    soles skinned for the contacts give it, so `retarget` does not skin them once more for it).
 
     `world` [F, J, 4] and `positions` [F, J, 3] are the rig's world rotations and joint heads,
     `root_translation` [F, 3] the root joint's translation, `rest` [J, 3] the bind pose. Without
@@ -225,7 +229,10 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
                 for used, blend in sides]
 
     tracks = foot_tracks()
-    heights = np.stack([t[0] for t in tracks])
+    lift = -float(min(t[0].min() for t in tracks))  # first the clip's lowest sole point onto the floor
+    positions[..., 1] += lift
+    root_translation[:, 1] += lift
+    heights = np.stack([t[0] for t in tracks]) + lift
     speeds = np.stack([np.linalg.norm(t[1], axis=1) * fps for t in tracks])
     window = max(3, int(round(settings.floor_window_s * fps)) | 1)
     floor = percentile_filter(heights.min(axis=0), settings.floor_percentile, size=window, mode="nearest")
@@ -261,7 +268,7 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
             root_translation[:, 1] -= drop
             offset -= drop
             passes = 3
-    return Contacts(mask=masks, root_offset=offset)
+    return Contacts(mask=masks, root_offset=offset, lift=lift)
 
 
 def footing(feet: list[np.ndarray], masks: np.ndarray) -> dict[str, float]:

@@ -39,6 +39,7 @@ skipped first.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -176,7 +177,8 @@ def _frames(left: np.ndarray, up: np.ndarray) -> np.ndarray:
     x = left / np.sqrt(np.einsum("ni,ni->n", left, left))[:, None]
     y = up - np.einsum("ni,ni->n", up, x)[:, None] * x
     y = y / np.sqrt(np.einsum("ni,ni->n", y, y))[:, None]
-    return np.stack([x, y, np.cross(x, y)], axis=2)
+    z = x[:, [1, 2, 0]] * y[:, [2, 0, 1]] - x[:, [2, 0, 1]] * y[:, [1, 2, 0]]  # x cross y (np.cross is slow on few)
+    return np.stack([x, y, z], axis=2)
 
 
 def _hub_frames(anatomy: Anatomy) -> np.ndarray:
@@ -200,7 +202,7 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> _Plan
     count = len(parents)
     kind = np.full(count, _FOLLOW)
     source = np.full(count, -1)
-    hubs = np.array([tgt.hips, tgt.chest])
+    hubs = [tgt.hips, tgt.chest]
     rows = {}  # chain joint: (role, u_j unnormalised, a, b); a later chain's claim wins
     for role in CHAIN_ROLES:
         s_pts, s_arc = src.chains[role].points(src.rest), src.arc(role)
@@ -209,7 +211,7 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> _Plan
                 continue
             source[j] = s
             rows.pop(j, None)
-            if np.isnan(lo):  # rotation only: no source bone direction to follow
+            if math.isnan(lo):  # rotation only: no source bone direction to follow
                 kind[j] = _ROTATE
                 continue
             a, b = segment_at(s_arc, lo), segment_at(s_arc, hi)
@@ -227,7 +229,9 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> _Plan
     # Chain joints: bone v_j (rest, to the next chain point) onto u_j; upper arms and thighs with
     # a known hinge on both sides: bone onto bone and elbow (knee) hinge onto hinge.
     chained = np.array(list(rows), dtype=np.int64)
-    bone = np.array([_bone_end(tgt, r, j) for j, r in zip(chained, roles)]).reshape(-1, 3) - tgt.rest[chained]
+    ends_of = {r: tgt.chains[r].points(tgt.rest) for r in set(roles)}  # a bone ends at the next chain point
+    bone = np.array([ends_of[r][tgt.chains[r].owners.index(j) + 1] for j, r in zip(chained, roles)]).reshape(-1, 3)
+    bone -= tgt.rest[chained]
     hinges = _hinges(motion, src, tgt)
     hinged = [i for i, r in enumerate(roles) if r in hinges and abs(quat.unit(bone[i]) @ hinges[r][0]) < 0.9]
     if hinged:
@@ -310,12 +314,6 @@ def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -
     return {u: axis[i] * sign[i] for i, u in enumerate(uppers) if clear[i]}
 
 
-def _bone_end(anatomy: Anatomy, role: str, joint: int) -> np.ndarray:
-    """Rest end point of a chain joint's bone: the next point of its chain."""
-    chain = anatomy.chains[role]
-    return chain.points(anatomy.rest)[chain.owners.index(joint) + 1]
-
-
 # --------------------------------------------------------------------------- heights
 
 
@@ -371,13 +369,15 @@ def retarget(
 
     positions = joint_positions(parents, levels(parents), root_translation, world, rest - rest[np.maximum(parents, 0)])
 
-    lift = -_lowest_point(positions, world, target, mapping.target)
-    root_translation[:, 1] += lift
-    positions[..., 1] += lift
     contacts, fps = None, 1.0 / float(times[1] - times[0]) if len(times) > 1 else 30.0
-    if options.contact and target.sole_points is not None and len(times) > 1:
-        contacts = apply_contact(world, positions, root_translation, rest, parents, mapping.target,
-                                 target.sole_points, target.sole_weights, fps, pin_slide=not options.in_place).mask
+    if options.contact and target.sole_points is not None and len(times) > 1:  # it lifts the clip first
+        found = apply_contact(world, positions, root_translation, rest, parents, mapping.target,
+                              target.sole_points, target.sole_weights, fps, pin_slide=not options.in_place)
+        contacts, lift = found.mask, found.lift
+    else:
+        lift = -_lowest_point(positions, world, target, mapping.target)
+        root_translation[:, 1] += lift
+        positions[..., 1] += lift
     if options.penetration and target.solids:
         limit_penetration(world, positions, rest, parents, mapping.target, list(target.arms), list(target.solids), fps)
     local = np.empty_like(world)
