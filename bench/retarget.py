@@ -3,7 +3,7 @@
 `run(model_path, mocap_dir)` is called by `bench/run.py` (section `retarget`); on its own:
 `python -m bench.retarget [--model DIR] [--mocap DIR]`. For both CMU clips onto bodies 152/48,
 190/88 and 170/115 (cm/kg, solved by the model): output frames per second on one core at 30 fps
-(best of `repeats`). The issue's figure is the retarget itself: `retarget(motion, mapping, target,
+(best of `repeats`, CPU time). The issue's figure is the retarget itself: `retarget(motion, mapping, target,
 options)` on a parsed clip, its skeleton match and the rig placed on the body, exactly the call an
 animation job makes (`service.assembly.animate`: contact "auto" is `RetargetOptions()`, the
 default here), with nothing constrained, contact and leg IK on, and contact plus the arms kept out
@@ -32,11 +32,13 @@ RIG = "game_engine"
 
 
 def _best(fn, repeats: int) -> tuple[float, object]:
+    """Best of `repeats` CPU times of this process (one thread): on the shared machine, wall time
+    also counts the other tenants' work (steal), which CPU time does not."""
     best, out = np.inf, None
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, time.process_time() - start)
     return best, out
 
 
@@ -133,7 +135,7 @@ def run(model_path: str, mocap_dir: str | Path, repeats: int = 5) -> dict:
 
     model = BodyModel.load(model_path)
     bodies = {name: model.decode(model.solve({"height": h, "weight": w}).weights) for name, (h, w) in BODIES.items()}
-    results: dict = {"rig": RIG, "fps": 30.0, "note": "one core; timings on a shared machine are noisy"}
+    results: dict = {"rig": RIG, "fps": 30.0, "note": "one core, CPU time; timings on a shared machine are noisy"}
     with threadpool_limits(1):
         for clip in CLIPS:
             path = Path(mocap_dir) / f"{clip}.bvh"

@@ -195,8 +195,8 @@ def _lerp_point(points: np.ndarray, at: tuple[int, float]) -> np.ndarray:
 
 
 def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> _Plan:
-    """The plan of the module doc. The rest corrections are propagated down the target tree one
-    level at a time (all joints of a level at once: this runs on every retarget)."""
+    """The plan of the module doc (this runs on every retarget: the corrections of all joints at
+    the same depth are computed at once)."""
     src, tgt = mapping.source, mapping.target
     parents = np.asarray(target_parents)
     count = len(parents)
@@ -243,17 +243,24 @@ def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> _Plan
     free = np.ones(len(chained), dtype=bool)
     free[hinged] = False
     along[chained[free]] = np.flatnonzero(free)
-    for level in [np.array([0]), *levels(parents)]:
-        level = level[~fixed[level]]
-        if not len(level):
-            continue
-        parent_c = np.where((parents[level] < 0)[:, None], quat.identity(), correction[np.maximum(parents[level], 0)])
-        correction[level] = parent_c
-        row = along[level]
-        on = row >= 0
-        if on.any():
-            arc = quat.between(quat.rotate(parent_c[on], bone[row[on]]), rest_dir[row[on]])  # between() normalises
-            correction[level[on]] = quat.multiply(arc, parent_c[on])
+    # Joints other than chains and hubs copy their parent's correction, so a free chain joint's
+    # comes from its nearest chain or hub ancestor (`anchor`): computed in rounds of depth along
+    # those (a handful), then copied down to the rest.
+    carries = (kind == _CHAIN) | (kind == _HUB)
+    anchor, depth = np.full(count, -1), np.zeros(count, dtype=np.int64)
+    for j in range(count):  # parents first
+        p = int(parents[j])
+        anchor[j] = -1 if p < 0 else (p if carries[p] else anchor[p])
+        if along[j] >= 0:
+            depth[j] = 1 + (depth[anchor[j]] if anchor[j] >= 0 else 0)
+    for d in range(1, int(depth.max(initial=0)) + 1):
+        joints = np.flatnonzero(depth == d)
+        parent_c = np.where((anchor[joints] < 0)[:, None], quat.identity(), correction[anchor[joints]])
+        row = along[joints]
+        arc = quat.between(quat.rotate(parent_c, bone[row]), rest_dir[row])  # between() normalises
+        correction[joints] = quat.multiply(arc, parent_c)
+    copied = np.flatnonzero(~carries)
+    correction[copied] = np.where((anchor[copied] < 0)[:, None], quat.identity(), correction[anchor[copied]])
     return _Plan(kind, source, correction, chained, roles, rest_dir, ends[:, 0].astype(np.int64), ends[:, 1],
                  ends[:, 2].astype(np.int64), ends[:, 3])
 
@@ -299,15 +306,15 @@ def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -
         return {}
     q = np.stack(turns)  # [L, n, 4]
     q = np.where(q[..., 3:4] < 0, -q, q)
-    sin = np.linalg.norm(q[..., :3], axis=-1)
+    sin = np.sqrt(np.einsum("lni,lni->ln", q[..., :3], q[..., :3]))
     angle = 2.0 * np.arctan2(sin, q[..., 3])
     axis_angle = q[..., :3] / np.maximum(sin, 1e-12)[..., None] * angle[..., None]
     values, vectors = np.linalg.eigh(np.matmul(axis_angle.transpose(0, 2, 1), axis_angle))
     axis = vectors[..., -1]  # [L, 3]
     # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
     up_dir, low_dir = (quat.unit(np.array([d[k] for d in dirs])) for k in (0, 1))
-    posed = quat.rotate(q, low_dir[:, None])
-    flex = np.einsum("lni,li->ln", np.cross(up_dir[:, None], posed), axis)
+    # (up x posed lower) . axis, as posed lower . (axis x up): one small cross product per limb
+    flex = np.einsum("lni,li->ln", quat.rotate(q, low_dir[:, None]), np.cross(axis, up_dir))
     sign = np.where(np.sum(flex * angle, axis=1) >= 0, 1.0, -1.0)
     clear = ((angle.max(axis=1) >= np.radians(_MIN_SOURCE_BEND_DEG)) & (values[:, -1] > 0)
              & (values[:, -2] <= _MAX_HINGE_SPREAD * values[:, -1]))
