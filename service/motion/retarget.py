@@ -31,6 +31,8 @@ kept on the floor frame by frame: contacts detected, the root height set from th
 planted feet pinned by two-bone leg IK (`service.motion.contact`); with `penetration` the upper
 arms are abducted where the arms would enter the torso or thighs (`service.motion.penetration`).
 
+The corrections, chain fractions and hinges are planned by `service.motion.plan`.
+
 Time. The source is cut to `[start, end]` seconds and resampled (`ops.resample`: local rotations
 by slerp, root by linear interpolation) to `fps` *before* retargeting, so only the output frames
 are computed. A CMU-style calibration first frame (arms horizontal and far from frame 1) is
@@ -39,18 +41,18 @@ skipped first.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from service.errors import InputRejected
 from service.geometry import quat
-from service.motion.anatomy import CHAIN_ROLES, Anatomy
+from service.motion.anatomy import Anatomy
 from service.motion.contact import apply_contact
 from service.motion.penetration import limit_penetration
-from service.motion.match import Mapping, chain_correspondence, segment_at
-from service.motion.ops import joint_positions, forward_kinematics, resample, world_position
+from service.motion.match import Mapping
+from service.motion.ops import forward_kinematics, joint_positions, resample, world_position
+from service.motion.plan import FOLLOW, Plan, make_plan
 from service.motion.skeleton import Motion, ancestors, levels
 
 __all__ = ["TargetSkeleton", "RetargetOptions", "Retargeted", "retarget", "detect_tpose", "hip_height"]
@@ -59,13 +61,6 @@ __all__ = ["TargetSkeleton", "RetargetOptions", "Retargeted", "retarget", "detec
 _HORIZONTAL = np.sin(np.radians(20.0))
 # ... and some arm bone turned by more than this between frame 0 and frame 1.
 _TPOSE_JUMP_DEG = 25.0
-_FOLLOW, _HUB, _CHAIN, _ROTATE = 0, 1, 2, 3
-# Elbow / knee hinge alignment: the target's rest bend must exceed this (sine), the source's
-# joint must bend past this in the clip with its rotation axes this concentrated (eigenvalue ratio).
-_MIN_REST_BEND = np.sin(np.radians(4.0))
-_MIN_SOURCE_BEND_DEG = 30.0
-_MAX_HINGE_SPREAD = 0.1
-_HINGE_SAMPLES = 1000
 
 
 @dataclass(frozen=True)
@@ -151,176 +146,6 @@ def _arm_positions(motion: Motion, anatomy: Anatomy) -> np.ndarray:
     return pos
 
 
-# --------------------------------------------------------------------------- plan
-
-
-@dataclass(frozen=True)
-class _Plan:
-    """What drives each target joint [J]: its kind, S_ref source joint (-1: none) and C_j; for
-    the joints following a source bone (`chained` [C]), that bone's rest direction u_j [C, 3], its
-    chain, and the source chain segments and fractions at its start (`a`) and end (`b`)."""
-
-    kind: np.ndarray
-    source: np.ndarray
-    correction: np.ndarray
-    chained: np.ndarray
-    roles: list[str]
-    rest_dir: np.ndarray
-    a: np.ndarray  # [C] segment index
-    fa: np.ndarray  # [C] fraction along it
-    b: np.ndarray
-    fb: np.ndarray
-
-
-def _frames(left: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Orthonormal columns (left, up, forward) [n, 3, 3] from left and rough up vectors [n, 3]."""
-    x = left / np.sqrt(np.einsum("ni,ni->n", left, left))[:, None]
-    y = up - np.einsum("ni,ni->n", up, x)[:, None] * x
-    y = y / np.sqrt(np.einsum("ni,ni->n", y, y))[:, None]
-    z = x[:, [1, 2, 0]] * y[:, [2, 0, 1]] - x[:, [2, 0, 1]] * y[:, [1, 2, 0]]  # x cross y (np.cross is slow on few)
-    return np.stack([x, y, z], axis=2)
-
-
-def _hub_frames(anatomy: Anatomy) -> np.ndarray:
-    """Frames [2, 3, 3] of the hips and the chest (`_frames`)."""
-    rest, ch = anatomy.rest, anatomy.chains
-    first = lambda role: rest[ch[role].joints[0]]  # noqa: E731
-    return _frames(np.stack([first("thigh_l") - first("thigh_r"), first("upperarm_l") - first("upperarm_r")]),
-                   np.stack([rest[anatomy.chest] - rest[anatomy.hips], rest[anatomy.head] - rest[anatomy.chest]]))
-
-
-def _lerp_point(points: np.ndarray, at: tuple[int, float]) -> np.ndarray:
-    k, f = at
-    return points[..., k, :] * (1.0 - f) + points[..., k + 1, :] * f
-
-
-def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> _Plan:
-    """The plan of the module doc (this runs on every retarget: the corrections of all joints at
-    the same depth are computed at once)."""
-    src, tgt = mapping.source, mapping.target
-    parents = np.asarray(target_parents)
-    count = len(parents)
-    kind = np.full(count, _FOLLOW)
-    source = np.full(count, -1)
-    hubs = [tgt.hips, tgt.chest]
-    rows = {}  # chain joint: (role, u_j unnormalised, a, b); a later chain's claim wins
-    for role in CHAIN_ROLES:
-        s_pts, s_arc = src.chains[role].points(src.rest), src.arc(role)
-        for j, s, lo, hi in chain_correspondence(src, tgt, role):
-            if j in hubs or s is None:
-                continue
-            source[j] = s
-            rows.pop(j, None)
-            if math.isnan(lo):  # rotation only: no source bone direction to follow
-                kind[j] = _ROTATE
-                continue
-            a, b = segment_at(s_arc, lo), segment_at(s_arc, hi)
-            kind[j] = _CHAIN
-            rows[j] = (role, _lerp_point(s_pts, b) - _lerp_point(s_pts, a), (*a, *b))
-    kind[hubs], source[hubs] = _HUB, [src.hips, src.chest]
-    roles = [r[0] for r in rows.values()]
-    rest_dir, ends = np.array([r[1] for r in rows.values()]).reshape(-1, 3), [r[2] for r in rows.values()]
-    rest_dir = rest_dir / np.linalg.norm(rest_dir, axis=1)[:, None]
-    ends = np.array(ends, dtype=float).reshape(-1, 4)
-    correction = np.empty((count, 4))
-    fixed = np.zeros(count, dtype=bool)  # corrections that do not come from the parent's
-    correction[hubs] = quat.from_matrix(_hub_frames(src) @ _hub_frames(tgt).transpose(0, 2, 1))
-    fixed[hubs] = True
-    # Chain joints: bone v_j (rest, to the next chain point) onto u_j; upper arms and thighs with
-    # a known hinge on both sides: bone onto bone and elbow (knee) hinge onto hinge.
-    chained = np.array(list(rows), dtype=np.int64)
-    ends_of = {r: tgt.chains[r].points(tgt.rest) for r in set(roles)}  # a bone ends at the next chain point
-    bone = np.array([ends_of[r][tgt.chains[r].owners.index(j) + 1] for j, r in zip(chained, roles)]).reshape(-1, 3)
-    bone -= tgt.rest[chained]
-    hinges = _hinges(motion, src, tgt)
-    hinged = [i for i, r in enumerate(roles) if r in hinges and abs(quat.unit(bone[i]) @ hinges[r][0]) < 0.9]
-    if hinged:
-        t_hinge, s_hinge = (np.array([hinges[roles[i]][k] for i in hinged]) for k in (0, 1))
-        target_frame, source_frame = _frames(t_hinge, bone[hinged]), _frames(s_hinge, rest_dir[hinged])
-        correction[chained[hinged]] = quat.from_matrix(source_frame @ target_frame.transpose(0, 2, 1))
-        fixed[chained[hinged]] = True
-    along = np.full(count, -1)  # row in `chained` of each chain joint whose correction comes from its parent's
-    free = np.ones(len(chained), dtype=bool)
-    free[hinged] = False
-    along[chained[free]] = np.flatnonzero(free)
-    # Joints other than chains and hubs copy their parent's correction, so a free chain joint's
-    # comes from its nearest chain or hub ancestor (`anchor`): computed in rounds of depth along
-    # those (a handful), then copied down to the rest.
-    carries = (kind == _CHAIN) | (kind == _HUB)
-    anchor, depth = np.full(count, -1), np.zeros(count, dtype=np.int64)
-    for j in range(count):  # parents first
-        p = int(parents[j])
-        anchor[j] = -1 if p < 0 else (p if carries[p] else anchor[p])
-        if along[j] >= 0:
-            depth[j] = 1 + (depth[anchor[j]] if anchor[j] >= 0 else 0)
-    for d in range(1, int(depth.max(initial=0)) + 1):
-        joints = np.flatnonzero(depth == d)
-        parent_c = np.where((anchor[joints] < 0)[:, None], quat.identity(), correction[anchor[joints]])
-        row = along[joints]
-        arc = quat.between(quat.rotate(parent_c, bone[row]), rest_dir[row])  # between() normalises
-        correction[joints] = quat.multiply(arc, parent_c)
-    copied = np.flatnonzero(~carries)
-    correction[copied] = np.where((anchor[copied] < 0)[:, None], quat.identity(), correction[anchor[copied]])
-    return _Plan(kind, source, correction, chained, roles, rest_dir, ends[:, 0].astype(np.int64), ends[:, 1],
-                 ends[:, 2].astype(np.int64), ends[:, 3])
-
-
-def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{upper role: (target hinge, source hinge)} for elbows and knees whose axis is known in both.
-
-    Target: the rest bend (MakeHuman's A-pose bends elbows ~40 deg, knees ~8 deg), oriented so
-    flexion is a positive turn. Source: the principal axis of the elbow's (knee's) rotation over
-    the clip, expressed in the upper bone's rest frame (= world rest frame), flexion positive.
-    Without a clear axis on either side the shortest-arc propagation is kept. The source limbs
-    are analysed all at once (`_source_hinges`).
-    """
-    limbs = [(f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in (("upperarm", "forearm"), ("thigh", "shin"))]
-    bones = [[tgt.chains[r].points(tgt.rest)[[0, -1]] for r in limb] for limb in limbs]
-    up, low = (quat.unit(np.array([b[k][1] - b[k][0] for b in bones])) for k in (0, 1))
-    bend = np.cross(up, low)
-    bent = np.linalg.norm(bend, axis=1) >= _MIN_REST_BEND
-    found = _source_hinges(motion, src, [limb for limb, b in zip(limbs, bent) if b])
-    return {upper: (quat.unit(bend[i]), found[upper]) for i, (upper, _) in enumerate(limbs) if upper in found}
-
-
-def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -> dict[str, np.ndarray]:
-    """{upper role: the source hinge axis} of the limbs (upper, lower) where the clip shows one."""
-    step = max(1, motion.num_frames // _HINGE_SAMPLES)
-    uppers, turns, dirs = [], [], []
-    for upper, lower in limbs:
-        if not src.chains[upper].owners or not src.chains[lower].owners:
-            continue
-        top, joint = src.chains[upper].owners[-1], src.chains[lower].owners[0]
-        above = ancestors(motion.parents, joint)
-        if top not in above[1:]:
-            continue
-        below = above[: above.index(top)][::-1]  # from the child of `top` down to the elbow (knee)
-        q = motion.rotations[::step, below[0]]
-        for j in below[1:]:
-            q = quat.multiply(q, motion.rotations[::step, j])
-        up, low = src.chains[upper].points(src.rest), src.chains[lower].points(src.rest)
-        uppers.append(upper)
-        turns.append(q)
-        dirs.append((up[-1] - up[0], low[-1] - low[0]))
-    if not uppers:
-        return {}
-    q = np.stack(turns)  # [L, n, 4]
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    sin = np.sqrt(np.einsum("lni,lni->ln", q[..., :3], q[..., :3]))
-    angle = 2.0 * np.arctan2(sin, q[..., 3])
-    axis_angle = q[..., :3] / np.maximum(sin, 1e-12)[..., None] * angle[..., None]
-    values, vectors = np.linalg.eigh(np.matmul(axis_angle.transpose(0, 2, 1), axis_angle))
-    axis = vectors[..., -1]  # [L, 3]
-    # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
-    up_dir, low_dir = (quat.unit(np.array([d[k] for d in dirs])) for k in (0, 1))
-    # (up x posed lower) . axis, as posed lower . (axis x up): one small cross product per limb
-    flex = np.einsum("lni,li->ln", quat.rotate(q, low_dir[:, None]), np.cross(axis, up_dir))
-    sign = np.where(np.sum(flex * angle, axis=1) >= 0, 1.0, -1.0)
-    clear = ((angle.max(axis=1) >= np.radians(_MIN_SOURCE_BEND_DEG)) & (values[:, -1] > 0)
-             & (values[:, -2] <= _MAX_HINGE_SPREAD * values[:, -1]))
-    return {u: axis[i] * sign[i] for i, u in enumerate(uppers) if clear[i]}
-
-
 # --------------------------------------------------------------------------- heights
 
 
@@ -352,7 +177,7 @@ def retarget(
         raise InputRejected("end must not come before start")
     skipped = bool(options.skip_tpose and detect_tpose(motion, mapping.source))
     first = 1 if skipped else 0
-    plan = _plan(mapping, target.parents, motion)
+    plan = make_plan(mapping, target.parents, motion)
     read = _source_joints(plan, mapping.source, motion.parents)
     clip, times, offset = resample(motion, options.fps, options.start, options.end, first=first, joints=read)
     number = np.full(motion.num_joints, -1)
@@ -360,7 +185,7 @@ def retarget(
     parents = np.asarray(target.parents)
     world = _world_rotations(clip, number, mapping.source, plan, parents)
     count = len(parents)
-    animated = plan.kind != _FOLLOW
+    animated = plan.kind != FOLLOW
 
     # Root: hips follow the scaled source hips.
     sole_y = None if target.sole_points is None else float(target.sole_points[:, 1].min())
@@ -408,7 +233,7 @@ def retarget(
     )
 
 
-def _source_joints(plan: _Plan, src: Anatomy, parents: np.ndarray) -> np.ndarray:
+def _source_joints(plan: Plan, src: Anatomy, parents: np.ndarray) -> np.ndarray:
     """The source joints the retarget reads (rotations, followed chains, the hips) and their
     ancestors, sorted: fingers and the like are neither interpolated nor posed."""
     read = {src.hips, *plan.source[plan.source >= 0].tolist()}
@@ -417,7 +242,7 @@ def _source_joints(plan: _Plan, src: Anatomy, parents: np.ndarray) -> np.ndarray
     return np.array(sorted({a for j in read for a in ancestors(parents, int(j))}), dtype=np.int64)
 
 
-def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: _Plan, parents: np.ndarray) -> np.ndarray:
+def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: Plan, parents: np.ndarray) -> np.ndarray:
     """World rotations [F, J, 4] of every target joint: the driven ones all at once (each depends
     on the source only), then the followers from their nearest driven ancestor. `clip` holds the
     source joints read (`_source_joints`), `number` maps a source joint to its index there."""
@@ -431,11 +256,11 @@ def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: _Plan
         if chain.tip is not None:  # the tip: a column of its own, filled in below
             tips.append((len(columns), chain.joints[-1], chain.tip - src.rest[chain.joints[-1]]))
             columns.append(number[chain.joints[-1]])
-    driven = np.flatnonzero(plan.kind != _FOLLOW)
+    driven = np.flatnonzero(plan.kind != FOLLOW)
     slot = np.full(count, len(driven))  # per target joint, its nearest driven joint at or above (last: none)
     slot[driven] = np.arange(len(driven))
     for j in range(count):  # parents first
-        if plan.kind[j] == _FOLLOW and parents[j] >= 0:
+        if plan.kind[j] == FOLLOW and parents[j] >= 0:
             slot[j] = slot[parents[j]]
     world = np.empty((frames, len(driven) + 1, 4))  # the driven joints, then the identity
     world[:, :-1] = quat.multiply(src_rot[:, number[plan.source[driven]]], plan.correction[driven])
