@@ -101,9 +101,7 @@ def make_plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> P
     rest_dir = rest_dir / np.linalg.norm(rest_dir, axis=1)[:, None]
     ends = np.array(ends, dtype=float).reshape(-1, 4)
     correction = np.empty((count, 4))
-    fixed = np.zeros(count, dtype=bool)  # corrections that do not come from the parent's
     correction[hubs] = quat.from_matrix(_hub_frames(src) @ _hub_frames(tgt).transpose(0, 2, 1))
-    fixed[hubs] = True
     # Chain joints: bone v_j (rest, to the next chain point) onto u_j; upper arms and thighs with
     # a known hinge on both sides: bone onto bone and elbow (knee) hinge onto hinge.
     chained = np.array(list(rows), dtype=np.int64)
@@ -116,7 +114,6 @@ def make_plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> P
         t_hinge, s_hinge = (np.array([hinges[roles[i]][k] for i in hinged]) for k in (0, 1))
         target_frame, source_frame = _frames(t_hinge, bone[hinged]), _frames(s_hinge, rest_dir[hinged])
         correction[chained[hinged]] = quat.from_matrix(source_frame @ target_frame.transpose(0, 2, 1))
-        fixed[chained[hinged]] = True
     along = np.full(count, -1)  # row in `chained` of each chain joint whose correction comes from its parent's
     free = np.ones(len(chained), dtype=bool)
     free[hinged] = False
