@@ -7,6 +7,7 @@ arrays (`TargetSkeleton`), the rig layer knows bones and skin weights.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from service.body.assets import BODY_VERTEX_COUNT
 from service.motion.anatomy import MatchError, analyse_skeleton
@@ -69,7 +70,7 @@ def _arms_and_solids(body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.
             members = np.flatnonzero(np.isin(dominant, sorted(part)))
             members = members[np.all([s.depth(body[members], _REST_CLEARANCE) == 0 for s in solids], axis=0)]
             if len(members):
-                picked.append(members[np.unique(np.argmax(directions @ body[members].T, axis=1))])
+                picked.append(members[_lowest_along(-directions, body[members])])
         members = np.unique(np.concatenate(picked)) if picked else np.zeros(0, dtype=np.int64)
         arms.append(arm_points(body[members], _dense(joints[members], weights[members], len(parents)), heads, parents))
     return tuple(arms), solids
@@ -99,7 +100,7 @@ def _sole_candidates(
         for part in [foot] + [[j] for j in foot]:
             members = np.flatnonzero(np.isin(joints, part).any(axis=1) if len(part) > 1 else dominant == part[0])
             if len(members):
-                picked.append(members[np.unique(np.argmin(directions @ body[members].T, axis=1))])
+                picked.append(members[_lowest_along(directions, body[members])])
     if not picked:
         return None, None
     idx = np.unique(np.concatenate(picked))
@@ -107,6 +108,19 @@ def _sole_candidates(
     np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
     dense /= dense.sum(axis=1, keepdims=True)
     return body[idx], dense
+
+
+def _lowest_along(directions: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Sorted indices of the `points` [N, 3] lowest along some of `directions` [D, 3] (the first
+    of equals). Only points on their convex hull can be (its vertices, and the points qhull finds
+    within rounding of a facet), so only those are scanned: about a hundred of a part's hundreds
+    or thousands, where the [D, N] products were most of the rig's placement on a body."""
+    try:
+        hull = ConvexHull(points)
+        on = np.union1d(hull.vertices, hull.coplanar[:, 0])
+    except QhullError:  # flat or too few points: scan them all
+        on = np.arange(len(points))
+    return on[np.unique(np.argmin(directions @ points[on].T, axis=1))]
 
 
 def _sphere_directions(count: int) -> np.ndarray:
