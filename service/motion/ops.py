@@ -19,22 +19,36 @@ from service.motion.skeleton import Motion, ancestors, levels
 def forward_kinematics(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
     """World positions ``[F, J, 3]`` and rotations ``[F, J, 4]``, one tree level at a time."""
     frames, count = motion.num_frames, motion.num_joints
-    positions = np.empty((frames, count, 3))
     rotations = np.empty((frames, count, 4))
-    positions[:, 0] = motion.root_positions
     rotations[:, 0] = motion.rotations[:, 0]
+    steps = levels(motion.parents)
+    for level in steps:
+        rotations[:, level] = quat.multiply(rotations[:, motion.parents[level]], motion.rotations[:, level])
+    return joint_positions(motion.parents, steps, motion.root_positions, rotations, _bones(motion)), rotations
+
+
+def _bones(motion: Motion) -> np.ndarray:
+    """Every joint's offset from its parent [J, 3], or per frame [F, J, 3] where some joint has
+    its own translations (the root's entry is unused)."""
     offsets = np.asarray(motion.offsets, dtype=float)
-    for level in levels(motion.parents):
-        p = motion.parents[level]
-        local = offsets[level]
-        if any(int(j) in motion.translations for j in level):
-            local = np.broadcast_to(local, (frames, *local.shape)).copy()
-            for i, j in enumerate(level):
-                if int(j) in motion.translations:
-                    local[:, i] = motion.translations[int(j)]
-        positions[:, level] = positions[:, p] + quat.rotate(rotations[:, p], local)
-        rotations[:, level] = quat.multiply(rotations[:, p], motion.rotations[:, level])
-    return positions, rotations
+    if not motion.translations:
+        return offsets
+    local = np.broadcast_to(offsets, (motion.num_frames, *offsets.shape)).copy()
+    for j, t in motion.translations.items():
+        local[:, j] = t
+    return local
+
+
+def joint_positions(parents: np.ndarray, steps: list[np.ndarray], root: np.ndarray, rotations: np.ndarray,
+               bones: np.ndarray) -> np.ndarray:
+    """Joint positions [F, J, 3] from the root's [F, 3], world rotations [F, J, 4] and the bones
+    (`_bones`): every bone turned by its parent's rotation in one call, then summed level by level."""
+    turned = quat.rotate(rotations[:, parents[1:]], bones[..., 1:, :])
+    positions = np.empty(turned.shape[:1] + (len(parents), 3))
+    positions[:, 0] = root
+    for level in steps:
+        positions[:, level] = positions[:, parents[level]] + turned[:, level - 1]
+    return positions
 
 
 def world_position(motion: Motion, joint: int) -> np.ndarray:
@@ -101,23 +115,40 @@ def reorient(motion: Motion, rotation: np.ndarray, scale: float = 1.0) -> Motion
     )
 
 
-def take_frames(motion: Motion, idx: np.ndarray | slice) -> Motion:
-    """The motion at frames ``idx`` (indices or a slice); the frame time is kept."""
+def take_frames(motion: Motion, idx: np.ndarray | slice, joints: np.ndarray | None = None) -> Motion:
+    """The motion at frames ``idx`` (indices or a slice); the frame time is kept. With ``joints``
+    (sorted, each one's parent among them: a subtree's top part) only those joints, renumbered."""
+    if joints is None:
+        return dataclasses.replace(
+            motion,
+            rotations=motion.rotations[idx],
+            root_positions=motion.root_positions[idx],
+            translations={j: t[idx] for j, t in motion.translations.items()},
+        )
+    number = np.full(motion.num_joints, -1)
+    number[joints] = np.arange(len(joints))
+    rows = np.arange(motion.num_frames)[idx]
     return dataclasses.replace(
         motion,
-        rotations=motion.rotations[idx],
+        names=[motion.names[j] for j in joints],
+        parents=np.where(motion.parents[joints] >= 0, number[motion.parents[joints]], -1),
+        offsets=np.asarray(motion.offsets)[joints],
+        rotations=motion.rotations[rows][:, joints],  # whole frames first: far faster than one 2-d gather
         root_positions=motion.root_positions[idx],
-        translations={j: t[idx] for j, t in motion.translations.items()},
+        end_sites={int(number[j]): e for j, e in motion.end_sites.items() if number[j] >= 0},
+        translations={int(number[j]): t[idx] for j, t in motion.translations.items() if number[j] >= 0},
     )
 
 
 def resample(
-    motion: Motion, fps: float | None, start: float | None = None, end: float | None = None, first: int = 0
+    motion: Motion, fps: float | None, start: float | None = None, end: float | None = None, first: int = 0,
+    joints: np.ndarray | None = None,
 ) -> tuple[Motion, np.ndarray, float]:
     """The motion from frame `first` on, cut to [start, end] s and sampled at `fps` (None: the
     source frames themselves; else local rotations by slerp, translations linearly). Returns the
     new motion, its times from 0 and where it starts (seconds after frame `first`). A range or
-    rate the clip cannot give is the caller's input: `InputRejected`."""
+    rate the clip cannot give is the caller's input: `InputRejected`. With `joints`, only those
+    (as `take_frames`): a retarget interpolates only the joints it reads."""
     frames = motion.num_frames - first
     if frames < 1:
         raise InputRejected("the clip has no frames left")
@@ -133,7 +164,7 @@ def resample(
     if fps is None:
         idx = np.arange(int(np.ceil(t0 / ft - 1e-9)), int(np.floor(t1 / ft + 1e-9)) + 1)
         idx = idx[idx < frames] if len(idx) else np.array([0])
-        return take_frames(motion, idx + first), idx * ft - idx[0] * ft, float(idx[0] * ft)
+        return take_frames(motion, idx + first, joints), idx * ft - idx[0] * ft, float(idx[0] * ft)
     if not (fps > 0 and np.isfinite(fps)):
         raise InputRejected(f"fps must be positive, got {fps}")
     count = int(np.floor((t1 - t0) * fps + 1e-6)) + 1
@@ -142,21 +173,22 @@ def resample(
     i0 = np.clip(np.floor(x + 1e-9).astype(np.int64), 0, frames - 1) + first
     i1 = np.minimum(i0 + 1, frames - 1 + first)
     f = np.clip(x - (i0 - first), 0.0, 1.0)[:, None]
-    if np.allclose(f, 0.0, atol=1e-6):
-        return take_frames(motion, i0), times, t0
+    if np.abs(f).max() <= 1e-6:
+        return take_frames(motion, i0, joints), times, t0
 
     def lerp(a: np.ndarray) -> np.ndarray:
         return a[i0] + (a[i1] - a[i0]) * f
 
+    at, after = take_frames(motion, i0, joints), take_frames(motion, i1, joints)
     out = dataclasses.replace(
-        motion,
+        at,
         frame_time=1.0 / fps,
-        rotations=quat.slerp(motion.rotations[i0], motion.rotations[i1], f),
+        rotations=quat.slerp(at.rotations, after.rotations, f),
         root_positions=lerp(motion.root_positions),
-        translations={j: lerp(t) for j, t in motion.translations.items()},
+        translations={j: t + (after.translations[j] - t) * f for j, t in at.translations.items()},
     )
     return out, times, t0
 
 
-__all__ = ["forward_kinematics", "world_position", "end_site_positions", "chain_offsets", "rest_positions",
+__all__ = ["forward_kinematics", "joint_positions", "world_position", "end_site_positions", "chain_offsets", "rest_positions",
            "rest_end_sites", "reorient", "take_frames", "resample"]

@@ -31,6 +31,8 @@ kept on the floor frame by frame: contacts detected, the root height set from th
 planted feet pinned by two-bone leg IK (`service.motion.contact`); with `penetration` the upper
 arms are abducted where the arms would enter the torso or thighs (`service.motion.penetration`).
 
+The corrections, chain fractions and hinges are planned by `service.motion.plan`.
+
 Time. The source is cut to `[start, end]` seconds and resampled (`ops.resample`: local rotations
 by slerp, root by linear interpolation) to `fps` *before* retargeting, so only the output frames
 are computed. A CMU-style calibration first frame (arms horizontal and far from frame 1) is
@@ -45,11 +47,12 @@ import numpy as np
 
 from service.errors import InputRejected
 from service.geometry import quat
-from service.motion.anatomy import CHAIN_ROLES, Anatomy
+from service.motion.anatomy import Anatomy
 from service.motion.contact import apply_contact
 from service.motion.penetration import limit_penetration
-from service.motion.match import Mapping, chain_correspondence, segment_at
-from service.motion.ops import forward_kinematics, resample, take_frames, world_position
+from service.motion.match import Mapping
+from service.motion.ops import forward_kinematics, joint_positions, resample, world_position
+from service.motion.plan import FOLLOW, Plan, make_plan
 from service.motion.skeleton import Motion, ancestors, levels
 
 __all__ = ["TargetSkeleton", "RetargetOptions", "Retargeted", "retarget", "detect_tpose", "hip_height"]
@@ -58,13 +61,6 @@ __all__ = ["TargetSkeleton", "RetargetOptions", "Retargeted", "retarget", "detec
 _HORIZONTAL = np.sin(np.radians(20.0))
 # ... and some arm bone turned by more than this between frame 0 and frame 1.
 _TPOSE_JUMP_DEG = 25.0
-_FOLLOW, _HUB, _CHAIN, _ROTATE = 0, 1, 2, 3
-# Elbow / knee hinge alignment: the target's rest bend must exceed this (sine), the source's
-# joint must bend past this in the clip with its rotation axes this concentrated (eigenvalue ratio).
-_MIN_REST_BEND = np.sin(np.radians(4.0))
-_MIN_SOURCE_BEND_DEG = 30.0
-_MAX_HINGE_SPREAD = 0.1
-_HINGE_SAMPLES = 1000
 
 
 @dataclass(frozen=True)
@@ -122,7 +118,7 @@ def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
     """True when frame 0 is a calibration pose: arms horizontal and far from frame 1's pose."""
     if motion.num_frames < 3:
         return False
-    pos, _ = forward_kinematics(take_frames(motion, slice(0, 2)))
+    pos = _arm_positions(motion, anatomy)
     horizontal, jump = True, 0.0
     for role in ("upperarm_l", "upperarm_r", "forearm_l", "forearm_r"):
         joints = anatomy.chains[role].joints
@@ -134,152 +130,20 @@ def detect_tpose(motion: Motion, anatomy: Anatomy) -> bool:
     return horizontal and jump > _TPOSE_JUMP_DEG
 
 
-# --------------------------------------------------------------------------- plan
-
-
-@dataclass
-class _Joint:
-    kind: int
-    source: int = -1  # S_ref joint
-    correction: np.ndarray | None = None  # C_j
-    rest_dir: np.ndarray | None = None  # u_j (source rest direction)
-    role: str = ""
-    a: tuple[int, float] = (0, 0.0)  # source chain point segment and fraction at the bone start
-    b: tuple[int, float] = (0, 0.0)  # ... at the bone end
-
-
-def _frame(left: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Orthonormal columns (left, up, forward) from a left and a rough up vector."""
-    x = left / np.sqrt(left @ left)
-    y = up - (up @ x) * x
-    y = y / np.sqrt(y @ y)
-    z = np.array([x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0]])
-    return np.stack([x, y, z], axis=1)
-
-
-def _hub_frames(anatomy: Anatomy) -> dict[str, np.ndarray]:
-    rest, ch = anatomy.rest, anatomy.chains
-    first = lambda role: rest[ch[role].joints[0]]  # noqa: E731
-    return {
-        "hips": _frame(first("thigh_l") - first("thigh_r"), rest[anatomy.chest] - rest[anatomy.hips]),
-        "chest": _frame(first("upperarm_l") - first("upperarm_r"), rest[anatomy.head] - rest[anatomy.chest]),
-    }
-
-
-def _chain_points(anatomy: Anatomy, role: str) -> np.ndarray:
-    return anatomy.chains[role].points(anatomy.rest)
-
-
-def _lerp_point(points: np.ndarray, at: tuple[int, float]) -> np.ndarray:
-    k, f = at
-    return points[..., k, :] * (1.0 - f) + points[..., k + 1, :] * f
-
-
-def _plan(mapping: Mapping, target_parents: np.ndarray, motion: Motion) -> list[_Joint]:
-    src, tgt = mapping.source, mapping.target
-    count = len(target_parents)
-    plan = [_Joint(_FOLLOW) for _ in range(count)]
-    hub_src = {tgt.hips: src.hips, tgt.chest: src.chest}
-    frames_s, frames_t = _hub_frames(src), _hub_frames(tgt)
-    hub_frame = {tgt.hips: "hips", tgt.chest: "chest"}
-    for role in CHAIN_ROLES:
-        s_pts, s_arc = _chain_points(src, role), src.arc(role)
-        for j, s, lo, hi in chain_correspondence(src, tgt, role):
-            if j in hub_src or s is None:
-                continue
-            if np.isnan(lo):  # rotation only: no source bone direction to follow
-                plan[j] = _Joint(_ROTATE, source=s, role=role)
-                continue
-            a, b = segment_at(s_arc, lo), segment_at(s_arc, hi)
-            u = _lerp_point(s_pts, b) - _lerp_point(s_pts, a)
-            plan[j] = _Joint(_CHAIN, source=s, rest_dir=u / np.linalg.norm(u), role=role, a=a, b=b)
-    for j, s in hub_src.items():
-        name = hub_frame[j]
-        plan[j] = _Joint(_HUB, source=s, correction=quat.from_matrix(frames_s[name] @ frames_t[name].T), role=name)
-    # Rest corrections, parents first (the rig is topologically ordered).
-    rest = tgt.rest
-    child_on_chain = _bone_ends(tgt)
-    hinges = _hinges(motion, src, tgt)
-    for j in range(count):
-        p = int(target_parents[j])
-        parent_c = quat.identity() if p < 0 else plan[p].correction
-        if plan[j].kind == _CHAIN:
-            v = child_on_chain[j] - rest[j]
-            hinge = hinges.get(plan[j].role)
-            if hinge is not None and abs(quat.unit(v) @ hinge[0]) < 0.9:
-                # Upper arm / thigh: bone onto bone and elbow (knee) hinge onto hinge.
-                target_frame, source_frame = _frame(hinge[0], v), _frame(hinge[1], plan[j].rest_dir)
-                plan[j].correction = quat.from_matrix(source_frame @ target_frame.T)
-            else:
-                arc = quat.between(quat.rotate(parent_c, v), plan[j].rest_dir)  # between() normalises
-                plan[j].correction = quat.multiply(arc, parent_c)
-        elif plan[j].kind in (_FOLLOW, _ROTATE):
-            plan[j].correction = parent_c
-    return plan
-
-
-def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{upper role: (target hinge, source hinge)} for elbows and knees whose axis is known in both.
-
-    Target: the rest bend (MakeHuman's A-pose bends elbows ~40 deg, knees ~8 deg), oriented so
-    flexion is a positive turn. Source: the principal axis of the elbow's (knee's) rotation over
-    the clip, expressed in the upper bone's rest frame (= world rest frame), flexion positive.
-    Without a clear axis on either side the shortest-arc propagation is kept.
-    """
-    out = {}
-    limbs = (("upperarm", "forearm"), ("thigh", "shin"))
-    for upper, lower in ((f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in limbs):
-        t_up, t_low = tgt.chains[upper].points(tgt.rest), tgt.chains[lower].points(tgt.rest)
-        bend = np.cross(quat.unit(t_up[-1] - t_up[0]), quat.unit(t_low[-1] - t_low[0]))
-        if np.linalg.norm(bend) < _MIN_REST_BEND:
-            continue
-        h_s = _source_hinge(motion, src, upper, lower)
-        if h_s is not None:
-            out[upper] = (quat.unit(bend), h_s)
-    return out
-
-
-def _source_hinge(motion: Motion, src: Anatomy, upper: str, lower: str) -> np.ndarray | None:
-    if not src.chains[upper].owners or not src.chains[lower].owners:
-        return None
-    top, joint = src.chains[upper].owners[-1], src.chains[lower].owners[0]
-    above = ancestors(motion.parents, joint)
-    if top not in above[1:]:
-        return None
-    below = above[: above.index(top)][::-1]  # from the child of `top` down to the elbow (knee)
-    step = max(1, motion.num_frames // _HINGE_SAMPLES)
-    q = motion.rotations[::step, below[0]]
-    for j in below[1:]:
-        q = quat.multiply(q, motion.rotations[::step, j])
-    q = np.where(q[:, 3:4] < 0, -q, q)
-    sin = np.linalg.norm(q[:, :3], axis=1)
-    angle = 2.0 * np.arctan2(sin, q[:, 3])
-    if angle.max() < np.radians(_MIN_SOURCE_BEND_DEG):
-        return None
-    axis_angle = q[:, :3] / np.maximum(sin, 1e-12)[:, None] * angle[:, None]
-    values, vectors = np.linalg.eigh(axis_angle.T @ axis_angle)
-    if values[-1] <= 0 or values[-2] / values[-1] > _MAX_HINGE_SPREAD:
-        return None
-    axis = vectors[:, -1]
-    # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
-    rest_up = src.chains[upper].points(src.rest)
-    up_dir = quat.unit(rest_up[-1] - rest_up[0])
-    low = src.chains[lower].points(src.rest)
-    low_dir = quat.unit(low[-1] - low[0])
-    posed = quat.rotate(q, low_dir)
-    flex = (up_dir[[1, 2, 0]] * posed[:, [2, 0, 1]] - up_dir[[2, 0, 1]] * posed[:, [1, 2, 0]]) @ axis
-    return axis if np.sum(flex * angle) >= 0 else -axis
-
-
-def _bone_ends(anatomy: Anatomy) -> dict[int, np.ndarray]:
-    """Rest end point of every chain joint's bone: the next point of its chain."""
-    ends = {}
-    for role in CHAIN_ROLES:
-        chain = anatomy.chains[role]
-        pts = chain.points(anatomy.rest)
-        for i, j in enumerate(chain.owners):
-            ends[j] = pts[i + 1]
-    return ends
+def _arm_positions(motion: Motion, anatomy: Anatomy) -> np.ndarray:
+    """Joint positions [2, J, 3] of the first two frames, filled in for the arm chains' joints
+    and their ancestors only (forward kinematics along those paths)."""
+    arms = [j for s in ("l", "r") for r in ("upperarm", "forearm") for j in anatomy.chains[f"{r}_{s}"].joints]
+    needed = sorted({a for j in arms for a in ancestors(motion.parents, j)})
+    local = quat.to_matrix(motion.rotations[:2, needed])  # [2, n, 3, 3]: 3 x 3 products cost little on 2 frames
+    pos, world = np.zeros((2, motion.num_joints, 3)), np.zeros((2, motion.num_joints, 3, 3))
+    pos[:, 0], world[:, 0] = motion.root_positions[:2], local[:, 0]
+    for i, j in enumerate(needed[1:], 1):  # parents first
+        p = motion.parents[j]
+        bone = motion.translations[j][:2] if j in motion.translations else np.broadcast_to(motion.offsets[j], (2, 3))
+        pos[:, j] = pos[:, p] + np.matmul(world[:, p], bone[..., None])[..., 0]
+        world[:, j] = np.matmul(world[:, p], local[:, i])
+    return pos
 
 
 # --------------------------------------------------------------------------- heights
@@ -313,17 +177,20 @@ def retarget(
         raise InputRejected("end must not come before start")
     skipped = bool(options.skip_tpose and detect_tpose(motion, mapping.source))
     first = 1 if skipped else 0
-    clip, times, offset = resample(motion, options.fps, options.start, options.end, first=first)
-    plan = _plan(mapping, target.parents, motion)
+    plan = make_plan(mapping, target.parents, motion)
+    read = _source_joints(plan, mapping.source, motion.parents)
+    clip, times, offset = resample(motion, options.fps, options.start, options.end, first=first, joints=read)
+    number = np.full(motion.num_joints, -1)
+    number[read] = np.arange(len(read))
     parents = np.asarray(target.parents)
-    world = _world_rotations(clip, mapping, plan, parents)
+    world = _world_rotations(clip, number, mapping.source, plan, parents)
     count = len(parents)
-    animated = np.array([p.kind != _FOLLOW for p in plan])
+    animated = plan.kind != FOLLOW
 
     # Root: hips follow the scaled source hips.
     sole_y = None if target.sole_points is None else float(target.sole_points[:, 1].min())
     scale = hip_height(mapping.target, sole_y) / hip_height(mapping.source)
-    hips = scale * world_position(clip, mapping.source.hips)
+    hips = scale * world_position(clip, int(number[mapping.source.hips]))
     hips[:, [0, 2]] -= hips[0, [0, 2]]  # start over the rest spot
     if options.in_place:
         hips[:, [0, 2]] = 0.0
@@ -332,28 +199,25 @@ def retarget(
     # Joints between the root and the hips stay at rest, so hips = root + (rest hips - rest root).
     root_translation = hips - (rest[mapping.target.hips] - rest[0])
 
-    positions = np.empty((len(times), count, 3))
-    positions[:, 0] = root_translation
-    for level in levels(parents):
-        p = parents[level]
-        positions[:, level] = positions[:, p] + quat.rotate(world[:, p], rest[level] - rest[p])
+    positions = joint_positions(parents, levels(parents), root_translation, world, rest - rest[np.maximum(parents, 0)])
 
-    lift = -_lowest_point(positions, world, target, mapping.target)
-    root_translation[:, 1] += lift
-    positions[..., 1] += lift
     contacts, fps = None, 1.0 / float(times[1] - times[0]) if len(times) > 1 else 30.0
-    if options.contact and target.sole_points is not None and len(times) > 1:
-        contacts = apply_contact(world, positions, root_translation, rest, parents, mapping.target,
-                                 target.sole_points, target.sole_weights, fps, pin_slide=not options.in_place).mask
+    if options.contact and target.sole_points is not None and len(times) > 1:  # it lifts the clip first
+        found = apply_contact(world, positions, root_translation, rest, parents, mapping.target,
+                              target.sole_points, target.sole_weights, fps, pin_slide=not options.in_place)
+        contacts, lift = found.mask, found.lift
+    else:
+        lift = -_lowest_point(positions, world, target, mapping.target)
+        root_translation[:, 1] += lift
+        positions[..., 1] += lift
     if options.penetration and target.solids:
         limit_penetration(world, positions, rest, parents, mapping.target, list(target.arms), list(target.solids), fps)
     local = np.empty_like(world)
     local[:] = quat.identity()
     driven = np.flatnonzero(animated)
     top, below = driven[parents[driven] < 0], driven[parents[driven] >= 0]
-    local[:, top] = world[:, top]
-    local[:, below] = quat.conjugate_multiply(world[:, parents[below]], world[:, below])
-    local = quat.normalize(local)
+    local[:, top] = quat.normalize(world[:, top])
+    local[:, below] = quat.normalize(quat.conjugate_multiply(world[:, parents[below]], world[:, below]))
     return Retargeted(
         times=times,
         rotations=local,
@@ -369,50 +233,53 @@ def retarget(
     )
 
 
-def _world_rotations(clip: Motion, mapping: Mapping, plan: list[_Joint], parents: np.ndarray) -> np.ndarray:
+def _source_joints(plan: Plan, src: Anatomy, parents: np.ndarray) -> np.ndarray:
+    """The source joints the retarget reads (rotations, followed chains, the hips) and their
+    ancestors, sorted: fingers and the like are neither interpolated nor posed."""
+    read = {src.hips, *plan.source[plan.source >= 0].tolist()}
+    for role in set(plan.roles):
+        read.update(src.chains[role].joints)
+    return np.array(sorted({a for j in read for a in ancestors(parents, int(j))}), dtype=np.int64)
+
+
+def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: Plan, parents: np.ndarray) -> np.ndarray:
     """World rotations [F, J, 4] of every target joint: the driven ones all at once (each depends
-    on the source only), then the followers from their nearest driven ancestor."""
+    on the source only), then the followers from their nearest driven ancestor. `clip` holds the
+    source joints read (`_source_joints`), `number` maps a source joint to its index there."""
     src_pos, src_rot = forward_kinematics(clip)
-    frames = clip.num_frames
-    src = mapping.source
-    parts, at, taken = [], {}, 0  # every followed chain's posed points (and tip) side by side
-    for role in sorted({p.role for p in plan if p.kind == _CHAIN}):
+    frames, count = clip.num_frames, len(plan.kind)
+    at, columns, tips = {}, [], []  # every followed chain's posed points (and tip) side by side
+    for role in sorted(set(plan.roles)):
         chain = src.chains[role]
-        at[role] = taken
-        parts.append(src_pos[:, list(chain.joints)])
-        if chain.tip is not None:
-            last = chain.joints[-1]
-            parts.append((src_pos[:, last] + quat.rotate(src_rot[:, last], chain.tip - src.rest[last]))[:, None])
-        taken += len(chain.joints) + (chain.tip is not None)
-    points = np.concatenate(parts, axis=1) if parts else np.zeros((frames, 0, 3))
-    world = np.empty((frames, len(plan), 4))
-    driven = np.array([j for j, p in enumerate(plan) if p.kind != _FOLLOW], dtype=np.int64)
-    if len(driven):
-        ref = src_rot[:, [plan[j].source for j in driven]]
-        base = quat.multiply(ref, np.array([plan[j].correction for j in driven]))
-        world[:, driven] = base
-        chained = np.flatnonzero([plan[j].kind == _CHAIN for j in driven])
-        if len(chained):
-            joints = [plan[j] for j in driven[chained]]
-            ends = [[at[p.role] + p.a[0], at[p.role] + p.b[0]] for p in joints]
-            a0, b0 = np.array(ends).T
-            fa = np.array([p.a[1] for p in joints])[:, None]
-            fb = np.array([p.b[1] for p in joints])[:, None]
-            d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
-            current = quat.rotate(ref[:, chained], np.array([p.rest_dir for p in joints]))
-            degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
-            if np.any(degenerate):
-                d = np.where(degenerate, current, d)
-            world[:, driven[chained]] = quat.multiply(quat.between(current, d), base[:, chained])
-    anchor = np.full(len(plan), -1)
-    for j, p in enumerate(plan):  # parents first: the nearest driven joint at or above j
-        anchor[j] = j if p.kind != _FOLLOW else (anchor[parents[j]] if parents[j] >= 0 else -1)
-    follow = np.array([j for j, p in enumerate(plan) if p.kind == _FOLLOW], dtype=np.int64)
-    free = follow[anchor[follow] < 0]
-    world[:, free] = quat.identity()
-    held = follow[anchor[follow] >= 0]
-    world[:, held] = world[:, anchor[held]]
-    return world
+        at[role] = len(columns)
+        columns.extend(number[list(chain.joints)])
+        if chain.tip is not None:  # the tip: a column of its own, filled in below
+            tips.append((len(columns), chain.joints[-1], chain.tip - src.rest[chain.joints[-1]]))
+            columns.append(number[chain.joints[-1]])
+    driven = np.flatnonzero(plan.kind != FOLLOW)
+    slot = np.full(count, len(driven))  # per target joint, its nearest driven joint at or above (last: none)
+    slot[driven] = np.arange(len(driven))
+    for j in range(count):  # parents first
+        if plan.kind[j] == FOLLOW and parents[j] >= 0:
+            slot[j] = slot[parents[j]]
+    world = np.empty((frames, len(driven) + 1, 4))  # the driven joints, then the identity
+    world[:, :-1] = quat.multiply(src_rot[:, number[plan.source[driven]]], plan.correction[driven])
+    world[:, -1] = quat.identity()
+    if len(plan.chained):
+        points = src_pos[:, columns]
+        if tips:
+            tip_at, last, offset = (np.array(x) for x in zip(*tips))
+            points[:, tip_at] += quat.rotate(src_rot[:, number[last]], offset)
+        start = np.array([at[r] for r in plan.roles])
+        a0, b0, fa, fb = start + plan.a, start + plan.b, plan.fa[:, None], plan.fb[:, None]
+        d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
+        current = quat.rotate(src_rot[:, number[plan.source[plan.chained]]], plan.rest_dir)
+        degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
+        if np.any(degenerate):
+            d = np.where(degenerate, current, d)
+        chained = slot[plan.chained]
+        world[:, chained] = quat.multiply(quat.between(current, d), world[:, chained])
+    return np.take(world, slot, axis=1)
 
 
 def _lowest_point(positions: np.ndarray, world: np.ndarray, target: TargetSkeleton, anatomy: Anatomy) -> float:
