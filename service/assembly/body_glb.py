@@ -20,7 +20,7 @@ from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
 from service.rig.rig import Rig, load_rig
 from service.rig.shoulders import corrected_weights
 
-__all__ = ["body_mesh", "body_glb", "vertex_normals", "normals_of_columns", "incidence_matrix"]
+__all__ = ["body_mesh", "body_glb", "vertex_normals", "normals_of_columns", "incidence_matrix", "stacked_incidence"]
 
 
 def incidence_matrix(faces: np.ndarray, vertex_count: int) -> sp.csr_matrix:
@@ -31,38 +31,52 @@ def incidence_matrix(faces: np.ndarray, vertex_count: int) -> sp.csr_matrix:
                          shape=(vertex_count, len(faces)))
 
 
+def stacked_incidence(incidence: sp.csr_matrix) -> sp.csr_matrix:
+    """[3V, 3F] block-diagonal copies of a [V, F] incidence: the three axes summed in one product
+    (one sparse call instead of three: 10 % of the normals' time, measured)."""
+    return sp.block_diag([incidence] * 3, format="csr", dtype=np.float32)
+
+
 @lru_cache(maxsize=1)
 def _body_incidence() -> sp.csr_matrix:
     return incidence_matrix(load_template().quads, BODY_VERTEX_COUNT)
+
+
+@lru_cache(maxsize=1)
+def _body_stacked_incidence() -> sp.csr_matrix:
+    return stacked_incidence(_body_incidence())
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_matrix | None = None) -> np.ndarray:
     """Unit area-weighted vertex normals [V, 3] of a triangle [F, 3] or quad [F, 4] mesh: the sum of
     the vector areas of the faces around each vertex (a quad's is half the cross product of its
     diagonals; the body's 13,378 quads take half the work of its 26,756 triangles). A vertex whose
-    faces cancel out gets +Y rather than NaN. `incidence` (from `incidence_matrix`) skips rebuilding it."""
+    faces cancel out gets +Y rather than NaN. `incidence` (`stacked_incidence` of
+    `incidence_matrix`) skips rebuilding it."""
     faces = np.asarray(faces)
     # float32 gathers: normals are written as float32 anyway, and this halves the memory traffic.
     columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).T)  # [3, V]: per-axis gathers
     if incidence is None:
-        incidence = incidence_matrix(faces, columns.shape[1])
-    return normals_of_columns(columns, np.ascontiguousarray(faces.T), incidence).T
+        incidence = stacked_incidence(incidence_matrix(faces, columns.shape[1]))
+    return normals_of_columns(columns, np.ascontiguousarray(faces.T, dtype=np.intp), incidence).T
 
 
 def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, incidence: sp.csr_matrix) -> np.ndarray:
-    """`vertex_normals` on vertex columns [3, V] float32 and faces transposed [3 or 4, F]: unit
-    normals [3, V]. The hot path's form (the server keeps `faces_t` and takes the columns as they
-    are decoded)."""
+    """`vertex_normals` on vertex columns [3, V] float32, faces transposed [3 or 4, F] (intp: no
+    conversion per call) and the stacked incidence [3V, 3F]: unit normals [3, V]. The hot path's
+    form (the server keeps `faces_t` and takes the columns as they are decoded)."""
     corners = columns.take(faces_t, axis=1)  # [axis, corner, face]: one gather
     if faces_t.shape[0] == 4:
         u, v = corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 1]
     else:
         u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    # Per axis: contiguous rows, and three sparse mat-vecs take half the time of one product with
-    # a [F, 3] block (measured).
-    normals = np.stack([incidence @ (u[1] * v[2] - u[2] * v[1]), incidence @ (u[2] * v[0] - u[0] * v[2]),
-                        incidence @ (u[0] * v[1] - u[1] * v[0])])  # [3, V]
-    length = np.sqrt(normals[0] * normals[0] + normals[1] * normals[1] + normals[2] * normals[2])
+    areas = np.empty(u.shape, dtype=u.dtype)  # [3, F]: the cross products, rows written in place
+    for axis in range(3):
+        a, b = (axis + 1) % 3, (axis + 2) % 3
+        np.multiply(u[a], v[b], out=areas[axis])
+        areas[axis] -= u[b] * v[a]
+    normals = (incidence @ areas.reshape(-1)).reshape(3, -1)  # [3, V]
+    length = np.sqrt(np.einsum("av,av->v", normals, normals))
     degenerate = length <= 1e-12
     normals /= np.maximum(length, 1e-30)
     if degenerate.any():
@@ -101,7 +115,7 @@ def body_mesh(vertices: np.ndarray, rig: str | Rig = "game_engine", name: str = 
     template = load_template()
     rig = _rig(rig)
     body = vertices[:BODY_VERTEX_COUNT]
-    normals = vertex_normals(body, template.quads, _body_incidence())
+    normals = vertex_normals(body, template.quads, _body_stacked_incidence())
     split = template.split_vertex
     joints, weights = _split_skin(rig)
     return SkinnedMesh(

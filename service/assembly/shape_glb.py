@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.assembly.body_glb import _body_incidence, _template, normals_of_columns
+from service.assembly.body_glb import _body_incidence, _template, normals_of_columns, stacked_incidence
 from service.body.assets import TOTAL_VERTEX_COUNT
 from service.body.template import load_template
 from service.rig.rig import Rig, load_rig
@@ -45,8 +45,8 @@ class ShapeGlb:
         self._heads = self.rig.heads(basis3).reshape(k, -1)  # [K, J*3] (floor rows are 0)
         first = np.zeros(TOTAL_VERTEX_COUNT, dtype=np.int64)
         first[split[::-1]] = np.arange(len(split))[::-1]  # the first split copy of each vertex
-        self._faces_t = np.ascontiguousarray(first[template.quads].T, dtype=np.int32)  # [4, F] split indices
-        self._incidence = _body_incidence()[split]  # [S, F]: split rows, original faces
+        self._faces_t = np.ascontiguousarray(first[template.quads].T, dtype=np.intp)  # [4, F] split indices
+        self._incidence = stacked_incidence(_body_incidence()[split])  # [3S, 3F]: split rows, original faces
         self._glb = _template(self.rig)
 
     def columns(self, weights: np.ndarray) -> np.ndarray:

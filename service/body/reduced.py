@@ -17,6 +17,7 @@ from service.body.measure import Measurement, MeasurementSet
 
 MASS_CHUNK = 1024
 EXTREME_BAND = 0.06  # m
+MAX_PLANS = 1024  # cached evaluation plans (one per distinct set of requested measurements)
 
 
 def volume_polynomial(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray) -> list[np.ndarray]:
@@ -65,6 +66,7 @@ class ReducedMeasurements:
                 b = np.einsum("spkc,pk->pcs", basis[:, m.idx], m.w)  # [P, 3, K]
                 self._affine[m.name] = (p0, b, b.reshape(-1, self.k))
         self._girths = self._stack_girths()
+        self._plans: dict = {}
         self._rows = self._stack_rows()
 
     def _stack_girths(self):
@@ -87,31 +89,40 @@ class ReducedMeasurements:
     def _stack_rows(self):
         """Every vertical and path measurement's affine heights and points as one [R, K] map, so
         their values for a served body are one product and a few slices (they cost 4x as much one
-        measurement at a time). Returns (r0 [R], map [R, K], plan: (name, kind, row ranges))."""
-        r0, rows, plan, start = [], [], [], 0
-        for m in self.ms.measurements:
-            if m.kind == "vertical":
-                ranges = []
-                for y0, by, extreme in self._affine[m.name]:
-                    r0.append(y0)
-                    rows.append(by)
-                    ranges.append((start, start + len(y0), extreme))
-                    start += len(y0)
-                plan.append((m.name, m.kind, ranges))
-            elif m.kind == "path":
-                p0, b, _ = self._affine[m.name]
-                r0.append(p0.reshape(-1))
-                rows.append(b.reshape(-1, self.k))
-                plan.append((m.name, m.kind, [(start, start + p0.size, None)]))
-                start += p0.size
-        if not plan:
+        measurement at a time). Returns (r0 [R], map [K, R], plan: (name, kind, row ranges))."""
+        verticals = [m.name for m in self.ms.measurements if m.kind in ("vertical", "path")]
+        if not verticals:
             return None
+        r0, rows, plan = self._stack(verticals)
+        return r0, np.ascontiguousarray(rows.T), plan  # [K, R]: w @ rows reads it in order
+
+    def _stack(self, names: list[str]):
+        """`_stack_rows` of some vertical and path measurements. A block of candidate heights that
+        several measurements share (the soles of height and leg length) is stacked once."""
+        r0, rows, plan, blocks, start = [], [], [], [], 0
+        for name in names:
+            kind = self.ms[name].kind
+            parts = self._affine[name] if kind == "vertical" else [(self._affine[name][0].reshape(-1),
+                                                                   self._affine[name][1].reshape(-1, self.k), None)]
+            ranges = []
+            for y0, by, extreme in parts:
+                same = [lo for lo, (b0, bb) in blocks if b0.shape == y0.shape and np.array_equal(b0, y0)
+                        and np.array_equal(bb, by)]
+                if same:
+                    ranges.append((same[0], same[0] + len(y0), extreme))
+                    continue
+                blocks.append((start, (y0, by)))
+                r0.append(y0)
+                rows.append(by)
+                ranges.append((start, start + len(y0), extreme))
+                start += len(y0)
+            plan.append((name, kind, ranges))
         return np.concatenate(r0), np.ascontiguousarray(np.vstack(rows)), plan
 
     def _row_values(self, w: np.ndarray) -> dict[str, np.ndarray]:
         """Values [n] of the vertical and path measurements (see `_stack_rows`) at weights [n, K]."""
         r0, rows, plan = self._rows
-        y = r0 + w @ rows.T  # [n, R]
+        y = w @ rows + r0  # [n, R]
         out = {}
         for name, kind, ranges in plan:
             if kind == "path":
@@ -155,24 +166,12 @@ class ReducedMeasurements:
         p0, _, flat_b = self._affine[name]
         return p0 + (w @ flat_b.T).reshape(len(w), *p0.shape)  # [n, P, 3]
 
-    def _vertical_batch(self, name: str, w: np.ndarray, grad: bool):
-        ends, grads = [], []
-        for row, (pick, extreme_of) in enumerate(((np.argmax, np.max), (np.argmin, np.min))):
-            y0, by, extreme = self._affine[name][row]
-            ys = y0 + w @ by.T  # [n, C]
-            ends.append(extreme_of(ys, axis=1) if extreme else ys[:, 0])
-            if grad:
-                grads.append(by[pick(ys, axis=1)] if extreme else np.broadcast_to(by[0], w.shape))
-        value = (ends[0] - ends[1]) * M.M_TO_CM
-        return value, ((grads[0] - grads[1]) * M.M_TO_CM if grad else None)
-
     def value_and_grad_batch(self, name: str, w: np.ndarray, grad: bool = True):
-        """Values [n] and (unless `grad` is False: None) Jacobian rows [n, K] of one measurement."""
+        """Values [n] and (unless `grad` is False: None) Jacobian rows [n, K] of one girth, path or
+        mass measurement (the vertical ones go through `evaluate_batch`'s stacked heights)."""
         m = self.ms[name]
         if m.kind == "mass":
             return self._mass_batch(w, grad)
-        if m.kind == "vertical":
-            return self._vertical_batch(name, w, grad)
         p = self._points_batch(name, w)
         flat_b = self._affine[name][2]
         if m.kind == "girth":
@@ -185,12 +184,47 @@ class ReducedMeasurements:
         return length * M.M_TO_CM, (gp.reshape(len(w), -1) @ flat_b) * M.M_TO_CM
 
     def evaluate_batch(self, w: np.ndarray, names: list[str], grad: bool = True):
-        """Values [n, M] and Jacobians [n, M, K] (None without `grad`) of `names` at weights [n, K]."""
-        out = [self.value_and_grad_batch(n, w, grad) for n in names]
-        values = np.stack([v for v, _ in out], axis=1) if out else np.zeros((len(w), 0))
-        if not grad:
-            return values, None
-        return values, (np.stack([g for _, g in out], axis=1) if out else np.zeros((len(w), 0, self.k)))
+        """Values [n, M] and Jacobians [n, M, K] (None without `grad`) of `names` at weights [n, K].
+        The vertical measurements' candidate heights are one stacked product (`_stack`), planned
+        once per set of names: refinement evaluates the same set 2-3 times per body, and one
+        product plus index arithmetic costs a third of a call per measurement (measured)."""
+        key = tuple(names)
+        plan = self._plans.get(key)
+        if plan is None:
+            if len(self._plans) >= MAX_PLANS:  # bounded however many distinct sets clients send
+                self._plans.clear()
+            plan = self._plans[key] = self._plan(key)
+        rows, vertical, others = plan
+        n = len(w)
+        values = np.empty((n, len(key)))
+        jac = np.empty((n, len(key), self.k)) if grad else None
+        if rows is not None:
+            r0, b, bt = rows
+            y = w @ bt + r0  # [n, R]
+            at = np.arange(n)
+            for j, ((t0, t1, top), (b0, b1, bottom)) in vertical:
+                ti = t0 + np.argmax(y[:, t0:t1], axis=1) if top else t0
+                bi = b0 + np.argmin(y[:, b0:b1], axis=1) if bottom else b0
+                values[:, j] = (y[at, ti] - y[at, bi]) * M.M_TO_CM
+                if grad:
+                    jac[:, j] = (b[ti] - b[bi]) * M.M_TO_CM
+        for j, name in others:
+            value, g = self.value_and_grad_batch(name, w, grad)
+            values[:, j] = value
+            if grad:
+                jac[:, j] = g
+        return values, jac
+
+    def _plan(self, names: tuple[str, ...]):
+        """(stacked rows (r0 [R], map [R, K], its transpose) or None, [(column, row ranges)] of the
+        vertical names, [(column, name)] of the others)."""
+        vertical = [name for name in names if self.ms[name].kind == "vertical"]
+        column = {name: j for j, name in enumerate(names)}
+        others = [(j, name) for j, name in enumerate(names) if name not in vertical]
+        if not vertical:
+            return None, [], others
+        r0, b, plan = self._stack(vertical)
+        return (r0, b, np.ascontiguousarray(b.T)), [(column[name], ranges) for name, _, ranges in plan], others
 
     def evaluate(self, w: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
         """Values [M] and Jacobian [M, K] of one body's weights [K]."""
