@@ -58,36 +58,40 @@ _DIRECTIONS = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)], axis=1)  # [A, 2]
 _NEXT = np.roll(np.arange(HULL_DIRECTIONS), -1)  # direction a -> a + 1 (cyclic)
 
 
-def _hull_support(p2: np.ndarray) -> np.ndarray:
-    """Indices [..., A] of the support point for each of A directions: the hull in angular order.
-    All rings of a batch go through one [A, 2] @ [2, B*P] product: a batched matmul over rings with
-    an inner dimension of 2 took 1.2x as long (measured on the 8 girths of a served body)."""
-    *batch, points, _ = p2.shape
+def _hull_edges(p2: np.ndarray):
+    """The hull of points [..., P, 2] in angular order as edges (a -> b) between the support points
+    of consecutive directions, all in [A, B] layout (direction, ring of the flattened batch):
+    flat indices of a and b into the B*P points, the edge vectors (x and y) and their lengths.
+    All rings go through one [A, 2] @ [2, B*P] product (a batched matmul over rings with an inner
+    dimension of 2 took 1.2x as long) and the end points are gathered per coordinate with flat
+    indices (fancy indexing of [..., 2] rows and of a rolled axis took 4x as long; measured on
+    the 8 girths of a served body)."""
+    points = p2.shape[-2]
     flat = np.moveaxis(p2, -1, 0).reshape(2, -1)  # [2, B*P]
     dots = (_DIRECTIONS @ flat).reshape(HULL_DIRECTIONS, -1, points)  # [A, B, P]: argmax on contiguous P
-    return np.argmax(dots, axis=-1).T.reshape(*batch, HULL_DIRECTIONS)
+    a = np.argmax(dots, axis=-1) + np.arange(dots.shape[1]) * points
+    b = a.take(_NEXT, axis=0)
+    x, y = flat
+    dx, dy = x.take(b) - x.take(a), y.take(b) - y.take(a)
+    return a, b, dx, dy, np.sqrt(dx * dx + dy * dy)
 
 
-def _hull_edges(p2: np.ndarray):
-    """Consecutive hull vertices (a -> b), their difference vectors and lengths. The end points are
-    gathered with one flat index (take_along_axis and roll cost 3x as much at these sizes)."""
-    sup = _hull_support(p2)
-    nxt = sup[..., _NEXT]
-    points = p2.shape[-2]
-    offset = (np.arange(sup.size // HULL_DIRECTIONS) * points).reshape(sup.shape[:-1] + (1,))
-    pa = p2.reshape(-1, 2)[sup + offset]
-    d = pa[..., _NEXT, :] - pa
-    length = np.sqrt(np.einsum("...i,...i->...", d, d))
-    return sup, nxt, d, length
+def _hull_length(p2: np.ndarray) -> np.ndarray:
+    """Perimeter [...] of the convex hull of points [..., P, 2] (the value alone)."""
+    return _hull_edges(p2)[4].sum(axis=0).reshape(p2.shape[:-2])
 
 
 def hull_perimeter(p2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Perimeter [...] of the convex hull of points [..., P, 2] and its gradient [..., P, 2]
     (each hull edge pulls its two ends along its direction). Shared by the vertex-space and the
     weight-space (refinement) forms of every girth."""
-    sup, nxt, d, length = _hull_edges(p2)
+    a, b, dx, dy, length = _hull_edges(p2)
+    batch, points = p2.shape[:-2], p2.shape[-2]
+    local = [(i.T % points).reshape(*batch, HULL_DIRECTIONS) for i in (a, b)]  # [..., A] point indices
+    d = np.stack([dx.T, dy.T], axis=-1).reshape(*batch, HULL_DIRECTIONS, 2)
+    length = length.T.reshape(*batch, HULL_DIRECTIONS)
     u = np.where(length[..., None] > 1e-12, d / np.maximum(length, 1e-12)[..., None], 0.0)
-    return length.sum(axis=-1), _scatter_rows(nxt, u, p2.shape) - _scatter_rows(sup, u, p2.shape)
+    return length.sum(axis=-1), _scatter_rows(local[1], u, p2.shape) - _scatter_rows(local[0], u, p2.shape)
 
 
 def polyline_length(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +107,7 @@ def polyline_length(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def girth_value(m: Measurement, vertices: np.ndarray) -> np.ndarray:
     p2 = m.points(vertices) @ m.axes.T
-    return _hull_edges(p2)[3].sum(axis=-1) * M_TO_CM
+    return _hull_length(p2) * M_TO_CM
 
 
 def girth_grad(m: Measurement, vertices: np.ndarray) -> np.ndarray:

@@ -177,7 +177,7 @@ class ReducedMeasurements:
         if m.kind == "girth":
             p2 = p @ m.axes.T
             if not grad:  # the value alone: the gradient is the costly part of a girth
-                return M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM, None
+                return M._hull_length(p2) * M.M_TO_CM, None
             perimeter, g2 = M.hull_perimeter(p2)
             return perimeter * M.M_TO_CM, ((g2 @ m.axes).reshape(len(w), -1) @ flat_b) * M.M_TO_CM
         length, gp = M.polyline_length(p)
@@ -238,7 +238,7 @@ class ReducedMeasurements:
         if self._girths is not None:
             names, p0, b = self._girths
             p2 = p0 + (w @ b.reshape(-1, self.k).T).reshape(n, *p0.shape)  # [n, G, P, 2]
-            out.update(zip(names, (M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM).T))
+            out.update(zip(names, (M._hull_length(p2) * M.M_TO_CM).T))
         if self._rows is not None:
             out.update(self._row_values(w))
         for name in self.ms.names:
