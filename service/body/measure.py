@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -194,10 +195,12 @@ class MeasurementSet:
         return [m.name for m in self.measurements]
 
     def __getitem__(self, name: str) -> Measurement:
-        for m in self.measurements:
-            if m.name == name:
-                return m
-        raise KeyError(name)
+        return self._by_name[name]
+
+    @cached_property
+    def _by_name(self) -> dict[str, Measurement]:
+        """Name lookup: refinement asks a dozen times per served body."""
+        return {m.name: m for m in self.measurements}
 
     def check_topology(self, vertices: np.ndarray) -> None:
         if vertices.shape[-2] != self.vertex_count or vertices.shape[-1] != 3:

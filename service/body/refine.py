@@ -86,41 +86,50 @@ def refine_batch(reduced: ReducedMeasurements, targets: list[dict[str, float]], 
 def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol: np.ndarray, u: np.ndarray,
              means: np.ndarray, plausible: Plausible, max_iter: int, iterations: np.ndarray) -> None:
     """Gauss-Newton steps on the rows of u [n, K] in place until each request's residuals are below
-    tol / 1000 or its step vanishes."""
+    tol / 1000 or its step vanishes. A served body is one row and each step a dozen small array
+    operations, so the bookkeeping of who is still active only subsets when someone stopped."""
     prior = plausible.prior
     active = np.arange(len(u))
     cheap = all(reduced.ms[n].kind in CHEAP_GRADIENTS for n in names)
-    m, jac = reduced.evaluate_batch(means + _colour(prior, u), names)
+    done, damping = tol * 1e-3, np.eye(len(names))
+    ua = u.copy()  # u[active]
+    m, jac = reduced.evaluate_batch(means + _colour(prior, ua), names)
     for _ in range(max_iter):
         r = t[active] - m
-        left = ~np.all(np.abs(r) < tol * 1e-3, axis=1)
-        active, r, jac = active[left], r[left], jac[left]
-        if not len(active):
-            return
+        left = ~np.all(np.abs(r) < done, axis=1)
+        if not left.all():
+            active, r, jac, ua = active[left], r[left], jac[left], ua[left]
+            if not len(active):
+                return
         iterations[active] += 1
         js, rs = _colour_rows(prior, jac) / tol[:, None], r / tol  # equalise cm and kg rows
-        gram = js @ js.transpose(0, 2, 1)
+        jst = js.transpose(0, 2, 1)
+        gram = js @ jst
         mu = 1e-9 * np.trace(gram, axis1=1, axis2=2) / gram.shape[1]
-        rhs = rs[..., None] + js @ u[active][..., None]  # [n, M, 1]
-        lam = np.linalg.solve(gram + mu[:, None, None] * np.eye(gram.shape[1]), rhs)
-        u_new = (js.transpose(0, 2, 1) @ lam)[..., 0]
-        norm = np.linalg.norm(u_new, axis=1)
+        rhs = rs[..., None] + js @ ua[..., None]  # [n, M, 1]
+        lam = np.linalg.solve(gram + mu[:, None, None] * damping, rhs)
+        u_new = (jst @ lam)[..., 0]
+        norm = np.sqrt(np.einsum("nk,nk->n", u_new, u_new))
         u_new *= np.minimum(1.0, plausible.radius / np.maximum(norm, 1e-300))[:, None]
-        moving = np.max(np.abs(u_new - u[active]), axis=1) >= 1e-9
-        u[active] = u_new
-        active = active[moving]
-        if not len(active):
-            return
+        moving = np.max(np.abs(u_new - ua), axis=1) >= 1e-9
+        u[active] = ua = u_new
+        if not moving.all():
+            active, ua = active[moving], ua[moving]
+            if not len(active):
+                return
         # Converged steps end on a check, not a step: the values alone decide it. Where gradients
         # cost about what values do (heights and mass: no hull), the check evaluates both at once
         # and the next step reuses them (one evaluation per step instead of two; same values).
-        w = means[active] + _colour(prior, u[active])
+        w = means[active] + _colour(prior, ua)
         m, jac = reduced.evaluate_batch(w, names, grad=cheap)
-        left = ~np.all(np.abs(t[active] - m) < tol * 1e-3, axis=1)
-        active = active[left]
-        if not len(active):
-            return
-        m, jac = (m[left], jac[left]) if cheap else reduced.evaluate_batch(w[left], names)
+        left = ~np.all(np.abs(t[active] - m) < done, axis=1)
+        if not left.all():
+            active, ua, w, m = active[left], ua[left], w[left], m[left]
+            if not len(active):
+                return
+            jac = jac[left] if cheap else None
+        if not cheap:
+            m, jac = reduced.evaluate_batch(w, names)
 
 
 def _whiten(prior: Prior, centred: np.ndarray) -> np.ndarray:
