@@ -84,17 +84,39 @@ class ReducedMeasurements:
             pad = np.r_[np.arange(len(gp0)), np.full(size - len(gp0), len(gp0) - 1)]
             p0[g] = (gp0 @ m.axes.T)[pad]
             b[g] = np.einsum("pck,ac->pak", gb, m.axes)[pad]
-        return [m.name for m in girths], p0, b.reshape(len(girths), size * 2, self.k)
+        columns = [self.ms.names.index(m.name) for m in girths]
+        return columns, p0, b.reshape(len(girths), size * 2, self.k)
 
     def _stack_rows(self):
-        """Every vertical and path measurement's affine heights and points as one [R, K] map, so
-        their values for a served body are one product and a few slices (they cost 4x as much one
-        measurement at a time). Returns (r0 [R], map [K, R], plan: (name, kind, row ranges))."""
-        verticals = [m.name for m in self.ms.measurements if m.kind in ("vertical", "path")]
-        if not verticals:
+        """Every vertical and path measurement's affine heights and points as one map, so their
+        values for a served body are one product, a reduction per distinct candidate block and
+        one product summing the path segments (they cost 4x as much one measurement at a time).
+        Returns (r0 [R], map [K, R], ends [(lo, hi, extreme, top)], verticals [(column, top end,
+        bottom end)], segment starts and stops [S, 3] into R, segments to path columns [S, C],
+        path columns), or None."""
+        names = [m.name for m in self.ms.measurements if m.kind in ("vertical", "path")]
+        if not names:
             return None
-        r0, rows, plan = self._stack(verticals)
-        return r0, np.ascontiguousarray(rows.T), plan  # [K, R]: w @ rows reads it in order
+        r0, rows, plan = self._stack(names)
+        column = {name: j for j, name in enumerate(self.ms.names)}
+        ends, verticals, starts, stops, paths = [], [], [], [], []
+        for name, kind, ranges in plan:
+            if kind == "vertical":
+                keys = [(*ranges[0], True), (*ranges[1], False)]  # the top's max, the bottom's min
+                ends += [key for key in keys if key not in ends]
+                verticals.append((column[name], ends.index(keys[0]), ends.index(keys[1])))
+                continue
+            (lo, hi, _), = ranges
+            points = np.arange(lo, hi).reshape(-1, 3)
+            starts.append(points[:-1])
+            stops.append(points[1:])
+            paths.append((column[name], len(points) - 1))
+        segments = np.zeros((sum(count for _, count in paths), len(paths)))
+        first = np.cumsum([0] + [count for _, count in paths])
+        for p, (lo, hi) in enumerate(zip(first[:-1], first[1:])):
+            segments[lo:hi, p] = 1.0
+        path = (np.concatenate(starts), np.concatenate(stops), segments, [c for c, _ in paths]) if paths else None
+        return r0, np.ascontiguousarray(rows.T), ends, verticals, path
 
     def _stack(self, names: list[str]):
         """`_stack_rows` of some vertical and path measurements. A block of candidate heights that
@@ -119,22 +141,19 @@ class ReducedMeasurements:
             plan.append((name, kind, ranges))
         return np.concatenate(r0), np.ascontiguousarray(np.vstack(rows)), plan
 
-    def _row_values(self, w: np.ndarray) -> dict[str, np.ndarray]:
-        """Values [n] of the vertical and path measurements (see `_stack_rows`) at weights [n, K]."""
-        r0, rows, plan = self._rows
+    def _row_values(self, w: np.ndarray, out: np.ndarray) -> None:
+        """The vertical and path measurements (see `_stack_rows`) at weights [n, K] into their
+        columns of out [n, M_all]."""
+        r0, rows, ends, verticals, path = self._rows
         y = w @ rows + r0  # [n, R]
-        out = {}
-        for name, kind, ranges in plan:
-            if kind == "path":
-                (lo, hi, _), = ranges
-                d = np.diff(y[:, lo:hi].reshape(len(w), -1, 3), axis=1)
-                out[name] = np.sqrt(np.einsum("npi,npi->np", d, d)).sum(axis=1) * M.M_TO_CM
-                continue
-            (t0, t1, top_extreme), (b0, b1, bottom_extreme) = ranges
-            top = y[:, t0:t1].max(axis=1) if top_extreme else y[:, t0]
-            bottom = y[:, b0:b1].min(axis=1) if bottom_extreme else y[:, b0]
-            out[name] = (top - bottom) * M.M_TO_CM
-        return out
+        heights = [(y[:, lo:hi].max(axis=1) if top else y[:, lo:hi].min(axis=1)) if extreme else y[:, lo]
+                   for lo, hi, extreme, top in ends]
+        for j, top, bottom in verticals:
+            out[:, j] = (heights[top] - heights[bottom]) * M.M_TO_CM
+        if path is not None:
+            starts, stops, segments, columns = path
+            d = y[:, stops] - y[:, starts]  # [n, S, 3]
+            out[:, columns] = np.sqrt(np.einsum("nsi,nsi->ns", d, d)) @ segments * M.M_TO_CM
 
     @staticmethod
     def _vertical_row(mean: np.ndarray, basis: np.ndarray, idx: np.ndarray, w: np.ndarray, top: bool):
@@ -234,17 +253,17 @@ class ReducedMeasurements:
     def values_batch(self, w: np.ndarray) -> np.ndarray:
         """Every measurement [n, M_all] (in `ms.names` order) of weights [n, K]."""
         n = len(w)
-        out = {}
+        out = np.empty((n, len(self.ms.measurements)))
         if self._girths is not None:
-            names, p0, b = self._girths
+            columns, p0, b = self._girths
             p2 = p0 + (w @ b.reshape(-1, self.k).T).reshape(n, *p0.shape)  # [n, G, P, 2]
-            out.update(zip(names, (M._hull_length(p2) * M.M_TO_CM).T))
+            out[:, columns] = M._hull_length(p2) * M.M_TO_CM
         if self._rows is not None:
-            out.update(self._row_values(w))
-        for name in self.ms.names:
-            if name not in out:
-                out[name] = self.value_and_grad_batch(name, w, grad=False)[0]
-        return np.stack([out[n] for n in self.ms.names], axis=1)
+            self._row_values(w, out)
+        for j, m in enumerate(self.ms.measurements):
+            if m.kind == "mass":
+                out[:, j] = self._mass_batch(w, grad=False)[0]
+        return out
 
     def values(self, w: np.ndarray) -> dict[str, float]:
         """Every measurement of one body's weights [K], by name."""
