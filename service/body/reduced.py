@@ -98,6 +98,8 @@ class ReducedMeasurements:
         if not names:
             return None
         r0, rows, plan = self._stack(names)
+        self._row_map = rows  # [R, K]: the Jacobian rows of the candidates refinement picks
+        self._ranges = {name: ranges for name, _, ranges in plan}
         column = {name: j for j, name in enumerate(self.ms.names)}
         ends, verticals, starts, stops, paths = [], [], [], [], []
         for name, kind, ranges in plan:
@@ -204,21 +206,22 @@ class ReducedMeasurements:
 
     def evaluate_batch(self, w: np.ndarray, names: list[str], grad: bool = True):
         """Values [n, M] and Jacobians [n, M, K] (None without `grad`) of `names` at weights [n, K].
-        The vertical measurements' candidate heights are one stacked product (`_stack`), planned
-        once per set of names: refinement evaluates the same set 2-3 times per body, and one
-        product plus index arithmetic costs a third of a call per measurement (measured)."""
+        The vertical measurements' candidate heights are one product with the map the achieved
+        values use (`_stack_rows`: one copy in cache for both), planned once per set of names:
+        refinement evaluates the same set 2-3 times per body, and one product plus index
+        arithmetic costs a third of a call per measurement (measured)."""
         key = tuple(names)
         plan = self._plans.get(key)
         if plan is None:
             if len(self._plans) >= MAX_PLANS:  # bounded however many distinct sets clients send
                 self._plans.clear()
             plan = self._plans[key] = self._plan(key)
-        rows, vertical, others = plan
+        vertical, others = plan
         n = len(w)
         values = np.empty((n, len(key)))
         jac = np.empty((n, len(key), self.k)) if grad else None
-        if rows is not None:
-            r0, b, bt = rows
+        if vertical:
+            r0, bt, b = self._rows[0], self._rows[1], self._row_map
             y = w @ bt + r0  # [n, R]
             at = np.arange(n)
             for j, ((t0, t1, top), (b0, b1, bottom)) in vertical:
@@ -235,15 +238,11 @@ class ReducedMeasurements:
         return values, jac
 
     def _plan(self, names: tuple[str, ...]):
-        """(stacked rows (r0 [R], map [R, K], its transpose) or None, [(column, row ranges)] of the
-        vertical names, [(column, name)] of the others)."""
-        vertical = [name for name in names if self.ms[name].kind == "vertical"]
-        column = {name: j for j, name in enumerate(names)}
-        others = [(j, name) for j, name in enumerate(names) if name not in vertical]
-        if not vertical:
-            return None, [], others
-        r0, b, plan = self._stack(vertical)
-        return (r0, b, np.ascontiguousarray(b.T)), [(column[name], ranges) for name, _, ranges in plan], others
+        """([(column, row ranges in `_stack_rows`' map)] of the vertical names, [(column, name)]
+        of the others)."""
+        vertical = [(j, self._ranges[name]) for j, name in enumerate(names) if self.ms[name].kind == "vertical"]
+        others = [(j, name) for j, name in enumerate(names) if self.ms[name].kind != "vertical"]
+        return vertical, others
 
     def evaluate(self, w: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
         """Values [M] and Jacobian [M, K] of one body's weights [K]."""
