@@ -86,26 +86,27 @@ def refine_batch(reduced: ReducedMeasurements, targets: list[dict[str, float]], 
 def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol: np.ndarray, u: np.ndarray,
              means: np.ndarray, plausible: Plausible, max_iter: int, iterations: np.ndarray) -> None:
     """Gauss-Newton steps on the rows of u [n, K] in place until each request's residuals are below
-    tol / 1000 or its step vanishes. A served body is one row and each step a dozen small array
-    operations, so the bookkeeping of who is still active only subsets when someone stopped."""
+    tol / 1000 or its step vanishes. A served body is one row and each step a few dozen small array
+    operations, so the rows still active (`active`, and their targets, means and u) are subset
+    only when one stopped."""
     prior = plausible.prior
     active = np.arange(len(u))
     cheap = all(reduced.ms[n].kind in CHEAP_GRADIENTS for n in names)
-    done, damping = tol * 1e-3, np.eye(len(names))
-    ua = u.copy()  # u[active]
-    m, jac = reduced.evaluate_batch(means + _colour(prior, ua), names)
+    done, damping, tol_rows = tol * 1e-3, np.eye(len(names)), tol[:, None]
+    ua, ta, ma = u.copy(), t, means
+    m, jac = reduced.evaluate_batch(ma + _colour(prior, ua), names)
+    r = ta - m
     for _ in range(max_iter):
-        r = t[active] - m
         left = ~np.all(np.abs(r) < done, axis=1)
         if not left.all():
-            active, r, jac, ua = active[left], r[left], jac[left], ua[left]
+            active, r, jac, ua, ta, ma = active[left], r[left], jac[left], ua[left], ta[left], ma[left]
             if not len(active):
                 return
         iterations[active] += 1
-        js, rs = _colour_rows(prior, jac) / tol[:, None], r / tol  # equalise cm and kg rows
+        js, rs = _colour_rows(prior, jac) / tol_rows, r / tol  # equalise cm and kg rows
         jst = js.transpose(0, 2, 1)
         gram = js @ jst
-        mu = 1e-9 * np.trace(gram, axis1=1, axis2=2) / gram.shape[1]
+        mu = np.trace(gram, axis1=1, axis2=2) * (1e-9 / gram.shape[1])
         rhs = rs[..., None] + js @ ua[..., None]  # [n, M, 1]
         lam = np.linalg.solve(gram + mu[:, None, None] * damping, rhs)
         u_new = (jst @ lam)[..., 0]
@@ -114,22 +115,24 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
         moving = np.max(np.abs(u_new - ua), axis=1) >= 1e-9
         u[active] = ua = u_new
         if not moving.all():
-            active, ua = active[moving], ua[moving]
+            active, ua, ta, ma = active[moving], ua[moving], ta[moving], ma[moving]
             if not len(active):
                 return
         # Converged steps end on a check, not a step: the values alone decide it. Where gradients
         # cost about what values do (heights and mass: no hull), the check evaluates both at once
         # and the next step reuses them (one evaluation per step instead of two; same values).
-        w = means[active] + _colour(prior, ua)
+        w = ma + _colour(prior, ua)
         m, jac = reduced.evaluate_batch(w, names, grad=cheap)
-        left = ~np.all(np.abs(t[active] - m) < done, axis=1)
+        r = ta - m
+        left = ~np.all(np.abs(r) < done, axis=1)
         if not left.all():
-            active, ua, w, m = active[left], ua[left], w[left], m[left]
+            active, ua, ta, ma, w, r = active[left], ua[left], ta[left], ma[left], w[left], r[left]
             if not len(active):
                 return
             jac = jac[left] if cheap else None
         if not cheap:
             m, jac = reduced.evaluate_batch(w, names)
+            r = ta - m
 
 
 def _whiten(prior: Prior, centred: np.ndarray) -> np.ndarray:
