@@ -70,7 +70,7 @@ def _hull_edges(p2: np.ndarray):
     points = p2.shape[-2]
     flat = np.moveaxis(p2, -1, 0).reshape(2, -1)  # [2, B*P]
     dots = (_DIRECTIONS @ flat).reshape(HULL_DIRECTIONS, -1, points)  # [A, B, P]: argmax on contiguous P
-    a = np.argmax(dots, axis=-1) + np.arange(dots.shape[1]) * points
+    a = dots.argmax(axis=-1) + np.arange(dots.shape[1]) * points
     b = a.take(_NEXT, axis=0)
     x, y = flat
     dx, dy = x.take(b) - x.take(a), y.take(b) - y.take(a)

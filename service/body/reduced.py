@@ -225,8 +225,8 @@ class ReducedMeasurements:
             y = w @ bt + r0  # [n, R]
             at = np.arange(n)
             for j, ((t0, t1, top), (b0, b1, bottom)) in vertical:
-                ti = t0 + np.argmax(y[:, t0:t1], axis=1) if top else t0
-                bi = b0 + np.argmin(y[:, b0:b1], axis=1) if bottom else b0
+                ti = t0 + y[:, t0:t1].argmax(axis=1) if top else t0
+                bi = b0 + y[:, b0:b1].argmin(axis=1) if bottom else b0
                 values[:, j] = (y[at, ti] - y[at, bi]) * M.M_TO_CM
                 if grad:
                     jac[:, j] = (b[ti] - b[bi]) * M.M_TO_CM

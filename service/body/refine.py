@@ -88,7 +88,8 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
     """Gauss-Newton steps on the rows of u [n, K] in place until each request's residuals are below
     tol / 1000 or its step vanishes. A served body is one row and each step a few dozen small array
     operations, so the rows still active (`active`, and their targets, means and u) are subset
-    only when one stopped."""
+    only when one stopped, and reductions are array methods (np.all's and np.max's Python
+    wrappers cost as much as the reductions at this size)."""
     prior = plausible.prior
     active = np.arange(len(u))
     cheap = all(reduced.ms[n].kind in CHEAP_GRADIENTS for n in names)
@@ -97,7 +98,7 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
     m, jac = reduced.evaluate_batch(ma + _colour(prior, ua), names)
     r = ta - m
     for _ in range(max_iter):
-        left = ~np.all(np.abs(r) < done, axis=1)
+        left = ~(np.abs(r) < done).all(axis=1)
         if not left.all():
             active, r, jac, ua, ta, ma = active[left], r[left], jac[left], ua[left], ta[left], ma[left]
             if not len(active):
@@ -106,13 +107,13 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
         js, rs = _colour_rows(prior, jac) / tol_rows, r / tol  # equalise cm and kg rows
         jst = js.transpose(0, 2, 1)
         gram = js @ jst
-        mu = np.trace(gram, axis1=1, axis2=2) * (1e-9 / gram.shape[1])
+        mu = gram.trace(axis1=1, axis2=2) * (1e-9 / gram.shape[1])
         rhs = rs[..., None] + js @ ua[..., None]  # [n, M, 1]
         lam = np.linalg.solve(gram + mu[:, None, None] * damping, rhs)
         u_new = (jst @ lam)[..., 0]
         norm = np.sqrt(np.einsum("nk,nk->n", u_new, u_new))
         u_new *= np.minimum(1.0, plausible.radius / np.maximum(norm, 1e-300))[:, None]
-        moving = np.max(np.abs(u_new - ua), axis=1) >= 1e-9
+        moving = np.abs(u_new - ua).max(axis=1) >= 1e-9
         u[active] = ua = u_new
         if not moving.all():
             active, ua, ta, ma = active[moving], ua[moving], ta[moving], ma[moving]
@@ -124,7 +125,7 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
         w = ma + _colour(prior, ua)
         m, jac = reduced.evaluate_batch(w, names, grad=cheap)
         r = ta - m
-        left = ~np.all(np.abs(r) < done, axis=1)
+        left = ~(np.abs(r) < done).all(axis=1)
         if not left.all():
             active, ua, ta, ma, w, r = active[left], ua[left], ta[left], ma[left], w[left], r[left]
             if not len(active):
