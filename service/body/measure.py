@@ -52,8 +52,11 @@ class Measurement:
 # Values and gradients per kind. Each gradient function returns d value / d points, [..., P, 3].
 
 
-_ANGLES = np.linspace(0.0, 2.0 * np.pi, HULL_DIRECTIONS, endpoint=False)
-_DIRECTIONS = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)], axis=1)  # [A, 2]
+_ANGLES = np.linspace(0.0, np.pi, HULL_DIRECTIONS // 2, endpoint=False)
+# The first half of the A directions; the second is exactly its negation (d[a + A/2] = -d[a], where
+# cos and sin of the angle + pi would differ in the last bit), so the support in direction a + A/2
+# is the argmin of the dot products of direction a: half the products and half the memory.
+_HALF_DIRECTIONS = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)], axis=1)  # [A/2, 2]
 
 
 _NEXT = np.roll(np.arange(HULL_DIRECTIONS), -1)  # direction a -> a + 1 (cyclic)
@@ -63,14 +66,14 @@ def _hull_edges(p2: np.ndarray):
     """The hull of points [..., P, 2] in angular order as edges (a -> b) between the support points
     of consecutive directions, all in [A, B] layout (direction, ring of the flattened batch):
     flat indices of a and b into the B*P points, the edge vectors (x and y) and their lengths.
-    All rings go through one [A, 2] @ [2, B*P] product (a batched matmul over rings with an inner
+    All rings go through one [A/2, 2] @ [2, B*P] product (a batched matmul over rings with an inner
     dimension of 2 took 1.2x as long) and the end points are gathered per coordinate with flat
     indices (fancy indexing of [..., 2] rows and of a rolled axis took 4x as long; measured on
     the 8 girths of a served body)."""
     points = p2.shape[-2]
     flat = np.moveaxis(p2, -1, 0).reshape(2, -1)  # [2, B*P]
-    dots = (_DIRECTIONS @ flat).reshape(HULL_DIRECTIONS, -1, points)  # [A, B, P]: argmax on contiguous P
-    a = dots.argmax(axis=-1) + np.arange(dots.shape[1]) * points
+    dots = (_HALF_DIRECTIONS @ flat).reshape(HULL_DIRECTIONS // 2, -1, points)  # [A/2, B, P]: contiguous P
+    a = np.concatenate([dots.argmax(axis=-1), dots.argmin(axis=-1)]) + np.arange(dots.shape[1]) * points
     b = a.take(_NEXT, axis=0)
     x, y = flat
     dx, dy = x.take(b) - x.take(a), y.take(b) - y.take(a)
