@@ -8,6 +8,7 @@ joint cubes are dropped); the joint cubes still place the skeleton, via `Rig.hea
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -20,21 +21,45 @@ from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
 from service.rig.rig import Rig, load_rig
 from service.rig.shoulders import corrected_weights
 
-__all__ = ["body_mesh", "body_glb", "vertex_normals", "normals_of_columns", "incidence_matrix", "stacked_incidence"]
+__all__ = ["body_mesh", "body_glb", "vertex_normals", "normals_of_columns", "incidence_matrix", "face_table", "FaceTable"]
 
 
 def incidence_matrix(faces: np.ndarray, vertex_count: int) -> sp.csr_matrix:
-    """Sparse [V, F] vertex-face incidence, so summing face normals is one product."""
+    """Sparse [V, F] vertex-face incidence (which faces each vertex's normal sums)."""
     faces = np.asarray(faces)
     columns = np.repeat(np.arange(len(faces)), faces.shape[1])
     return sp.csr_matrix((np.ones(faces.size, dtype=np.float32), (faces.ravel(), columns)),
                          shape=(vertex_count, len(faces)))
 
 
-def stacked_incidence(incidence: sp.csr_matrix) -> sp.csr_matrix:
-    """[3V, 3F] block-diagonal copies of a [V, F] incidence: the three axes summed in one product
-    (one sparse call instead of three: 10 % of the normals' time, measured)."""
-    return sp.block_diag([incidence] * 3, format="csr", dtype=np.float32)
+@dataclass(frozen=True)
+class FaceTable:
+    """The faces around each vertex, for summing face normals with gathers instead of a sparse
+    product: the first `width` of each vertex as a [width, V] table of face indices (a vertex with
+    fewer points at face F, a zero area appended to the F faces), the rest as (vertex, face)
+    pairs. Almost every body vertex has 4 quads (170 have 3, 168 have 5): the table's gathers
+    read no sparse data array and take 3 % less of a served GLB than the product (measured)."""
+
+    first: np.ndarray  # [width, V] intp
+    rest: tuple[np.ndarray, np.ndarray]  # vertices [E], faces [E], in vertex then face order
+    face_count: int
+
+
+def face_table(incidence: sp.csr_matrix) -> FaceTable:
+    """The `FaceTable` of a [V, F] incidence, as wide as its most common vertex valence."""
+    incidence = incidence.tocsr()
+    incidence.sort_indices()
+    vertices, faces = incidence.shape
+    times = np.rint(incidence.data).astype(np.intp)  # a face naming a vertex twice counts twice
+    rows = np.repeat(np.repeat(np.arange(vertices), np.diff(incidence.indptr)), times)
+    columns = np.repeat(incidence.indices, times).astype(np.intp)
+    counts = np.bincount(rows, minlength=vertices)
+    width = int(np.argmax(np.bincount(counts)))
+    slot = np.arange(len(rows)) - np.repeat(np.cumsum(counts) - counts, counts)  # position in its row
+    first = np.full((width, vertices), faces, dtype=np.intp)
+    kept = slot < width
+    first[slot[kept], rows[kept]] = columns[kept]
+    return FaceTable(first, (rows[~kept], columns[~kept]), faces)
 
 
 @lru_cache(maxsize=1)
@@ -43,31 +68,30 @@ def _body_incidence() -> sp.csr_matrix:
 
 
 @lru_cache(maxsize=1)
-def _body_stacked_incidence() -> sp.csr_matrix:
-    return stacked_incidence(_body_incidence())
+def _body_face_table() -> FaceTable:
+    return face_table(_body_incidence())
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence: sp.csr_matrix | None = None) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, table: FaceTable | None = None) -> np.ndarray:
     """Unit area-weighted vertex normals [V, 3] of a triangle [F, 3] or quad [F, 4] mesh: the sum of
     the vector areas of the faces around each vertex (a quad's is half the cross product of its
     diagonals; the body's 13,378 quads take half the work of its 26,756 triangles). A vertex whose
-    faces cancel out gets +Y rather than NaN. `incidence` (`stacked_incidence` of
-    `incidence_matrix`) skips rebuilding it."""
+    faces cancel out gets +Y rather than NaN. `table` (`face_table` of `incidence_matrix`) skips
+    rebuilding it."""
     faces = np.asarray(faces)
     # float32 gathers: normals are written as float32 anyway, and this halves the memory traffic.
     columns = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).T)  # [3, V]: per-axis gathers
     if faces.size and (faces.min() < 0 or faces.max() >= columns.shape[1]):
         raise ValueError(f"faces index vertices outside 0..{columns.shape[1] - 1}")
-    if incidence is None:
-        incidence = stacked_incidence(incidence_matrix(faces, columns.shape[1]))
-    return normals_of_columns(columns, np.ascontiguousarray(faces.T, dtype=np.intp), incidence).T
+    if table is None:
+        table = face_table(incidence_matrix(faces, columns.shape[1]))
+    return normals_of_columns(columns, np.ascontiguousarray(faces.T, dtype=np.intp), table).T
 
 
-def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, incidence: sp.csr_matrix) -> np.ndarray:
+def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, table: FaceTable) -> np.ndarray:
     """`vertex_normals` on vertex columns [3, V] float32, faces transposed [3 or 4, F] (intp: no
-    conversion per call; in range, not checked here) and the stacked incidence [3V, 3F]: unit
-    normals [3, V]. The hot path's form (the server keeps `faces_t` and takes the columns as they
-    are decoded)."""
+    conversion per call; in range, not checked here) and their `FaceTable`: unit normals [3, V].
+    The hot path's form (the server keeps `faces_t` and takes the columns as they are decoded)."""
     # [axis, corner, face]: one gather; mode="wrap" skips the bounds check (the indices are the
     # mesh's own, in range) and takes 20 % less time than the default, measured
     corners = columns.take(faces_t, axis=1, mode="wrap")
@@ -75,12 +99,19 @@ def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, incidence: sp.c
         u, v = corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 1]
     else:
         u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    areas = np.empty(u.shape, dtype=u.dtype)  # [3, F]: the cross products, rows written in place
+    faces = table.face_count
+    areas = np.zeros((3, faces + 1), dtype=u.dtype)  # [3, F + 1]: the cross products, then a zero face
     for axis in range(3):
         a, b = (axis + 1) % 3, (axis + 2) % 3
-        np.multiply(u[a], v[b], out=areas[axis])
-        areas[axis] -= u[b] * v[a]
-    normals = (incidence @ areas.reshape(-1)).reshape(3, -1)  # [3, V]
+        np.multiply(u[a], v[b], out=areas[axis, :faces])
+        areas[axis, :faces] -= u[b] * v[a]
+    around = areas.take(table.first, axis=1, mode="wrap")  # [3, width, V]
+    normals = around[:, 0].copy()
+    for k in range(1, around.shape[1]):
+        normals += around[:, k]
+    rows, extra = table.rest
+    if len(rows):
+        np.add.at(normals, (slice(None), rows), areas[:, extra])
     length = np.sqrt(np.einsum("av,av->v", normals, normals))
     degenerate = length <= 1e-12
     normals /= np.maximum(length, 1e-30)
@@ -120,7 +151,7 @@ def body_mesh(vertices: np.ndarray, rig: str | Rig = "game_engine", name: str = 
     template = load_template()
     rig = _rig(rig)
     body = vertices[:BODY_VERTEX_COUNT]
-    normals = vertex_normals(body, template.quads, _body_stacked_incidence())
+    normals = vertex_normals(body, template.quads, _body_face_table())
     split = template.split_vertex
     joints, weights = _split_skin(rig)
     return SkinnedMesh(

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.assembly.body_glb import _body_incidence, _template, normals_of_columns, stacked_incidence
+from service.assembly.body_glb import _body_incidence, _template, face_table, normals_of_columns
 from service.body.assets import TOTAL_VERTEX_COUNT
 from service.body.template import load_template
 from service.rig.rig import Rig, load_rig
@@ -46,7 +46,7 @@ class ShapeGlb:
         first = np.zeros(TOTAL_VERTEX_COUNT, dtype=np.int64)
         first[split[::-1]] = np.arange(len(split))[::-1]  # the first split copy of each vertex
         self._faces_t = np.ascontiguousarray(first[template.quads].T, dtype=np.intp)  # [4, F] split indices
-        self._incidence = stacked_incidence(_body_incidence()[split])  # [3S, 3F]: split rows, original faces
+        self._faces_around = face_table(_body_incidence()[split])  # split rows, original faces
         self._glb = _template(self.rig)
 
     def columns(self, weights: np.ndarray) -> np.ndarray:
@@ -55,7 +55,7 @@ class ShapeGlb:
 
     def normals(self, columns: np.ndarray) -> np.ndarray:
         """Unit smoothed normals [3, S] float32 of positions [3, S]."""
-        return normals_of_columns(columns, self._faces_t, self._incidence)
+        return normals_of_columns(columns, self._faces_t, self._faces_around)
 
     def heads(self, weights: np.ndarray) -> np.ndarray:
         """Joint heads [J, 3] (metres) of weights [K]."""
