@@ -7,8 +7,8 @@ here is linear in the weights up to the normals, so `ShapeGlb` precomputes, once
 
 * the basis restricted to the split vertices, in split order and float32 (positions come out of
   one product already in glTF order; 25 % fewer columns than the full decode);
-* the body quads re-indexed to split vertices and the vertex-face incidence gathered to split rows,
-  so the smoothed normals come out in split order too (each split copy sums the faces around its
+* the body quads re-indexed to split vertices and the faces around each vertex (`face_table`)
+  gathered to split rows, so the smoothed normals come out in split order too (each split copy sums the faces around its
   original vertex: normals stay smooth across seams, as in `body_mesh`);
 * the joint heads as an affine map of the weights ([K, J, 3]).
 
