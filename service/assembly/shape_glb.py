@@ -7,8 +7,8 @@ here is linear in the weights up to the normals, so `ShapeGlb` precomputes, once
 
 * the basis restricted to the split vertices, in split order and float32 (positions come out of
   one product already in glTF order; 25 % fewer columns than the full decode);
-* the body quads re-indexed to split vertices and the vertex-face incidence gathered to split rows,
-  so the smoothed normals come out in split order too (each split copy sums the faces around its
+* the body quads re-indexed to split vertices and the faces around each vertex (`face_table`)
+  gathered to split rows, so the smoothed normals come out in split order too (each split copy sums the faces around its
   original vertex: normals stay smooth across seams, as in `body_mesh`);
 * the joint heads as an affine map of the weights ([K, J, 3]).
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.assembly.body_glb import _body_incidence, _template, normals_of_columns
+from service.assembly.body_glb import _body_incidence, _template, face_table, normals_of_columns
 from service.body.assets import TOTAL_VERTEX_COUNT
 from service.body.template import load_template
 from service.rig.rig import Rig, load_rig
@@ -45,8 +45,8 @@ class ShapeGlb:
         self._heads = self.rig.heads(basis3).reshape(k, -1)  # [K, J*3] (floor rows are 0)
         first = np.zeros(TOTAL_VERTEX_COUNT, dtype=np.int64)
         first[split[::-1]] = np.arange(len(split))[::-1]  # the first split copy of each vertex
-        self._faces_t = np.ascontiguousarray(first[template.quads].T, dtype=np.int32)  # [4, F] split indices
-        self._incidence = _body_incidence()[split]  # [S, F]: split rows, original faces
+        self._faces_t = np.ascontiguousarray(first[template.quads].T, dtype=np.intp)  # [4, F] split indices
+        self._faces_around = face_table(_body_incidence()[split])  # split rows, original faces
         self._glb = _template(self.rig)
 
     def columns(self, weights: np.ndarray) -> np.ndarray:
@@ -55,7 +55,7 @@ class ShapeGlb:
 
     def normals(self, columns: np.ndarray) -> np.ndarray:
         """Unit smoothed normals [3, S] float32 of positions [3, S]."""
-        return normals_of_columns(columns, self._faces_t, self._incidence)
+        return normals_of_columns(columns, self._faces_t, self._faces_around)
 
     def heads(self, weights: np.ndarray) -> np.ndarray:
         """Joint heads [J, 3] (metres) of weights [K]."""

@@ -17,6 +17,7 @@ from service.body.measure import Measurement, MeasurementSet
 
 MASS_CHUNK = 1024
 EXTREME_BAND = 0.06  # m
+MAX_PLANS = 1024  # cached evaluation plans (one per distinct set of requested measurements)
 
 
 def volume_polynomial(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray) -> list[np.ndarray]:
@@ -65,6 +66,7 @@ class ReducedMeasurements:
                 b = np.einsum("spkc,pk->pcs", basis[:, m.idx], m.w)  # [P, 3, K]
                 self._affine[m.name] = (p0, b, b.reshape(-1, self.k))
         self._girths = self._stack_girths()
+        self._plans: dict = {}
         self._rows = self._stack_rows()
 
     def _stack_girths(self):
@@ -82,48 +84,78 @@ class ReducedMeasurements:
             pad = np.r_[np.arange(len(gp0)), np.full(size - len(gp0), len(gp0) - 1)]
             p0[g] = (gp0 @ m.axes.T)[pad]
             b[g] = np.einsum("pck,ac->pak", gb, m.axes)[pad]
-        return [m.name for m in girths], p0, b.reshape(len(girths), size * 2, self.k)
+        columns = [self.ms.names.index(m.name) for m in girths]
+        return columns, p0, b.reshape(len(girths), size * 2, self.k)
 
     def _stack_rows(self):
-        """Every vertical and path measurement's affine heights and points as one [R, K] map, so
-        their values for a served body are one product and a few slices (they cost 4x as much one
-        measurement at a time). Returns (r0 [R], map [R, K], plan: (name, kind, row ranges))."""
-        r0, rows, plan, start = [], [], [], 0
-        for m in self.ms.measurements:
-            if m.kind == "vertical":
-                ranges = []
-                for y0, by, extreme in self._affine[m.name]:
-                    r0.append(y0)
-                    rows.append(by)
-                    ranges.append((start, start + len(y0), extreme))
-                    start += len(y0)
-                plan.append((m.name, m.kind, ranges))
-            elif m.kind == "path":
-                p0, b, _ = self._affine[m.name]
-                r0.append(p0.reshape(-1))
-                rows.append(b.reshape(-1, self.k))
-                plan.append((m.name, m.kind, [(start, start + p0.size, None)]))
-                start += p0.size
-        if not plan:
+        """Every vertical and path measurement's affine heights and points as one map, so their
+        values for a served body are one product, a reduction per distinct candidate block and
+        one product summing the path segments (they cost 4x as much one measurement at a time).
+        Returns (r0 [R], map [K, R], ends [(lo, hi, extreme, top)], verticals [(column, top end,
+        bottom end)], segment starts and stops [S, 3] into R, segments to path columns [S, C],
+        path columns), or None."""
+        names = [m.name for m in self.ms.measurements if m.kind in ("vertical", "path")]
+        if not names:
             return None
+        r0, rows, plan = self._stack(names)
+        self._row_map = rows  # [R, K]: the Jacobian rows of the candidates refinement picks
+        self._ranges = {name: ranges for name, _, ranges in plan}
+        column = {name: j for j, name in enumerate(self.ms.names)}
+        ends, verticals, starts, stops, paths = [], [], [], [], []
+        for name, kind, ranges in plan:
+            if kind == "vertical":
+                keys = [(*ranges[0], True), (*ranges[1], False)]  # the top's max, the bottom's min
+                ends += [key for key in keys if key not in ends]
+                verticals.append((column[name], ends.index(keys[0]), ends.index(keys[1])))
+                continue
+            (lo, hi, _), = ranges
+            points = np.arange(lo, hi).reshape(-1, 3)
+            starts.append(points[:-1])
+            stops.append(points[1:])
+            paths.append((column[name], len(points) - 1))
+        segments = np.zeros((sum(count for _, count in paths), len(paths)))
+        first = np.cumsum([0] + [count for _, count in paths])
+        for p, (lo, hi) in enumerate(zip(first[:-1], first[1:])):
+            segments[lo:hi, p] = 1.0
+        path = (np.concatenate(starts), np.concatenate(stops), segments, [c for c, _ in paths]) if paths else None
+        return r0, np.ascontiguousarray(rows.T), ends, verticals, path
+
+    def _stack(self, names: list[str]):
+        """`_stack_rows` of some vertical and path measurements. A block of candidate heights that
+        several measurements share (the soles of height and leg length) is stacked once."""
+        r0, rows, plan, blocks, start = [], [], [], [], 0
+        for name in names:
+            kind = self.ms[name].kind
+            parts = self._affine[name] if kind == "vertical" else [(self._affine[name][0].reshape(-1),
+                                                                   self._affine[name][1].reshape(-1, self.k), None)]
+            ranges = []
+            for y0, by, extreme in parts:
+                same = [lo for lo, (b0, bb) in blocks if b0.shape == y0.shape and np.array_equal(b0, y0)
+                        and np.array_equal(bb, by)]
+                if same:
+                    ranges.append((same[0], same[0] + len(y0), extreme))
+                    continue
+                blocks.append((start, (y0, by)))
+                r0.append(y0)
+                rows.append(by)
+                ranges.append((start, start + len(y0), extreme))
+                start += len(y0)
+            plan.append((name, kind, ranges))
         return np.concatenate(r0), np.ascontiguousarray(np.vstack(rows)), plan
 
-    def _row_values(self, w: np.ndarray) -> dict[str, np.ndarray]:
-        """Values [n] of the vertical and path measurements (see `_stack_rows`) at weights [n, K]."""
-        r0, rows, plan = self._rows
-        y = r0 + w @ rows.T  # [n, R]
-        out = {}
-        for name, kind, ranges in plan:
-            if kind == "path":
-                (lo, hi, _), = ranges
-                d = np.diff(y[:, lo:hi].reshape(len(w), -1, 3), axis=1)
-                out[name] = np.sqrt(np.einsum("npi,npi->np", d, d)).sum(axis=1) * M.M_TO_CM
-                continue
-            (t0, t1, top_extreme), (b0, b1, bottom_extreme) = ranges
-            top = y[:, t0:t1].max(axis=1) if top_extreme else y[:, t0]
-            bottom = y[:, b0:b1].min(axis=1) if bottom_extreme else y[:, b0]
-            out[name] = (top - bottom) * M.M_TO_CM
-        return out
+    def _row_values(self, w: np.ndarray, out: np.ndarray) -> None:
+        """The vertical and path measurements (see `_stack_rows`) at weights [n, K] into their
+        columns of out [n, M_all]."""
+        r0, rows, ends, verticals, path = self._rows
+        y = w @ rows + r0  # [n, R]
+        heights = [(y[:, lo:hi].max(axis=1) if top else y[:, lo:hi].min(axis=1)) if extreme else y[:, lo]
+                   for lo, hi, extreme, top in ends]
+        for j, top, bottom in verticals:
+            out[:, j] = (heights[top] - heights[bottom]) * M.M_TO_CM
+        if path is not None:
+            starts, stops, segments, columns = path
+            d = y[:, stops] - y[:, starts]  # [n, S, 3]
+            out[:, columns] = np.sqrt(np.einsum("nsi,nsi->ns", d, d)) @ segments * M.M_TO_CM
 
     @staticmethod
     def _vertical_row(mean: np.ndarray, basis: np.ndarray, idx: np.ndarray, w: np.ndarray, top: bool):
@@ -155,42 +187,62 @@ class ReducedMeasurements:
         p0, _, flat_b = self._affine[name]
         return p0 + (w @ flat_b.T).reshape(len(w), *p0.shape)  # [n, P, 3]
 
-    def _vertical_batch(self, name: str, w: np.ndarray, grad: bool):
-        ends, grads = [], []
-        for row, (pick, extreme_of) in enumerate(((np.argmax, np.max), (np.argmin, np.min))):
-            y0, by, extreme = self._affine[name][row]
-            ys = y0 + w @ by.T  # [n, C]
-            ends.append(extreme_of(ys, axis=1) if extreme else ys[:, 0])
-            if grad:
-                grads.append(by[pick(ys, axis=1)] if extreme else np.broadcast_to(by[0], w.shape))
-        value = (ends[0] - ends[1]) * M.M_TO_CM
-        return value, ((grads[0] - grads[1]) * M.M_TO_CM if grad else None)
-
     def value_and_grad_batch(self, name: str, w: np.ndarray, grad: bool = True):
-        """Values [n] and (unless `grad` is False: None) Jacobian rows [n, K] of one measurement."""
+        """Values [n] and (unless `grad` is False: None) Jacobian rows [n, K] of one girth, path or
+        mass measurement (the vertical ones go through `evaluate_batch`'s stacked heights)."""
         m = self.ms[name]
         if m.kind == "mass":
             return self._mass_batch(w, grad)
-        if m.kind == "vertical":
-            return self._vertical_batch(name, w, grad)
         p = self._points_batch(name, w)
         flat_b = self._affine[name][2]
         if m.kind == "girth":
             p2 = p @ m.axes.T
             if not grad:  # the value alone: the gradient is the costly part of a girth
-                return M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM, None
+                return M._hull_length(p2) * M.M_TO_CM, None
             perimeter, g2 = M.hull_perimeter(p2)
             return perimeter * M.M_TO_CM, ((g2 @ m.axes).reshape(len(w), -1) @ flat_b) * M.M_TO_CM
         length, gp = M.polyline_length(p)
         return length * M.M_TO_CM, (gp.reshape(len(w), -1) @ flat_b) * M.M_TO_CM
 
     def evaluate_batch(self, w: np.ndarray, names: list[str], grad: bool = True):
-        """Values [n, M] and Jacobians [n, M, K] (None without `grad`) of `names` at weights [n, K]."""
-        out = [self.value_and_grad_batch(n, w, grad) for n in names]
-        values = np.stack([v for v, _ in out], axis=1) if out else np.zeros((len(w), 0))
-        if not grad:
-            return values, None
-        return values, (np.stack([g for _, g in out], axis=1) if out else np.zeros((len(w), 0, self.k)))
+        """Values [n, M] and Jacobians [n, M, K] (None without `grad`) of `names` at weights [n, K].
+        The vertical measurements' candidate heights are one product with the map the achieved
+        values use (`_stack_rows`: one copy in cache for both), planned once per set of names:
+        refinement evaluates the same set 2-3 times per body, and one product plus index
+        arithmetic costs a third of a call per measurement (measured)."""
+        key = tuple(names)
+        plan = self._plans.get(key)
+        if plan is None:
+            if len(self._plans) >= MAX_PLANS:  # bounded however many distinct sets clients send
+                self._plans.clear()
+            plan = self._plans[key] = self._plan(key)
+        vertical, others = plan
+        n = len(w)
+        values = np.empty((n, len(key)))
+        jac = np.empty((n, len(key), self.k)) if grad else None
+        if vertical:
+            r0, bt, b = self._rows[0], self._rows[1], self._row_map
+            y = w @ bt + r0  # [n, R]
+            at = np.arange(n)
+            for j, ((t0, t1, top), (b0, b1, bottom)) in vertical:
+                ti = t0 + y[:, t0:t1].argmax(axis=1) if top else t0
+                bi = b0 + y[:, b0:b1].argmin(axis=1) if bottom else b0
+                values[:, j] = (y[at, ti] - y[at, bi]) * M.M_TO_CM
+                if grad:
+                    jac[:, j] = (b[ti] - b[bi]) * M.M_TO_CM
+        for j, name in others:
+            value, g = self.value_and_grad_batch(name, w, grad)
+            values[:, j] = value
+            if grad:
+                jac[:, j] = g
+        return values, jac
+
+    def _plan(self, names: tuple[str, ...]):
+        """([(column, row ranges in `_stack_rows`' map)] of the vertical names, [(column, name)]
+        of the others)."""
+        vertical = [(j, self._ranges[name]) for j, name in enumerate(names) if self.ms[name].kind == "vertical"]
+        others = [(j, name) for j, name in enumerate(names) if self.ms[name].kind != "vertical"]
+        return vertical, others
 
     def evaluate(self, w: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
         """Values [M] and Jacobian [M, K] of one body's weights [K]."""
@@ -200,17 +252,17 @@ class ReducedMeasurements:
     def values_batch(self, w: np.ndarray) -> np.ndarray:
         """Every measurement [n, M_all] (in `ms.names` order) of weights [n, K]."""
         n = len(w)
-        out = {}
+        out = np.empty((n, len(self.ms.measurements)))
         if self._girths is not None:
-            names, p0, b = self._girths
+            columns, p0, b = self._girths
             p2 = p0 + (w @ b.reshape(-1, self.k).T).reshape(n, *p0.shape)  # [n, G, P, 2]
-            out.update(zip(names, (M._hull_edges(p2)[3].sum(axis=-1) * M.M_TO_CM).T))
+            out[:, columns] = M._hull_length(p2) * M.M_TO_CM
         if self._rows is not None:
-            out.update(self._row_values(w))
-        for name in self.ms.names:
-            if name not in out:
-                out[name] = self.value_and_grad_batch(name, w, grad=False)[0]
-        return np.stack([out[n] for n in self.ms.names], axis=1)
+            self._row_values(w, out)
+        for j, m in enumerate(self.ms.measurements):
+            if m.kind == "mass":
+                out[:, j] = self._mass_batch(w, grad=False)[0]
+        return out
 
     def values(self, w: np.ndarray) -> dict[str, float]:
         """Every measurement of one body's weights [K], by name."""
