@@ -18,7 +18,13 @@ positions. Here the terms that matter for an artist-like placement are solved di
   limb (segments of the plane section within `SECTION_RADIUS` sphere radii of the joint), and
   midline joints (hips to head) moved onto the symmetry plane, midway between the body's front
   and back there (the embedding's branch nodes sit anywhere on the trunk's wide medial surface;
-  a whole trunk section's centre is pulled by the hanging arms).
+  a whole trunk section's centre is pulled by the hanging arms);
+* left/right pairs mirrored and averaged across the symmetry plane (`symmetrise`, Pinocchio's
+  symmetry penalty made exact): the medial graph of a symmetric body is not symmetric on the grid,
+  and single joints came out 2-3 cm to one side (both hip joints shifted the same way, one knee
+  3 cm lower than the other), which turned each leg's knee hinge differently in a retargeted clip.
+  A pair whose limb is posed differently on the two sides (mirror images more than
+  `SYMMETRY_TOLERANCE` apart anywhere below it) is left as found.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from service.rig.autorig.medial import InteriorGraph
 from service.rig.autorig.skeleton import Skeleton, compressed
 from service.rig.autorig.volume import Volume
 
-__all__ = ["refine_joints", "CENTRED", "landmarks"]
+__all__ = ["refine_joints", "CENTRED", "landmarks", "symmetrise"]
 
 # Skeleton metres from the crotch up to the pelvis joint (8.7-9.2 cm on 6 population bodies) and
 # to the hip joints (7.2-8.3 cm on 8 bodies, where the path through the leg's top varies by 3 cm).
@@ -48,6 +54,7 @@ CENTRED = ("elbow", "wrist", "knee", "ankle")
 STRAIGHT = ("shoulders", "head_top")  # chains placed on the straight line between their ends
 MIDLINE = ("hips", "spine1", "spine2", "spine3", "shoulders", "neck", "head")
 SECTION_RADIUS = 2.5
+SYMMETRY_TOLERANCE = 0.1  # skeleton metres between a joint and its counterpart's mirror image
 _SMOOTHING = 3
 
 
@@ -184,4 +191,18 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
             axis /= max(np.linalg.norm(axis), 1e-12)
             radius = SECTION_RADIUS * max(float(volume.sample(positions[j][None])[0]), volume.spacing)
             positions[j] = _centre(positions[j], axis, radius, vertices, faces)
-    return positions
+    return symmetrise(positions, skeleton, frame.centre_x, SYMMETRY_TOLERANCE * frame.scale)
+
+
+def symmetrise(positions: np.ndarray, skeleton: Skeleton, centre_x: float, tolerance: float) -> np.ndarray:
+    """Joints [J, 3] with each left/right pair replaced by the mean of one and the other's mirror
+    image across x = `centre_x` (midline joints onto the plane), where the pair and every pair
+    below it are within `tolerance` of their mirror images."""
+    mirrored = positions[skeleton.mirror] * [-1.0, 1.0, 1.0] + [2.0 * centre_x, 0.0, 0.0]
+    ok = np.linalg.norm(positions - mirrored, axis=1) <= tolerance
+    for j in range(len(positions) - 1, 0, -1):  # children after parents: one pass up the tree
+        ok[skeleton.parents[j]] &= ok[j] or skeleton.mirror[skeleton.parents[j]] == skeleton.parents[j]
+    ok &= skeleton.mirror != np.arange(len(positions))
+    out = positions.copy()
+    out[ok] = 0.5 * (positions[ok] + mirrored[ok])
+    return out
