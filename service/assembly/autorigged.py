@@ -14,7 +14,7 @@ import numpy as np
 
 from service.assembly.animate import GLB_MEDIA_TYPE, NPZ_MEDIA_TYPE, AnimationOptions, AnimationResult, skin_vertices
 from service.assembly.body_glb import vertex_normals
-from service.assembly.targets import _sole_candidates
+from service.assembly.targets import _arms_and_solids, _sole_candidates
 from service.errors import InputRejected
 from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
 from service.motion.io.bvh_read import parse_bvh
@@ -65,11 +65,14 @@ def rigged_glb(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, uvs: np
 
 
 def rigged_target(vertices: np.ndarray, rigged: AutoRig) -> TargetSkeleton:
-    """The retarget's target for an auto-rigged mesh: its joints and the feet's support points."""
+    """The retarget's target for an auto-rigged mesh, as `target_from_body` builds a body's: its
+    joints, the feet's support points, and the arms' points and torso/thigh solids (so the arms are
+    kept out of the body here too)."""
     vertices = np.asarray(vertices, dtype=np.float64)
     parents = np.asarray(rigged.parents, dtype=np.int64)
     sole, weights = _sole_candidates(vertices, rigged, parents, rigged.heads, rigged.tails)
-    return TargetSkeleton(list(rigged.bones), parents, rigged.heads, rigged.tails, sole, weights)
+    arms, solids = _arms_and_solids(vertices, rigged, parents, rigged.heads, rigged.tails)
+    return TargetSkeleton(list(rigged.bones), parents, rigged.heads, rigged.tails, sole, weights, arms, solids)
 
 
 def animate_rigged(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, bvh: bytes,

@@ -86,6 +86,22 @@ def _tip(vertices: np.ndarray, owner: np.ndarray, path: np.ndarray, graph: Inter
     return far.mean(axis=0) - inset * direction
 
 
+def _toe_tip(vertices: np.ndarray, ankle: np.ndarray, toward: np.ndarray, centre_x: float, inset: float) -> np.ndarray:
+    """The toe tip: the front of the foot (the vertices below the ankle on its side) along the
+    foot's horizontal long axis, less `inset` (the medial graph stops short of the toes, and the
+    farthest points along the embedded foot's direction, up to 15 degrees to the side, are the
+    outer toes); `toward` [3] orients the axis; None when there is no such foot."""
+    foot = vertices[(vertices[:, 1] < ankle[1]) & ((vertices[:, 0] - centre_x) * (ankle[0] - centre_x) > 0)]
+    if len(foot) < 3:
+        return None
+    flat = foot[:, [0, 2]] - foot[:, [0, 2]].mean(axis=0)
+    axis = np.linalg.eigh(flat.T @ flat)[1][:, -1]
+    axis = np.array([axis[0], 0.0, axis[1]]) * (1.0 if axis @ toward[[0, 2]] >= 0 else -1.0)
+    reach = foot @ axis
+    far = foot[reach >= reach.max() - 0.25 * inset]
+    return far.mean(axis=0) - inset * axis
+
+
 def _centre(point: np.ndarray, normal: np.ndarray, radius: float, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Centroid of the plane section (length-weighted segment midpoints) near `point`."""
     tri = vertices[faces]
@@ -174,6 +190,10 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
             polyline[-1] = positions[leaf]
         if key in TIP_INSET:
             positions[leaf] = _tip(vertices, owner, path, graph, TIP_INSET[key] * frame.scale)
+            if key == "toe":
+                ankle = positions[skeleton.index("ankle" + name[-2:])]
+                toe = _toe_tip(vertices, ankle, positions[leaf] - ankle, frame.centre_x, TIP_INSET[key] * frame.scale)
+                positions[leaf] = positions[leaf] if toe is None else toe
             polyline = np.vstack([polyline, positions[leaf]])
         ref = skeleton.positions[[skeleton.parents[chain[0]]] + chain]
         fractions = np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))
@@ -191,6 +211,10 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
             axis /= max(np.linalg.norm(axis), 1e-12)
             radius = SECTION_RADIUS * max(float(volume.sample(positions[j][None])[0]), volume.spacing)
             positions[j] = _centre(positions[j], axis, radius, vertices, faces)
+    for side in ("_l", "_r"):  # the ball on the straight line from the centred ankle to the toe tip
+        ankle, ball, toe = (skeleton.index(n + side) for n in ("ankle", "ball", "toe"))
+        ref = np.linalg.norm(np.diff(skeleton.positions[[ankle, ball, toe]], axis=0), axis=1)
+        positions[ball] = positions[ankle] + ref[0] / ref.sum() * (positions[toe] - positions[ankle])
     return symmetrise(positions, skeleton, frame.centre_x, SYMMETRY_TOLERANCE * frame.scale)
 
 
