@@ -201,6 +201,11 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
     if "crotch" in marks:
         for thigh in ("thigh_l", "thigh_r"):
             positions[skeleton.index(thigh), 1] = marks["crotch"] + CROTCH_TO_THIGHS * frame.scale
+    for side in ("_l", "_r"):
+        thigh, knee, ankle = (skeleton.index(n + side) for n in ("thigh", "knee", "ankle"))
+        positions[ankle, 1] = frame.floor + skeleton.positions[ankle, 1] * frame.scale
+        ref = np.linalg.norm(np.diff(skeleton.positions[[thigh, knee, ankle]], axis=0), axis=1)
+        positions[knee, 1] = positions[thigh, 1] + ref[0] / ref.sum() * (positions[ankle, 1] - positions[thigh, 1])
     for j, name in enumerate(skeleton.names):
         if name in MIDLINE:
             positions[j, 0] = frame.centre_x
