@@ -3,7 +3,7 @@
 For every bone i, solve (-Δ + H) w_i = H p_i, with Δ the surface Laplacian, H_jj = 1 / d_j²
 (d_j: the distance from vertex j to its nearest *visible* bone, the segment from the vertex to
 the bone's closest point staying inside the mesh) and p_ij = 1 where bone i is that bone (ties
-share). With the weak (integrated) Laplacian L and lumped areas M this is (L + M H) W = M H P:
+share). With the weak (integrated) Laplacian L and lumped areas M this is (L + M H) W = M H P (with H scaled by `HEAT_SCALE`):
 one sparse factorisation for all bones. The cotangent Laplacian is built here for manifold
 meshes; `robust-laplacian` (intrinsic Delaunay on a tufted cover) takes non-manifold ones.
 Each vertex keeps its 4 largest weights, renormalised.
@@ -22,6 +22,10 @@ __all__ = ["bone_heat", "cotangent_laplacian", "is_manifold", "INFLUENCES"]
 INFLUENCES = 4
 _CANDIDATE_BONES = 4  # nearest bones tested for visibility per vertex
 _TIE = 1.0001
+# H = HEAT_SCALE / d^2: Pinocchio's c = 1 diffuses each bone's weight farther than an artist does;
+# 3 (chosen on seed-0 bodies, the transfers' fitting set) gives sharper joints: weight L1 against
+# MakeHuman's rig 0.55 -> 0.49 and the clip's vertex p95 5.9 -> 5.4 cm on 4 of them.
+HEAT_SCALE = 3.0
 
 
 def is_manifold(faces: np.ndarray) -> bool:
@@ -100,7 +104,7 @@ def bone_heat(vertices: np.ndarray, faces: np.ndarray, heads: np.ndarray, tails:
     nearest = np.argmin(dist, axis=1)
     mask[unseen, nearest[unseen]] = True
     best = np.where(unseen, dist[np.arange(len(dist)), nearest], best)
-    heat = 1.0 / np.maximum(best, 1e-3) ** 2
+    heat = HEAT_SCALE / np.maximum(best, 1e-3) ** 2
     share = mask / mask.sum(axis=1, keepdims=True)
     mh = mass.diagonal() * heat
     system = (lap + sp.diags(mh)).tocsc()
