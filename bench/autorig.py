@@ -1,12 +1,14 @@
 """Auto-rigging benchmark and evaluation (`bench/run.py --only autorig`).
 
 Against MakeHuman's game_engine rig on 20 population bodies (seed 7; the transfer offsets were
-fitted on seed 0): joint errors, skin weight L1, the same CMU clip (first 2 s) through both rigs;
+fitted on seed 0): joint errors, skin weight L1, the same CMU clip (first 2 s) through both rigs
+and, on the first `--causes` bodies, that distance by cause (the artist's joints or weights swapped
+in) and by body region;
 stage timings on one core on a 20k-vertex remesh of the template; the template remeshed to ~8k
 vertices (another topology) auto-rigged and animated. Writes docs/figures/autorig.json and the
 contact sheets docs/autorig_population.png and docs/autorig_remesh.png.
 
-    python -m bench.autorig [--bodies 20] [--no-figures]
+    python -m bench.autorig [--bodies 20] [--no-figures] [--causes 5]
 """
 
 from __future__ import annotations
@@ -73,14 +75,34 @@ def _remesh_8k(bvh: bytes) -> tuple[dict, tuple]:
              "animated_glb_bytes": len(glb.data), "frames": glb.frames}, (v, f, rigged))
 
 
-def run(bodies: int = 20, seed: int = 7, figures: bool = True) -> dict:
+def _causes(population: np.ndarray, scores: list, bvh: bytes) -> dict:
+    """The clip distance split by cause (joints or weights swapped for the artist's) and by region."""
+    from service.assembly.autorig_eval import clip_causes
+
+    parts = [clip_causes(v, s.rigged, bvh) for v, s in zip(population, scores)]
+    cm = {k: np.concatenate([p[k] for p in parts], axis=0) * 100 for k in parts[0] if k != "region"}
+    out = {k: {"p95_cm": float(np.percentile(d, 95)), "median_cm": float(np.median(d))} for k, d in cm.items()}
+    d, region = cm["auto_rig"], parts[0]["region"]
+    top = d > np.percentile(d, 95)
+    out["auto_rig_by_region"] = {
+        r: {"vertices": int(np.sum(region == r)), "median_cm": round(float(np.median(d[:, region == r])), 2),
+            "p95_cm": round(float(np.percentile(d[:, region == r], 95)), 2),
+            "share_of_top_5pct": round(float(top[:, region == r].sum() / top.sum()), 3)}
+        for r in sorted(set(region))}
+    out["bodies"] = len(parts)
+    return out
+
+
+def run(bodies: int = 20, seed: int = 7, figures: bool = True, causes: int = 5) -> dict:
     from service.assembly.autorig_eval import score_body, summarise
 
     bvh = (MOCAP / CLIP).read_bytes()
     population = _population(bodies, seed)
     scores = [score_body(v, bvh) for v in population]
-    result = {"population": {**summarise(scores), "seed": seed, "clip": CLIP, "clip_seconds": 2.0},
-              "timing_20k_one_core": _timed_20k()}
+    result = {"population": {**summarise(scores), "seed": seed, "clip": CLIP, "clip_seconds": 2.0}}
+    if causes:
+        result["clip_causes"] = _causes(population[:causes], scores[:causes], bvh)
+    result["timing_20k_one_core"] = _timed_20k()
     result["remesh_8k"], remesh = _remesh_8k(bvh)
     FIGURES.mkdir(parents=True, exist_ok=True)
     (FIGURES / "autorig.json").write_text(json.dumps(result, indent=1) + "\n")
@@ -96,8 +118,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bodies", type=int, default=20)
     parser.add_argument("--no-figures", action="store_true")
+    parser.add_argument("--causes", type=int, default=5, help="bodies for the clip distance by cause (0: none)")
     args = parser.parse_args()
-    print(json.dumps(run(args.bodies, figures=not args.no_figures), indent=1))
+    print(json.dumps(run(args.bodies, figures=not args.no_figures, causes=args.causes), indent=1))
 
 
 if __name__ == "__main__":

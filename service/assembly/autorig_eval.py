@@ -13,7 +13,7 @@ triangles, nothing else) is auto-rigged, and compared with the rig placed on it 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -23,8 +23,9 @@ from service.body.assets import BODY_VERTEX_COUNT
 from service.body.template import load_template
 from service.rig.autorig import AutoRig
 from service.rig.rig import Rig, load_rig
+from service.rig.shoulders import corrected_weights
 
-__all__ = ["BodyScore", "score_body", "dense_weights", "summarise"]
+__all__ = ["BodyScore", "score_body", "dense_weights", "summarise", "clip_causes"]
 
 ELBOWS = ("lowerarm_l", "lowerarm_r")
 KNEES = ("calf_l", "calf_r")
@@ -80,6 +81,32 @@ def score_body(vertices: np.ndarray, bvh: bytes | None = None, clip_end_s: float
         distance = np.linalg.norm(a - b, axis=2).ravel()
     return BodyScore([rig.bones[j] for j in compared], error, np.abs(auto - artist).sum(axis=1), distance,
                      rigged.timings, rigged)
+
+
+def clip_causes(vertices: np.ndarray, rigged: AutoRig, bvh: bytes, clip_end_s: float = 2.0) -> dict:
+    """Where the clip distance of one body comes from: per-vertex distances [F, V] (metres) to the
+    artist's animation of the auto-rig as it is, of the artist's joints with the auto-rig's weights
+    and of the auto-rig's joints with the artist's weights (each through `animate_rigged`, so the
+    same target building), and the region [V] of each vertex (the artist's dominant bone, sides and
+    fingers merged: hand, forearm, foot, ...)."""
+    rig = load_rig("game_engine")
+    body = np.asarray(vertices, dtype=np.float64)[:BODY_VERTEX_COUNT]
+    faces = load_template().triangles
+    options = AnimationOptions(format="npz", end=clip_end_s)
+    joints, weights = (np.asarray(a)[:BODY_VERTEX_COUNT] for a in corrected_weights(rig))
+    artist = replace(rigged, heads=rig.heads(vertices), tails=rig.tails(vertices))
+    cases = {"auto_rig": rigged, "artist_joints_auto_weights": artist,
+             "auto_joints_artist_weights": replace(rigged, skin_joints=joints, skin_weights=weights)}
+    reference = np.load(io.BytesIO(animate_body(vertices, "game_engine", bvh, options).data))["vertices"]
+    out = {}
+    for name, r in cases.items():
+        posed = np.load(io.BytesIO(animate_rigged(body, faces, r, bvh, options).data))["vertices"]
+        out[name] = np.linalg.norm(posed - reference, axis=2)
+    dominant = joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
+    names = [b[:-2] if b[-2:] in ("_l", "_r") else b for b in rig.bones]
+    hand = [b.startswith(("index", "middle", "ring", "pinky", "thumb")) for b in names]
+    out["region"] = np.array(["hand" if hand[b] else names[b].split("_")[0] for b in dominant])
+    return out
 
 
 def summarise(scores: list[BodyScore]) -> dict:

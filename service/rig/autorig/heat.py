@@ -1,9 +1,9 @@
 """Bone-heat skinning (Baran and Popovic 2007): weights as the equilibrium of heat on the surface.
 
-For every bone i, solve (-Δ + H) w_i = H p_i, with Δ the surface Laplacian, H_jj = 1 / d_j²
+For every bone i, solve (-Δ + H) w_i = H p_i, with Δ the surface Laplacian, H_jj = c / d_j² (c: `HEAT_SCALE`)
 (d_j: the distance from vertex j to its nearest *visible* bone, the segment from the vertex to
 the bone's closest point staying inside the mesh) and p_ij = 1 where bone i is that bone (ties
-share). With the weak (integrated) Laplacian L and lumped areas M this is (L + M H) W = M H P (with H scaled by `HEAT_SCALE`):
+share). With the weak (integrated) Laplacian L and lumped areas M this is (L + M H) W = M H P:
 one sparse factorisation for all bones. The cotangent Laplacian is built here for manifold
 meshes; `robust-laplacian` (intrinsic Delaunay on a tufted cover) takes non-manifold ones.
 Each vertex keeps its 4 largest weights, renormalised.

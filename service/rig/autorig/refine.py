@@ -8,7 +8,9 @@ positions. Here the terms that matter for an artist-like placement are solved di
   apart between bodies);
 * leaves (head top, hand and toe tips) move from their sphere centre (the graph stops where the
   grid cannot resolve fingers and toes) to the mesh: the surface point farthest along the chain's
-  last direction among the vertices owned by the chain's last third, pulled back by `TIP_INSET`;
+  last direction among the vertices owned by the chain's last third (each vertex owned by its
+  nearest node on the embedded paths), pulled back by `TIP_INSET`; the toe tip at the front of the
+  foot along its long axis, the ball on the line from the ankle to it;
 * degree-2 joints are re-placed along the chain's path extended to the moved leaf, at the
   skeleton's arc-length proportions (a smoothed path, so the zig-zag between spheres does not
   stretch one bone more than another); the spine and the neck on the straight line between their
@@ -170,7 +172,10 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
                   frame: Frame, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Refined joint positions [J, 3] (see the module docstring)."""
     positions = embedding.positions.copy()
-    owner = cKDTree(graph.nodes).query(vertices)[1]
+    # Each vertex owned by its nearest node on the embedded paths: by the nearest of all nodes, a
+    # hand's vertices go to small spheres off the arm's path, and its tip stayed at the wrist.
+    on_path = np.unique(np.concatenate(list(embedding.paths.values())))
+    owner = on_path[cKDTree(graph.nodes[on_path]).query(vertices)[1]]
     kept, chains = compressed(skeleton)
     marks = landmarks(volume, frame)
     if "crotch" in marks:
