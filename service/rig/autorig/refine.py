@@ -230,13 +230,16 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
 
 def symmetrise(positions: np.ndarray, skeleton: Skeleton, centre_x: float, tolerance: float) -> np.ndarray:
     """Joints [J, 3] with each left/right pair replaced by the mean of one and the other's mirror
-    image across x = `centre_x` (midline joints onto the plane), where the pair and every pair
-    below it are within `tolerance` of their mirror images."""
+    image across x = `centre_x` (midline joints onto the plane), where every pair of its limb is
+    within `tolerance` of its mirror image."""
     mirrored = positions[skeleton.mirror] * [-1.0, 1.0, 1.0] + [2.0 * centre_x, 0.0, 0.0]
     ok = np.linalg.norm(positions - mirrored, axis=1) <= tolerance
+    midline = skeleton.mirror == np.arange(len(positions))
     for j in range(len(positions) - 1, 0, -1):  # children after parents: one pass up the tree
-        ok[skeleton.parents[j]] &= ok[j] or skeleton.mirror[skeleton.parents[j]] == skeleton.parents[j]
-    ok &= skeleton.mirror != np.arange(len(positions))
+        ok[skeleton.parents[j]] &= ok[j] or midline[skeleton.parents[j]]
+    for j in range(1, len(positions)):  # and down: the whole limb or none of it
+        ok[j] &= ok[skeleton.parents[j]] or midline[skeleton.parents[j]]
+    ok |= midline
     out = positions.copy()
     out[ok] = 0.5 * (positions[ok] + mirrored[ok])
     return out

@@ -29,15 +29,19 @@ def figures(mocap_dir):
 
 
 def test_joint_positions_meet_the_issue(figures):
-    assert figures["joint_mean_cm"] <= 2.0  # issue: at most 2 cm (met: 1.95 when written)
-    assert figures["elbow_mean_cm"] <= 3.0  # issue: at most 3 cm (met: 2.7 when written)
-    assert figures["knee_mean_cm"] <= 3.0  # issue: at most 3 cm (met: 2.8 when written)
+    assert figures["joint_mean_cm"] <= 1.6  # issue: at most 2 cm (met: 1.35 when written)
+    assert figures["elbow_mean_cm"] <= 2.5  # issue: at most 3 cm (met: 2.1 when written)
+    assert figures["knee_mean_cm"] <= 3.0  # issue: at most 3 cm (met: 2.65 when written)
+    per_joint = figures["per_joint_mean_cm"]  # symmetric meshes, mirrored pairs: equal errors both sides
+    for left in (n for n in per_joint if n.endswith("_l")):
+        assert abs(per_joint[left] - per_joint[left[:-1] + "r"]) <= 0.1, left
 
 
 def test_weights_and_clip_distance(figures):
-    # Per-vertex L1 of the weights (0..2): 0.6 when written; no figure in the issue.
-    assert figures["weight_l1_mean"] <= 0.75
-    # Issue: p95 at most 2 cm. NOT met (8.3 cm over 20 bodies when written); the artist's joints with the
-    # auto-rig's weights give 2.7-2.8 cm: the joints (through the retargeted rotations) are what is missing.
-    assert figures["clip_vertex_p95_cm"] <= 10.0
+    # Per-vertex L1 of the weights (0..2): 0.44 when written; no figure in the issue.
+    assert figures["weight_l1_mean"] <= 0.55
+    # Issue: p95 at most 2 cm. NOT met: 6.1 cm over 20 bodies, 6.9 over these 5 when written (median 2.5,
+    # 2.4); the artist's joints with the auto-rig's weights give 3.9, the auto-rig's joints with the artist's
+    # weights 6.3 (`clip_causes`): the arm joints (through the retargeted rotations) are what is missing.
+    assert figures["clip_vertex_p95_cm"] <= 8.0
     assert np.isfinite(figures["clip_vertex_median_cm"])

@@ -14,7 +14,7 @@ from gltf_validator import assert_valid
 
 from service.assembly.animate import AnimationOptions
 from service.assembly.autorig_eval import remeshed
-from service.assembly.autorigged import AUTORIG_RIGS, animate_rigged, rig_mesh, rigged_glb
+from service.assembly.autorigged import AUTORIG_RIGS, animate_rigged, rig_mesh, rigged_glb, rigged_target
 from service.assembly.mesh_input import MAX_TRIANGLES, load_mesh
 from service.body.assets import BODY_VERTEX_COUNT, load_assets
 from service.body.template import load_template
@@ -71,6 +71,9 @@ def test_remeshed_template_rigged_animated_valid(small, mocap_dir):
     frames = np.load(io.BytesIO(poses.data))["vertices"]
     assert frames.shape == (31, len(vertices), 3) and np.all(np.isfinite(frames))
     assert frames[:, :, 1].min() > -0.03  # the feet stay on the floor
+    # The arms are kept out of the body as on a generated body: the target has their points and solids.
+    target = rigged_target(vertices, rigged)
+    assert target.arms is not None and len(target.arms) == 2 and len(target.solids) >= 4
 
 
 def test_not_a_humanoid_is_rejected():

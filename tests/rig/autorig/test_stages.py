@@ -11,6 +11,7 @@ from service.body.template import load_template
 from service.rig.autorig import NoInterior, embed_human
 from service.rig.autorig.heat import INFLUENCES, bone_heat, cotangent_laplacian, is_manifold
 from service.rig.autorig.medial import interior_graph
+from service.rig.autorig.refine import symmetrise
 from service.rig.autorig.skeleton import HUMAN, compressed
 from service.rig.autorig.transfer import apply_transfer, fit_transfer
 from service.rig.autorig.volume import signed_volume
@@ -79,3 +80,29 @@ def test_bone_heat_weights(base):
     # The elbow's neighbourhood blends the upper arm and the forearm.
     near = np.linalg.norm(vertices - embedded.joints[chain[1]], axis=1) < 0.06
     assert np.all(np.isin(joints[near, 0], [0, 1])) and np.mean(weights[near, 1] > 0.1) > 0.5
+
+
+def test_symmetrise_mirrors_pairs_and_leaves_a_posed_limb():
+    rng = np.random.default_rng(3)
+    noisy = HUMAN.positions + rng.normal(0.0, 0.01, HUMAN.positions.shape)
+    out = symmetrise(noisy, HUMAN, 0.0, tolerance=0.1)
+    mirrored = out[HUMAN.mirror] * [-1.0, 1.0, 1.0]
+    np.testing.assert_allclose(out, mirrored, atol=1e-12)  # exact mirror images, midline on x = 0
+    # One wrist 30 cm off its mirror image: that arm (its elbow and shoulder joint too) is left alone.
+    posed = noisy.copy()
+    posed[HUMAN.index("wrist_l"), 1] += 0.3
+    out = symmetrise(posed, HUMAN, 0.0, tolerance=0.1)
+    for name in ("upperarm_l", "elbow_l", "wrist_l", "hand_tip_l"):
+        np.testing.assert_array_equal(out[HUMAN.index(name)], posed[HUMAN.index(name)])
+    assert np.allclose(out[HUMAN.index("knee_l")], out[HUMAN.index("knee_r")] * [-1.0, 1.0, 1.0])
+
+
+def test_refined_base_mesh_is_symmetric_and_reaches_the_tips(base):
+    vertices, faces = base
+    joints = embed_human(vertices, faces).joints
+    np.testing.assert_allclose(joints, joints[HUMAN.mirror] * [-1.0, 1.0, 1.0] + [2 * vertices[:, 0].mean(), 0, 0],
+                               atol=1e-9)
+    # The leaves reach the hand's and the foot's ends (less the insets), not where the graph stops.
+    for leaf, axis, extreme in (("hand_tip_l", 1, vertices[vertices[:, 0] > 0.3, 1].min()),
+                                ("toe_l", 2, vertices[vertices[:, 1] < 0.05, 2].max())):
+        assert abs(joints[HUMAN.index(leaf), axis] - extreme) < 0.04, (leaf, joints[HUMAN.index(leaf)], extreme)
