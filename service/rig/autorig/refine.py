@@ -16,6 +16,9 @@ positions. Here the terms that matter for an artist-like placement are solved di
   stretch one bone more than another); the spine and the neck on the straight line between their
   ends: the trunk's medial surface is wide, and a path across it tilts the short spine bones by
   20 degrees and more from one body to the next, which a retargeted clip turns into a lean;
+* the ankles at the skeleton's height over the floor (4.3% of the stature; the artist's varies by
+  0.4 cm over 20 bodies, the graph's path put it 3-7 cm high), the knees at the skeleton's
+  proportion between hip joint and ankle (not along a path that runs on to the toes);
 * limb joints (elbows, wrists, knees, ankles) are centred in the mesh's cross-section across the
   limb (segments of the plane section within `SECTION_RADIUS` sphere radii of the joint), and
   midline joints (hips to head) moved onto the symmetry plane, midway between the body's front
@@ -26,7 +29,7 @@ positions. Here the terms that matter for an artist-like placement are solved di
   and single joints came out 2-3 cm to one side (both hip joints shifted the same way, one knee
   3 cm lower than the other), which turned each leg's knee hinge differently in a retargeted clip.
   A pair whose limb is posed differently on the two sides (mirror images more than
-  `SYMMETRY_TOLERANCE` apart anywhere below it) is left as found.
+  `SYMMETRY_TOLERANCE` apart anywhere on it) is left as found.
 """
 
 from __future__ import annotations
@@ -88,7 +91,8 @@ def _tip(vertices: np.ndarray, owner: np.ndarray, path: np.ndarray, graph: Inter
     return far.mean(axis=0) - inset * direction
 
 
-def _toe_tip(vertices: np.ndarray, ankle: np.ndarray, toward: np.ndarray, centre_x: float, inset: float) -> np.ndarray:
+def _toe_tip(vertices: np.ndarray, ankle: np.ndarray, toward: np.ndarray, centre_x: float,
+             inset: float) -> np.ndarray | None:
     """The toe tip: the front of the foot (the vertices below the ankle on its side) along the
     foot's horizontal long axis, less `inset` (the medial graph stops short of the toes, and the
     farthest points along the embedded foot's direction, up to 15 degrees to the side, are the
