@@ -8,17 +8,28 @@ positions. Here the terms that matter for an artist-like placement are solved di
   apart between bodies);
 * leaves (head top, hand and toe tips) move from their sphere centre (the graph stops where the
   grid cannot resolve fingers and toes) to the mesh: the surface point farthest along the chain's
-  last direction among the vertices owned by the chain's last third, pulled back by `TIP_INSET`;
+  last direction among the vertices owned by the chain's last third (each vertex owned by its
+  nearest node on the embedded paths), pulled back by `TIP_INSET`; the toe tip at the front of the
+  foot along its long axis, the ball on the line from the ankle to it;
 * degree-2 joints are re-placed along the chain's path extended to the moved leaf, at the
   skeleton's arc-length proportions (a smoothed path, so the zig-zag between spheres does not
   stretch one bone more than another); the spine and the neck on the straight line between their
   ends: the trunk's medial surface is wide, and a path across it tilts the short spine bones by
   20 degrees and more from one body to the next, which a retargeted clip turns into a lean;
+* the ankles at the skeleton's height over the floor (4.3% of the stature; the artist's varies by
+  0.4 cm over 20 bodies, the graph's path put it 3-7 cm high), the knees at the skeleton's
+  proportion between hip joint and ankle (not along a path that runs on to the toes);
 * limb joints (elbows, wrists, knees, ankles) are centred in the mesh's cross-section across the
   limb (segments of the plane section within `SECTION_RADIUS` sphere radii of the joint), and
   midline joints (hips to head) moved onto the symmetry plane, midway between the body's front
   and back there (the embedding's branch nodes sit anywhere on the trunk's wide medial surface;
-  a whole trunk section's centre is pulled by the hanging arms).
+  a whole trunk section's centre is pulled by the hanging arms);
+* left/right pairs mirrored and averaged across the symmetry plane (`symmetrise`, Pinocchio's
+  symmetry penalty made exact): the medial graph of a symmetric body is not symmetric on the grid,
+  and single joints came out 2-3 cm to one side (both hip joints shifted the same way, one knee
+  3 cm lower than the other), which turned each leg's knee hinge differently in a retargeted clip.
+  A pair whose limb is posed differently on the two sides (mirror images more than
+  `SYMMETRY_TOLERANCE` apart anywhere on it) is left as found.
 """
 
 from __future__ import annotations
@@ -31,7 +42,7 @@ from service.rig.autorig.medial import InteriorGraph
 from service.rig.autorig.skeleton import Skeleton, compressed
 from service.rig.autorig.volume import Volume
 
-__all__ = ["refine_joints", "CENTRED", "landmarks"]
+__all__ = ["refine_joints", "CENTRED", "landmarks", "symmetrise"]
 
 # Skeleton metres from the crotch up to the pelvis joint (8.7-9.2 cm on 6 population bodies) and
 # to the hip joints (7.2-8.3 cm on 8 bodies, where the path through the leg's top varies by 3 cm).
@@ -48,6 +59,7 @@ CENTRED = ("elbow", "wrist", "knee", "ankle")
 STRAIGHT = ("shoulders", "head_top")  # chains placed on the straight line between their ends
 MIDLINE = ("hips", "spine1", "spine2", "spine3", "shoulders", "neck", "head")
 SECTION_RADIUS = 2.5
+SYMMETRY_TOLERANCE = 0.1  # skeleton metres between a joint and its counterpart's mirror image
 _SMOOTHING = 3
 
 
@@ -77,6 +89,23 @@ def _tip(vertices: np.ndarray, owner: np.ndarray, path: np.ndarray, graph: Inter
     reach = (pts - base) @ direction
     far = pts[reach >= reach.max() - 0.25 * inset]
     return far.mean(axis=0) - inset * direction
+
+
+def _toe_tip(vertices: np.ndarray, ankle: np.ndarray, toward: np.ndarray, centre_x: float,
+             inset: float) -> np.ndarray | None:
+    """The toe tip: the front of the foot (the vertices below the ankle on its side) along the
+    foot's horizontal long axis, less `inset` (the medial graph stops short of the toes, and the
+    farthest points along the embedded foot's direction, up to 15 degrees to the side, are the
+    outer toes); `toward` [3] orients the axis; None when there is no such foot."""
+    foot = vertices[(vertices[:, 1] < ankle[1]) & ((vertices[:, 0] - centre_x) * (ankle[0] - centre_x) > 0)]
+    if len(foot) < 3:
+        return None
+    flat = foot[:, [0, 2]] - foot[:, [0, 2]].mean(axis=0)
+    axis = np.linalg.eigh(flat.T @ flat)[1][:, -1]
+    axis = np.array([axis[0], 0.0, axis[1]]) * (1.0 if axis @ toward[[0, 2]] >= 0 else -1.0)
+    reach = foot @ axis
+    far = foot[reach >= reach.max() - 0.25 * inset]
+    return far.mean(axis=0) - inset * axis
 
 
 def _centre(point: np.ndarray, normal: np.ndarray, radius: float, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -147,7 +176,10 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
                   frame: Frame, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Refined joint positions [J, 3] (see the module docstring)."""
     positions = embedding.positions.copy()
-    owner = cKDTree(graph.nodes).query(vertices)[1]
+    # Each vertex owned by its nearest node on the embedded paths: by the nearest of all nodes, a
+    # hand's vertices go to small spheres off the arm's path, and its tip stayed at the wrist.
+    on_path = np.unique(np.concatenate(list(embedding.paths.values())))
+    owner = on_path[cKDTree(graph.nodes[on_path]).query(vertices)[1]]
     kept, chains = compressed(skeleton)
     marks = landmarks(volume, frame)
     if "crotch" in marks:
@@ -167,6 +199,10 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
             polyline[-1] = positions[leaf]
         if key in TIP_INSET:
             positions[leaf] = _tip(vertices, owner, path, graph, TIP_INSET[key] * frame.scale)
+            if key == "toe":
+                ankle = positions[skeleton.index("ankle" + name[-2:])]
+                toe = _toe_tip(vertices, ankle, positions[leaf] - ankle, frame.centre_x, TIP_INSET[key] * frame.scale)
+                positions[leaf] = positions[leaf] if toe is None else toe
             polyline = np.vstack([polyline, positions[leaf]])
         ref = skeleton.positions[[skeleton.parents[chain[0]]] + chain]
         fractions = np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))
@@ -174,6 +210,11 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
     if "crotch" in marks:
         for thigh in ("thigh_l", "thigh_r"):
             positions[skeleton.index(thigh), 1] = marks["crotch"] + CROTCH_TO_THIGHS * frame.scale
+    for side in ("_l", "_r"):
+        thigh, knee, ankle = (skeleton.index(n + side) for n in ("thigh", "knee", "ankle"))
+        positions[ankle, 1] = frame.floor + skeleton.positions[ankle, 1] * frame.scale
+        ref = np.linalg.norm(np.diff(skeleton.positions[[thigh, knee, ankle]], axis=0), axis=1)
+        positions[knee, 1] = positions[thigh, 1] + ref[0] / ref.sum() * (positions[ankle, 1] - positions[thigh, 1])
     for j, name in enumerate(skeleton.names):
         if name in MIDLINE:
             positions[j, 0] = frame.centre_x
@@ -184,4 +225,25 @@ def refine_joints(embedding: Embedding, graph: InteriorGraph, volume: Volume, sk
             axis /= max(np.linalg.norm(axis), 1e-12)
             radius = SECTION_RADIUS * max(float(volume.sample(positions[j][None])[0]), volume.spacing)
             positions[j] = _centre(positions[j], axis, radius, vertices, faces)
-    return positions
+    for side in ("_l", "_r"):  # the ball on the straight line from the centred ankle to the toe tip
+        ankle, ball, toe = (skeleton.index(n + side) for n in ("ankle", "ball", "toe"))
+        ref = np.linalg.norm(np.diff(skeleton.positions[[ankle, ball, toe]], axis=0), axis=1)
+        positions[ball] = positions[ankle] + ref[0] / ref.sum() * (positions[toe] - positions[ankle])
+    return symmetrise(positions, skeleton, frame.centre_x, SYMMETRY_TOLERANCE * frame.scale)
+
+
+def symmetrise(positions: np.ndarray, skeleton: Skeleton, centre_x: float, tolerance: float) -> np.ndarray:
+    """Joints [J, 3] with each left/right pair replaced by the mean of one and the other's mirror
+    image across x = `centre_x` (midline joints onto the plane), where every pair of its limb is
+    within `tolerance` of its mirror image."""
+    mirrored = positions[skeleton.mirror] * [-1.0, 1.0, 1.0] + [2.0 * centre_x, 0.0, 0.0]
+    ok = np.linalg.norm(positions - mirrored, axis=1) <= tolerance
+    midline = skeleton.mirror == np.arange(len(positions))
+    for j in range(len(positions) - 1, 0, -1):  # children after parents: one pass up the tree
+        ok[skeleton.parents[j]] &= ok[j] or midline[skeleton.parents[j]]
+    for j in range(1, len(positions)):  # and down: the whole limb or none of it
+        ok[j] &= ok[skeleton.parents[j]] or midline[skeleton.parents[j]]
+    ok |= midline
+    out = positions.copy()
+    out[ok] = 0.5 * (positions[ok] + mirrored[ok])
+    return out
