@@ -65,7 +65,9 @@ def inverse(q: np.ndarray) -> np.ndarray:
 def normalize(q: np.ndarray) -> np.ndarray:
     """Scale to unit length; zero quaternions become the identity rather than NaN."""
     q = np.asarray(q, dtype=float)
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    norm = np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    if np.all(norm > 1e-12):  # the usual case: one division, no masks
+        return q / norm
     return np.where(norm > 1e-12, q / np.where(norm > 1e-12, norm, 1.0), identity())
 
 
@@ -251,21 +253,24 @@ def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray | float) -> np.ndarray:
     """Spherical interpolation from ``a`` (t=0) to ``b`` (t=1) along the shorter arc.
 
-    ``t`` broadcasts against the leading dimensions of ``a`` and ``b``.
+    ``t`` broadcasts against the leading dimensions of ``a`` and ``b``. The weights are left
+    undivided by sin(theta), a common factor the final normalisation removes, and the sign of
+    ``b`` (shorter arc) is folded into its weight: no ``[..., 4]`` temporaries but the blend
+    itself (resampling every clip runs this).
     """
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     t = np.asarray(t, dtype=float)[..., None]
-    dot = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(dot < 0, -b, b)
+    dot = np.einsum("...i,...i->...", a, b)[..., None]
+    sign = np.where(dot < 0, -1.0, 1.0)
     dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_theta = np.sin(theta)
+    theta = np.arccos(np.minimum(dot, 1.0))
+    u = 1.0 - t
+    wa, wb = np.sin(u * theta), np.sin(t * theta)
     close = dot > _NEAR_ONE  # tiny arcs: linear blend is exact to rounding and avoids 0/0
-    safe = np.where(close, 1.0, sin_theta)
-    wa = np.where(close, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
-    wb = np.where(close, t, np.sin(t * theta) / safe)
-    return normalize(wa * a + wb * b)
+    if np.any(close):
+        wa, wb = np.where(close, u, wa), np.where(close, t, wb)
+    return normalize(wa * a + (wb * sign) * b)
 
 
 def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
