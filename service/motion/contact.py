@@ -77,18 +77,28 @@ def _nearest(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _foot_tracks(soles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lowest height [F] and material slide [F, 3] (horizontal, from the previous frame) of one
     foot's skinned sole points [F, N, 3]."""
-    return _plane_tracks(soles.transpose(0, 2, 1))
-
-
-def _plane_tracks(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`_foot_tracks` of sole points given as planes [F, 3, N] (x, y, z rows, as skinned)."""
-    lowest = np.argmin(planes[:, 1], axis=1)
-    frames = np.arange(len(planes))
-    height = planes[frames, 1, lowest]
-    slide = np.zeros((len(planes), 3))
-    slide[1:] = planes[frames[1:], :, lowest[1:]] - planes[frames[:-1], :, lowest[1:]]
+    lowest = np.argmin(soles[..., 1], axis=1)
+    frames = np.arange(len(soles))
+    height = soles[frames, lowest, 1]
+    slide = np.zeros((len(soles), 3))
+    slide[1:] = soles[frames[1:], lowest[1:]] - soles[frames[:-1], lowest[1:]]
     slide[:, 1] = 0.0
     return height, slide
+
+
+def _skinned_tracks(matrices: np.ndarray, blend: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_foot_tracks` of the points of `blend` [4B, N] skinned by `matrices` [F*3, 4B]
+    (`service.motion.skinning`): every point's height, but x and z of each frame's lowest point
+    only, on this frame and the previous (a third of the skinning)."""
+    rows = matrices.reshape(-1, 3, matrices.shape[1])
+    heights = rows[:, 1] @ blend  # [F, N]
+    lowest = np.argmin(heights, axis=1)
+    frames = np.arange(len(rows))
+    column = blend.T[lowest[1:]]  # [F-1, 4B]: each frame's lowest point
+    slide = np.zeros((len(rows), 3))
+    slide[1:, ::2] = (np.einsum("fck,fk->fc", rows[1:, ::2], column)
+                      - np.einsum("fck,fk->fc", rows[:-1, ::2], column))
+    return heights[frames, lowest], slide
 
 
 def _corrections(mask: np.ndarray, height: np.ndarray, slide: np.ndarray, blend: float) -> np.ndarray:
@@ -225,8 +235,7 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
         sides.append((used, blend_of(sole_points[side_of == sign], sole_weights[side_of == sign], rest, used)))
 
     def foot_tracks() -> list[tuple[np.ndarray, np.ndarray]]:
-        return [_plane_tracks((skin_matrices(world, positions, used) @ blend).reshape(len(world), 3, -1))
-                for used, blend in sides]
+        return [_skinned_tracks(skin_matrices(world, positions, used), blend) for used, blend in sides]
 
     tracks = foot_tracks()
     lift = -float(min(t[0].min() for t in tracks))  # first the clip's lowest sole point onto the floor
