@@ -23,7 +23,8 @@ def forward_kinematics(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
     rotations[:, 0] = motion.rotations[:, 0]
     steps = levels(motion.parents)
     for level in steps:
-        rotations[:, level] = quat.multiply(rotations[:, motion.parents[level]], motion.rotations[:, level])
+        rotations[:, level] = quat.multiply(np.take(rotations, motion.parents[level], axis=1),
+                                            np.take(motion.rotations, level, axis=1))
     return joint_positions(motion.parents, steps, motion.root_positions, rotations, _bones(motion)), rotations
 
 
@@ -42,12 +43,13 @@ def _bones(motion: Motion) -> np.ndarray:
 def joint_positions(parents: np.ndarray, steps: list[np.ndarray], root: np.ndarray, rotations: np.ndarray,
                bones: np.ndarray) -> np.ndarray:
     """Joint positions [F, J, 3] from the root's [F, 3], world rotations [F, J, 4] and the bones
-    (`_bones`): every bone turned by its parent's rotation in one call, then summed level by level."""
-    turned = quat.rotate(rotations[:, parents[1:]], bones[..., 1:, :])
+    (`_bones`): every bone turned by its parent's rotation in one call, then summed level by level
+    (gathers along the joint axis by np.take, several times faster than fancy indexing there)."""
+    turned = quat.rotate(np.take(rotations, parents[1:], axis=1), bones[..., 1:, :])
     positions = np.empty(turned.shape[:1] + (len(parents), 3))
     positions[:, 0] = root
     for level in steps:
-        positions[:, level] = positions[:, parents[level]] + turned[:, level - 1]
+        positions[:, level] = np.take(positions, parents[level], axis=1) + np.take(turned, level - 1, axis=1)
     return positions
 
 

@@ -216,8 +216,9 @@ def retarget(
     local[:] = quat.identity()
     driven = np.flatnonzero(animated)
     top, below = driven[parents[driven] < 0], driven[parents[driven] >= 0]
-    local[:, top] = quat.normalize(world[:, top])
-    local[:, below] = quat.normalize(quat.conjugate_multiply(world[:, parents[below]], world[:, below]))
+    local[:, top] = quat.normalize(np.take(world, top, axis=1))
+    local[:, below] = quat.normalize(quat.conjugate_multiply(np.take(world, parents[below], axis=1),
+                                                             np.take(world, below, axis=1)))
     return Retargeted(
         times=times,
         rotations=local,
@@ -263,22 +264,24 @@ def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: Plan,
         if plan.kind[j] == FOLLOW and parents[j] >= 0:
             slot[j] = slot[parents[j]]
     world = np.empty((frames, len(driven) + 1, 4))  # the driven joints, then the identity
-    world[:, :-1] = quat.multiply(src_rot[:, number[plan.source[driven]]], plan.correction[driven])
+    world[:, :-1] = quat.multiply(np.take(src_rot, number[plan.source[driven]], axis=1), plan.correction[driven])
     world[:, -1] = quat.identity()
     if len(plan.chained):
-        points = src_pos[:, columns]
+        points = np.take(src_pos, columns, axis=1)
         if tips:
             tip_at, last, offset = (np.array(x) for x in zip(*tips))
-            points[:, tip_at] += quat.rotate(src_rot[:, number[last]], offset)
+            points[:, tip_at] += quat.rotate(np.take(src_rot, number[last], axis=1), offset)
         start = np.array([at[r] for r in plan.roles])
         a0, b0, fa, fb = start + plan.a, start + plan.b, plan.fa[:, None], plan.fb[:, None]
-        d = (points[:, b0] * (1.0 - fb) + points[:, b0 + 1] * fb) - (points[:, a0] * (1.0 - fa) + points[:, a0 + 1] * fa)
-        current = quat.rotate(src_rot[:, number[plan.source[plan.chained]]], plan.rest_dir)
+        ends = np.take(points, np.concatenate([b0, b0 + 1, a0, a0 + 1]), axis=1)  # one gather for the four
+        at_b0, at_b1, at_a0, at_a1 = np.split(ends, 4, axis=1)
+        d = (at_b0 * (1.0 - fb) + at_b1 * fb) - (at_a0 * (1.0 - fa) + at_a1 * fa)
+        current = quat.rotate(np.take(src_rot, number[plan.source[plan.chained]], axis=1), plan.rest_dir)
         degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
         if np.any(degenerate):
             d = np.where(degenerate, current, d)
         chained = slot[plan.chained]
-        world[:, chained] = quat.multiply(quat.between(current, d), world[:, chained])
+        world[:, chained] = quat.multiply(quat.between(current, d), np.take(world, chained, axis=1))
     return np.take(world, slot, axis=1)
 
 
@@ -291,8 +294,9 @@ def _lowest_point(positions: np.ndarray, world: np.ndarray, target: TargetSkelet
     rest = np.asarray(target.rest)[used]
     # y of joint b's transform applied to p: pos_b.y + r1_b . (p - head_b) = A_b . [p, 1], with A_b
     # = [r1_b, pos_b.y - r1_b . head_b]; blending by the skin weights is then one matrix product.
-    r1 = quat.to_matrix(world[:, used])[:, :, 1, :]  # [F, B, 3]
-    a = np.concatenate([r1, (positions[:, used, 1] - np.einsum("fbc,bc->fb", r1, rest))[..., None]], axis=-1)
+    r1 = quat.to_matrix(np.take(world, used, axis=1))[:, :, 1, :]  # [F, B, 3]
+    heads = np.take(positions[..., 1], used, axis=1)
+    a = np.concatenate([r1, (heads - np.einsum("fbc,bc->fb", r1, rest))[..., None]], axis=-1)
     homogeneous = np.concatenate([target.sole_points, np.ones((len(target.sole_points), 1))], axis=1)
     m = np.einsum("nb,nc->bcn", target.sole_weights[:, used], homogeneous).reshape(4 * len(used), -1)
     return float((a.reshape(len(a), -1) @ m).min())

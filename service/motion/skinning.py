@@ -30,7 +30,7 @@ def skin_matrices(world: np.ndarray, positions: np.ndarray, used: np.ndarray, dt
     """Rows [F*3, 4B] (`[R_b | pos_b]` of the bones `used`, per frame and axis) for `blend_of`, the
     rotation entries written straight into place (the layout costs more than the arithmetic)."""
     frames = len(world)
-    q = world[:, used]
+    q = np.take(world, used, axis=1)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     m = np.empty((frames, 3, len(used), 4), dtype=dtype)
     m[:, 0, :, 0] = 1 - 2 * (y * y + z * z)
@@ -42,7 +42,7 @@ def skin_matrices(world: np.ndarray, positions: np.ndarray, used: np.ndarray, dt
     m[:, 2, :, 0] = 2 * (x * z - y * w)
     m[:, 2, :, 1] = 2 * (y * z + x * w)
     m[:, 2, :, 2] = 1 - 2 * (x * x + y * y)
-    m[..., 3] = positions[:, used].transpose(0, 2, 1)
+    m[..., 3] = np.take(positions, used, axis=1).transpose(0, 2, 1)
     return m.reshape(frames * 3, 4 * len(used))
 
 
