@@ -88,6 +88,18 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Cross products of vectors ``[..., 3]``: np.cross's values without its argument handling,
+    which costs more than the arithmetic on the few hundred vectors of a leg IK pass."""
+    u = np.asarray(u, dtype=float)
+    v = np.asarray(v, dtype=float)
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
+    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
+    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    return out
+
+
 def unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """Vectors ``[..., 3]`` scaled to unit length; shorter than ``eps`` they have no direction and
     become zero (a zero bone then fails every alignment test instead of pointing anywhere)."""

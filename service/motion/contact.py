@@ -190,13 +190,21 @@ def _bend_and_swing(world: np.ndarray, positions: np.ndarray, sub: tuple, sizes:
     """`_two_bone` on rows: `sub` indexes each row's leg joints (frame, joint), `joints` holds the
     rows' frames and their hip, knee and ankle joints, the rest are per row."""
     rows, hip, knee, ankle = joints
-    w, p = world[sub], positions[sub]
-    h, k, a = positions[rows, hip], positions[rows, knee], positions[rows, ankle]
+    count = world.shape[1]
+    if not (world.flags.c_contiguous and positions.flags.c_contiguous):
+        raise ValueError("world rotations and positions are updated in place through flat views")
+    # (frame, joint) rows of the flat views: 1-d gathers by np.take are several times faster than
+    # the 2-d fancy indexing
+    flat_w, flat_p = world.reshape(-1, 4), positions.reshape(-1, 3)
+    at = sub[0] * count + sub[1]
+    w, p = np.take(flat_w, at, axis=0), np.take(flat_p, at, axis=0)
+    h, k, a = (np.take(flat_p, rows * count + j, axis=0) for j in (hip, knee, ankle))
     u, v = k - h, a - k
-    normal = np.cross(u, v)
-    fallback = quat.rotate(world[rows, hip], rest_normal)
+    normal = quat.cross(u, v)
     small = np.linalg.norm(normal, axis=1) < 1e-3 * upper * lower
-    normal = quat.unit(np.where(small[:, None], fallback, normal))
+    if np.any(small):  # straight: the rest bend's plane
+        normal[small] = quat.rotate(np.take(flat_w, rows[small] * count + hip[small], axis=0), rest_normal[small])
+    normal = quat.unit(normal)
     wanted_reach = np.linalg.norm(target - h, axis=1)
     reach = np.clip(wanted_reach, abs(upper - lower) + 1e-4, (upper + lower) * (1 - 1e-5))
     current = np.arccos(np.clip(np.einsum("fi,fi->f", -u, v) / (upper * lower), -1.0, 1.0))
@@ -212,7 +220,7 @@ def _bend_and_swing(world: np.ndarray, positions: np.ndarray, sub: tuple, sizes:
     turned = slice(0, sizes[0] + sizes[1])
     w[:, turned] = quat.multiply(swing[:, None], w[:, turned])
     p[:, turned] = h[:, None] + quat.rotate(swing[:, None], p[:, turned] - h[:, None])
-    world[sub], positions[sub] = w, p
+    flat_w[at], flat_p[at] = w, p
     return np.maximum(wanted_reach - reach, 0.0)
 
 

@@ -57,8 +57,7 @@ def _frames(left: np.ndarray, up: np.ndarray) -> np.ndarray:
     x = left / np.sqrt(np.einsum("ni,ni->n", left, left))[:, None]
     y = up - np.einsum("ni,ni->n", up, x)[:, None] * x
     y = y / np.sqrt(np.einsum("ni,ni->n", y, y))[:, None]
-    z = x[:, [1, 2, 0]] * y[:, [2, 0, 1]] - x[:, [2, 0, 1]] * y[:, [1, 2, 0]]  # x cross y (np.cross is slow on few)
-    return np.stack([x, y, z], axis=2)
+    return np.stack([x, y, quat.cross(x, y)], axis=2)
 
 
 def _hub_frames(anatomy: Anatomy) -> np.ndarray:
@@ -154,7 +153,7 @@ def _hinges(motion: Motion, src: Anatomy, tgt: Anatomy) -> dict[str, tuple[np.nd
     limbs = [(f"{a}_{s}", f"{b}_{s}") for s in ("l", "r") for a, b in (("upperarm", "forearm"), ("thigh", "shin"))]
     bones = [[tgt.chains[r].points(tgt.rest)[[0, -1]] for r in limb] for limb in limbs]
     up, low = (quat.unit(np.array([b[k][1] - b[k][0] for b in bones])) for k in (0, 1))
-    bend = np.cross(up, low)
+    bend = quat.cross(up, low)
     bent = np.linalg.norm(bend, axis=1) >= _MIN_REST_BEND
     found = _source_hinges(motion, src, [limb for limb, b in zip(limbs, bent) if b])
     return {upper: (quat.unit(bend[i]), found[upper]) for i, (upper, _) in enumerate(limbs) if upper in found}
@@ -191,7 +190,7 @@ def _source_hinges(motion: Motion, src: Anatomy, limbs: list[tuple[str, str]]) -
     # Flexion is a positive turn: the upper bone direction turns towards the lower bone's.
     up_dir, low_dir = (quat.unit(np.array([d[k] for d in dirs])) for k in (0, 1))
     # (up x posed lower) . axis, as posed lower . (axis x up): one small cross product per limb
-    flex = np.einsum("lni,li->ln", quat.rotate(q, low_dir[:, None]), np.cross(axis, up_dir))
+    flex = np.einsum("lni,li->ln", quat.rotate(q, low_dir[:, None]), quat.cross(axis, up_dir))
     sign = np.where(np.sum(flex * angle, axis=1) >= 0, 1.0, -1.0)
     clear = ((angle.max(axis=1) >= np.radians(_MIN_SOURCE_BEND_DEG)) & (values[:, -1] > 0)
              & (values[:, -2] <= _MAX_HINGE_SPREAD * values[:, -1]))
