@@ -267,15 +267,20 @@ def _world_rotations(clip: Motion, number: np.ndarray, src: Anatomy, plan: Plan,
     world[:, :-1] = quat.multiply(np.take(src_rot, number[plan.source[driven]], axis=1), plan.correction[driven])
     world[:, -1] = quat.identity()
     if len(plan.chained):
-        points = np.take(src_pos, columns, axis=1)
+        # Each chord is (b-end point) - (a-end point), each end a blend of two consecutive chain
+        # points: one weight matrix over the source joints (and the tips' offsets) gives them all
+        # in one batched product.
+        start, chords = np.array([at[r] for r in plan.roles]), len(plan.chained)
+        weights = np.zeros((chords, len(columns)))
+        np.add.at(weights, (np.tile(np.arange(chords), 4),
+                            np.concatenate([start + plan.b, start + plan.b + 1, start + plan.a, start + plan.a + 1])),
+                  np.concatenate([1.0 - plan.fb, plan.fb, plan.fa - 1.0, -plan.fa]))
+        on_joints = np.zeros((clip.num_joints, chords))
+        np.add.at(on_joints, np.asarray(columns), weights.T)
+        d = np.matmul(on_joints.T, src_pos)  # [F, C, 3]
         if tips:
             tip_at, last, offset = (np.array(x) for x in zip(*tips))
-            points[:, tip_at] += quat.rotate(np.take(src_rot, number[last], axis=1), offset)
-        start = np.array([at[r] for r in plan.roles])
-        a0, b0, fa, fb = start + plan.a, start + plan.b, plan.fa[:, None], plan.fb[:, None]
-        ends = np.take(points, np.concatenate([b0, b0 + 1, a0, a0 + 1]), axis=1)  # one gather for the four
-        at_b0, at_b1, at_a0, at_a1 = np.split(ends, 4, axis=1)
-        d = (at_b0 * (1.0 - fb) + at_b1 * fb) - (at_a0 * (1.0 - fa) + at_a1 * fa)
+            d += np.matmul(weights[:, tip_at], quat.rotate(np.take(src_rot, number[last], axis=1), offset))
         current = quat.rotate(np.take(src_rot, number[plan.source[plan.chained]], axis=1), plan.rest_dir)
         degenerate = np.einsum("fki,fki->fk", d, d)[..., None] < 1e-18
         if np.any(degenerate):
