@@ -299,7 +299,12 @@ def _lowest_point(positions: np.ndarray, world: np.ndarray, target: TargetSkelet
     rest = np.asarray(target.rest)[used]
     # y of joint b's transform applied to p: pos_b.y + r1_b . (p - head_b) = A_b . [p, 1], with A_b
     # = [r1_b, pos_b.y - r1_b . head_b]; blending by the skin weights is then one matrix product.
-    r1 = quat.to_matrix(np.take(world, used, axis=1))[:, :, 1, :]  # [F, B, 3]
+    q = np.take(world, used, axis=1)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r1 = np.empty(q.shape[:-1] + (3,))  # [F, B, 3]: the middle row of `quat.to_matrix`, alone
+    r1[..., 0] = 2 * (x * y + z * w)
+    r1[..., 1] = 1 - 2 * (x * x + z * z)
+    r1[..., 2] = 2 * (y * z - x * w)
     heads = np.take(positions[..., 1], used, axis=1)
     a = np.concatenate([r1, (heads - np.einsum("fbc,bc->fb", r1, rest))[..., None]], axis=-1)
     homogeneous = np.concatenate([target.sole_points, np.ones((len(target.sole_points), 1))], axis=1)
