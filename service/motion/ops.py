@@ -135,8 +135,8 @@ def take_frames(motion: Motion, idx: np.ndarray | slice, joints: np.ndarray | No
         names=[motion.names[j] for j in joints],
         parents=np.where(motion.parents[joints] >= 0, number[motion.parents[joints]], -1),
         offsets=np.asarray(motion.offsets)[joints],
-        rotations=np.take(np.take(motion.rotations, rows, axis=0), joints, axis=1),  # whole frames first; np.take
-        # is about 3x faster than the same fancy indexing, and far faster than one 2-d gather
+        # whole frames first, by np.take: about 3x faster than the same fancy indexing, far faster than a 2-d gather
+        rotations=np.take(np.take(motion.rotations, rows, axis=0), joints, axis=1),
         root_positions=motion.root_positions[idx],
         end_sites={int(number[j]): e for j, e in motion.end_sites.items() if number[j] >= 0},
         translations={int(number[j]): t[idx] for j, t in motion.translations.items() if number[j] >= 0},

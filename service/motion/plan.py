@@ -28,8 +28,8 @@ FOLLOW, HUB, CHAIN, ROTATE = 0, 1, 2, 3
 _MIN_REST_BEND = np.sin(np.radians(4.0))
 _MIN_SOURCE_BEND_DEG = 30.0
 _MAX_HINGE_SPREAD = 0.1
-# The hinge axes come from about this many frames of the clip: every 4th of an 8 s clip at 120 fps
-# (its 30 fps output rate); the axes found on the CMU clips move the output by < 1e-7 m from all frames.
+# The hinge axes come from at least this many evenly spaced frames of the clip (every 3rd of 131_01's
+# 994, every 11th of 01_01's 2752): on the CMU clips the output moves < 1e-7 m from using all frames.
 _HINGE_SAMPLES = 250
 
 
