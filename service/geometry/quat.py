@@ -65,7 +65,9 @@ def inverse(q: np.ndarray) -> np.ndarray:
 def normalize(q: np.ndarray) -> np.ndarray:
     """Scale to unit length; zero quaternions become the identity rather than NaN."""
     q = np.asarray(q, dtype=float)
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    norm = np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    if np.all(norm > 1e-12):  # the usual case: one division, no masks
+        return q / norm
     return np.where(norm > 1e-12, q / np.where(norm > 1e-12, norm, 1.0), identity())
 
 
@@ -83,6 +85,18 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     out[..., 0] = vx + w * tx + (y * tz - z * ty)
     out[..., 1] = vy + w * ty + (z * tx - x * tz)
     out[..., 2] = vz + w * tz + (x * ty - y * tx)
+    return out
+
+
+def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Cross products of vectors ``[..., 3]``: np.cross's values without its argument handling,
+    which costs more than the arithmetic on the few hundred vectors of a leg IK pass."""
+    u = np.asarray(u, dtype=float)
+    v = np.asarray(v, dtype=float)
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
+    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
+    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
     return out
 
 
@@ -251,21 +265,24 @@ def between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray | float) -> np.ndarray:
     """Spherical interpolation from ``a`` (t=0) to ``b`` (t=1) along the shorter arc.
 
-    ``t`` broadcasts against the leading dimensions of ``a`` and ``b``.
+    ``t`` broadcasts against the leading dimensions of ``a`` and ``b``. The weights are left
+    undivided by sin(theta), a common factor the final normalisation removes, and the sign of
+    ``b`` (shorter arc) is folded into its weight: no ``[..., 4]`` temporaries but the blend
+    itself (resampling every clip runs this).
     """
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     t = np.asarray(t, dtype=float)[..., None]
-    dot = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(dot < 0, -b, b)
+    dot = np.einsum("...i,...i->...", a, b)[..., None]
+    sign = np.where(dot < 0, -1.0, 1.0)
     dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_theta = np.sin(theta)
+    theta = np.arccos(np.minimum(dot, 1.0))
+    u = 1.0 - t
+    wa, wb = np.sin(u * theta), np.sin(t * theta)
     close = dot > _NEAR_ONE  # tiny arcs: linear blend is exact to rounding and avoids 0/0
-    safe = np.where(close, 1.0, sin_theta)
-    wa = np.where(close, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
-    wb = np.where(close, t, np.sin(t * theta) / safe)
-    return normalize(wa * a + wb * b)
+    if np.any(close):
+        wa, wb = np.where(close, u, wa), np.where(close, t, wb)
+    return normalize(wa * a + (wb * sign) * b)
 
 
 def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:

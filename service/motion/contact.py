@@ -77,18 +77,28 @@ def _nearest(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _foot_tracks(soles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lowest height [F] and material slide [F, 3] (horizontal, from the previous frame) of one
     foot's skinned sole points [F, N, 3]."""
-    return _plane_tracks(soles.transpose(0, 2, 1))
-
-
-def _plane_tracks(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`_foot_tracks` of sole points given as planes [F, 3, N] (x, y, z rows, as skinned)."""
-    lowest = np.argmin(planes[:, 1], axis=1)
-    frames = np.arange(len(planes))
-    height = planes[frames, 1, lowest]
-    slide = np.zeros((len(planes), 3))
-    slide[1:] = planes[frames[1:], :, lowest[1:]] - planes[frames[:-1], :, lowest[1:]]
+    lowest = np.argmin(soles[..., 1], axis=1)
+    frames = np.arange(len(soles))
+    height = soles[frames, lowest, 1]
+    slide = np.zeros((len(soles), 3))
+    slide[1:] = soles[frames[1:], lowest[1:]] - soles[frames[:-1], lowest[1:]]
     slide[:, 1] = 0.0
     return height, slide
+
+
+def _skinned_tracks(matrices: np.ndarray, blend: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_foot_tracks` of the points of `blend` [4B, N] skinned by `matrices` [F*3, 4B]
+    (`service.motion.skinning`): every point's height, but x and z of each frame's lowest point
+    only, on this frame and the previous (a third of the skinning)."""
+    rows = matrices.reshape(-1, 3, matrices.shape[1])
+    heights = rows[:, 1] @ blend  # [F, N]
+    lowest = np.argmin(heights, axis=1)
+    frames = np.arange(len(rows))
+    column = blend.T[lowest[1:]]  # [F-1, 4B]: each frame's lowest point
+    slide = np.zeros((len(rows), 3))
+    slide[1:, ::2] = (np.einsum("fck,fk->fc", rows[1:, ::2], column)
+                      - np.einsum("fck,fk->fc", rows[:-1, ::2], column))
+    return heights[frames, lowest], slide
 
 
 def _corrections(mask: np.ndarray, height: np.ndarray, slide: np.ndarray, blend: float) -> np.ndarray:
@@ -180,13 +190,21 @@ def _bend_and_swing(world: np.ndarray, positions: np.ndarray, sub: tuple, sizes:
     """`_two_bone` on rows: `sub` indexes each row's leg joints (frame, joint), `joints` holds the
     rows' frames and their hip, knee and ankle joints, the rest are per row."""
     rows, hip, knee, ankle = joints
-    w, p = world[sub], positions[sub]
-    h, k, a = positions[rows, hip], positions[rows, knee], positions[rows, ankle]
+    count = world.shape[1]
+    if not (world.flags.c_contiguous and positions.flags.c_contiguous):
+        raise ValueError("world rotations and positions are updated in place through flat views")
+    # (frame, joint) rows of the flat views: 1-d gathers by np.take are several times faster than
+    # the 2-d fancy indexing
+    flat_w, flat_p = world.reshape(-1, 4), positions.reshape(-1, 3)
+    at = sub[0] * count + sub[1]
+    w, p = np.take(flat_w, at, axis=0), np.take(flat_p, at, axis=0)
+    h, k, a = (np.take(flat_p, rows * count + j, axis=0) for j in (hip, knee, ankle))
     u, v = k - h, a - k
-    normal = np.cross(u, v)
-    fallback = quat.rotate(world[rows, hip], rest_normal)
+    normal = quat.cross(u, v)
     small = np.linalg.norm(normal, axis=1) < 1e-3 * upper * lower
-    normal = quat.unit(np.where(small[:, None], fallback, normal))
+    if np.any(small):  # straight: the rest bend's plane
+        normal[small] = quat.rotate(np.take(flat_w, rows[small] * count + hip[small], axis=0), rest_normal[small])
+    normal = quat.unit(normal)
     wanted_reach = np.linalg.norm(target - h, axis=1)
     reach = np.clip(wanted_reach, abs(upper - lower) + 1e-4, (upper + lower) * (1 - 1e-5))
     current = np.arccos(np.clip(np.einsum("fi,fi->f", -u, v) / (upper * lower), -1.0, 1.0))
@@ -202,7 +220,7 @@ def _bend_and_swing(world: np.ndarray, positions: np.ndarray, sub: tuple, sizes:
     turned = slice(0, sizes[0] + sizes[1])
     w[:, turned] = quat.multiply(swing[:, None], w[:, turned])
     p[:, turned] = h[:, None] + quat.rotate(swing[:, None], p[:, turned] - h[:, None])
-    world[sub], positions[sub] = w, p
+    flat_w[at], flat_p[at] = w, p
     return np.maximum(wanted_reach - reach, 0.0)
 
 
@@ -225,8 +243,7 @@ def apply_contact(world: np.ndarray, positions: np.ndarray, root_translation: np
         sides.append((used, blend_of(sole_points[side_of == sign], sole_weights[side_of == sign], rest, used)))
 
     def foot_tracks() -> list[tuple[np.ndarray, np.ndarray]]:
-        return [_plane_tracks((skin_matrices(world, positions, used) @ blend).reshape(len(world), 3, -1))
-                for used, blend in sides]
+        return [_skinned_tracks(skin_matrices(world, positions, used), blend) for used, blend in sides]
 
     tracks = foot_tracks()
     lift = -float(min(t[0].min() for t in tracks))  # first the clip's lowest sole point onto the floor
