@@ -149,7 +149,11 @@ class PostgresDatabase(Database):
     def connect(self) -> _PgConnection:
         import psycopg  # the `postgres` extra: only deployments that name a PostgreSQL URL need it
 
-        return _PgConnection(psycopg.connect(self.url, autocommit=True, row_factory=_row_factory))
+        # UTF-8 on the wire whatever the database's encoding: in a SQL_ASCII database (one created
+        # without a locale) psycopg would otherwise return text as bytes, and the job claim's
+        # `WHERE id = <bytes>` fails (`text = bytea`).
+        return _PgConnection(psycopg.connect(self.url, autocommit=True, row_factory=_row_factory,
+                                             client_encoding="utf-8"))
 
     def exists(self) -> bool:
         return True  # the table is created on first use; other replicas' jobs are visible at once

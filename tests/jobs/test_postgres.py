@@ -66,6 +66,24 @@ def test_jobs_run_dedup_share_and_fail_as_on_sqlite(managers):
     assert m.counts()[DONE] == 2
 
 
+def test_a_sql_ascii_database_works_too(pg_url, tmp_path):
+    """A database created without a locale (SQL_ASCII, as a bare `initdb` makes it): text must still
+    come back as text, or claiming a job compares an id of bytes with a text column."""
+    import psycopg
+
+    with psycopg.connect(pg_url, autocommit=True) as con:
+        con.execute("DROP DATABASE IF EXISTS ascii_jobs")
+        con.execute("CREATE DATABASE ascii_jobs ENCODING 'SQL_ASCII' LC_COLLATE 'C' LC_CTYPE 'C' TEMPLATE template0")
+    m = JobManager(tmp_path / "data", database=pg_url.rsplit("/", 1)[0] + "/ascii_jobs", work=scripted_work,
+                   workers=1, poll_s=0.05).start()
+    try:
+        job, _ = submit(m, "sleep=0.1", client="ascii")
+        done = m.wait(job.id, timeout=30)
+        assert done.state == DONE and isinstance(done.id, str), done
+    finally:
+        m.close()
+
+
 def test_cancel_and_quota(managers):
     m = managers(per_client=1)
     slow, _ = submit(m, "sleep=20", client="alice")
