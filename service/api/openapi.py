@@ -2,9 +2,10 @@
 `problem_responses(*codes)`, and `install_openapi` documents every 4xx/5xx as
 `application/problem+json` with an example, and the API keys as HTTP bearer schemes: every
 operation but the public ones (`security.PUBLIC_PATHS`: liveness, readiness) requires
-`bearerAuth` and documents its 401; `/metrics` takes `metricsKey` or `bearerAuth`. One document
-whether or not this server has keys (a server without keys ignores the header). The document is
-generated once and does not depend on the model."""
+`bearerAuth` and documents its 401; `/metrics` takes `metricsKey` or `bearerAuth`. Every operation
+the rate quota limits (`quotas.UNLIMITED` and the public ones are not) documents its 429. One document
+whether or not this server has keys or a quota (a server without keys ignores the header). The
+document is generated once and does not depend on the model."""
 
 from __future__ import annotations
 

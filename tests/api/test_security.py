@@ -105,16 +105,16 @@ def test_the_documented_rate_limit_is_what_the_guard_does(small_model_dir, tmp_p
     document lists a 429, with `Retry-After` documented there too; probes and metrics never."""
     app = create_app(Settings(model=small_model_dir, data=tmp_path, api_keys=KEY_A, quota_rate=0.01))
     c = TestClient(app, raise_server_exceptions=False)
-    paths = c.get("/openapi.json", headers=auth(KEY_A)).json()["paths"]
+    document = c.get("/openapi.json", headers=auth(KEY_A)).json()
+    shared = document["components"]["responses"]
     c.get("/clips", headers=auth(KEY_A))  # spends the burst (at most one request at this rate)
-    doc = app.openapi()["components"]["responses"]
-    for method, path, url, op in _placeholder_urls(paths):
+    for method, path, url, op in _placeholder_urls(document["paths"]):
         r = c.request(method.upper(), url, headers=auth(KEY_A))
         documented = op["responses"].get("429")
         limited = r.status_code == 429 and r.json()["type"] == "/problems/rate-limited"
         assert limited == (documented is not None), (method, path, r.status_code)
         if documented is not None:
-            documented = doc[documented["$ref"].rsplit("/", 1)[1]] if "$ref" in documented else documented
+            documented = shared[documented["$ref"].rsplit("/", 1)[1]] if "$ref" in documented else documented
             assert "Retry-After" in documented["headers"] and "rate-limited" in documented["description"], path
 
 
