@@ -90,13 +90,13 @@ def _single_core(plan, shards: list[int], out: Path) -> dict:
             "bytes_per_frame": _bytes_per_output(out / name, record["samples"])}
 
 
-def _rate(plan, out: Path, workers: int, scheduler: str | None = None) -> dict:
+def _rate(plan, out: Path, workers: int, scheduler: str | None = None, dask_workers: list[str] | None = None) -> dict:
     """Samples/s of a whole run, between the moment every worker has finished a shard and the end."""
     from service.datasets.runner import run_dataset
 
     stamps: list[tuple[float, int]] = []
     records: list = []
-    run_dataset(plan, out, workers=workers, scheduler=scheduler, records=records,
+    run_dataset(plan, out, workers=workers, scheduler=scheduler, records=records, dask_workers=dask_workers,
                 progress=lambda done, total: stamps.append((time.perf_counter(), done)))
     (t0, d0), (t1, d1) = stamps[workers], stamps[-1]
     rss: dict[int, float] = {}
@@ -133,6 +133,12 @@ class _Cluster:
         with Client(self.address, timeout="60s") as client:
             client.wait_for_workers(workers, timeout=120)
 
+    def worker_addresses(self) -> list[str]:
+        from distributed import Client
+
+        with Client(self.address, timeout="60s") as client:
+            return sorted(client.scheduler_info()["workers"])
+
     def close(self) -> None:
         for p in reversed(self.procs):
             p.terminate()
@@ -144,19 +150,30 @@ class _Cluster:
                 p.wait()
 
 
-def _scaling(make_plan_for, work: Path) -> dict:
+def _scaling(make_plan_for, work: Path, repeats: int = 3) -> dict:
+    """Local and Dask runs of one 9,600-frame spec, interleaved (local 1, Dask 1, local 2, Dask 2,
+    `repeats` times) so the shared machine's drift reaches every mode alike; medians. One cluster
+    of 2 workers serves both Dask counts (a 1-worker run is restricted to the first worker; the
+    idle one costs a few per cent of the core the run leaves free)."""
+    plan = make_plan_for("scale", 40)
+    runs: dict[str, list[dict]] = defaultdict(list)
+    cluster = _Cluster(2, work)
+    try:
+        first = [cluster.worker_addresses()[0]]
+        for _ in range(repeats):
+            for workers in (1, 2):
+                runs[f"local_{workers}"].append(_rate(plan, work / "local", workers))
+                shutil.rmtree(work / "local")
+                runs[f"dask_{workers}"].append(_rate(plan, work / "dask", workers, scheduler=cluster.address,
+                                                     dask_workers=first if workers == 1 else None))
+                shutil.rmtree(work / "dask")
+    finally:
+        cluster.close()
     out: dict = {}
-    plan = make_plan_for("scale", 20)  # 4,800 frames
-    for workers in (1, 2):
-        out[f"local_{workers}"] = _rate(plan, work / f"local{workers}", workers)
-        shutil.rmtree(work / f"local{workers}")
-    for workers in (1, 2):
-        cluster = _Cluster(workers, work)
-        try:
-            out[f"dask_{workers}"] = _rate(plan, work / f"dask{workers}", workers, scheduler=cluster.address)
-        finally:
-            cluster.close()
-        shutil.rmtree(work / f"dask{workers}")
+    for mode, rates in runs.items():
+        median = float(np.median([r["frames_per_s"] for r in rates]))
+        out[mode] = {**rates[0], "frames_per_s": round(median, 1), "runs": [r["frames_per_s"] for r in rates],
+                     "peak_rss_mb_per_worker": max((r["peak_rss_mb_per_worker"] for r in rates), key=max)}
     for kind in ("local", "dask"):
         out[f"{kind}_speedup_2_over_1"] = round(out[f"{kind}_2"]["frames_per_s"] / out[f"{kind}_1"]["frames_per_s"], 3)
     for w in (1, 2):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from functools import lru_cache
 
 import numpy as np
 import orjson
@@ -56,35 +57,42 @@ def png(image: np.ndarray, up: bool = False, strategy: int = zlib.Z_DEFAULT_STRA
             + _chunk(b"IEND", b""))
 
 
-def _npy(array: np.ndarray) -> list:
-    """The .npy version 1.0 encoding of a C-contiguous array: header, then the raw buffer."""
-    shape = repr(tuple(array.shape)) if array.ndim != 1 else f"({array.shape[0]},)"
-    header = f"{{'descr': {np.lib.format.dtype_to_descr(array.dtype)!r}, 'fortran_order': False, 'shape': {shape}, }}"
+@lru_cache(maxsize=256)
+def _npy_header(dtype: np.dtype, shape: tuple[int, ...]) -> bytes:
+    """The .npy version 1.0 header of a C-contiguous array (a sequence's frames share each one)."""
+    text = repr(shape) if len(shape) != 1 else f"({shape[0]},)"
+    header = f"{{'descr': {np.lib.format.dtype_to_descr(dtype)!r}, 'fortran_order': False, 'shape': {text}, }}"
     header = header.encode("latin1").ljust(-(-(len(header) + 11) // 64) * 64 - 10) + b"\n"
-    return [b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header, memoryview(array).cast("B")]
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header
 
 
-def npz(arrays: dict[str, np.ndarray]) -> bytes:
-    """An uncompressed .npz (what `np.load` reads), members in the given order, fixed dates.
+def npz_parts(arrays: dict[str, np.ndarray]) -> list[bytes | memoryview]:
+    """An uncompressed .npz (what `np.load` reads) as consecutive pieces, members in the given
+    order, fixed dates; the arrays' buffers are pieces themselves, not copied (the writer takes
+    pieces: a frame's vertices are 80 kB).
 
     The zip container is written here (local headers, central directory, end record: ~25 lines)
     because `zipfile` + `np.save` per member took more time a frame than the skinning."""
     parts, central, offset = [], [], 0
     for name, array in arrays.items():
-        pieces = _npy(np.ascontiguousarray(array))
-        size = sum(len(p) for p in pieces)
-        crc = 0
-        for piece in pieces:
-            crc = zlib.crc32(piece, crc)
+        array = np.ascontiguousarray(array)
+        header, data = _npy_header(array.dtype, array.shape), memoryview(array).cast("B")
+        size = len(header) + len(data)
+        crc = zlib.crc32(data, zlib.crc32(header))
         raw = f"{name}.npy".encode()
         local = struct.pack("<4s5H3L2H", b"PK\x03\x04", 20, 0, 0, 0, _DOS_DATE, crc, size, size, len(raw), 0) + raw
         central.append(struct.pack("<4s6H3L5H2L", b"PK\x01\x02", 20, 20, 0, 0, 0, _DOS_DATE, crc, size, size,
                                    len(raw), 0, 0, 0, 0, 0o644 << 16, offset) + raw)
-        parts += [local, *pieces]
+        parts += [local + header, data]
         offset += len(local) + size
     directory = b"".join(central)
     end = struct.pack("<4s4H2LH", b"PK\x05\x06", 0, 0, len(central), len(central), len(directory), offset, 0)
-    return b"".join([*parts, directory, end])
+    return [*parts, directory + end]
+
+
+def npz(arrays: dict[str, np.ndarray]) -> bytes:
+    """`npz_parts` as one bytes object."""
+    return b"".join(npz_parts(arrays))
 
 
 def canonical_json(value: object) -> bytes:
@@ -131,16 +139,20 @@ class TarWriter:
     def __init__(self, stream):
         self.stream, self.offset = stream, 0
 
-    def add(self, name: str, data: bytes) -> None:
-        pad = -len(data) % _BLOCK
-        self.stream.write(_ustar_header(name, len(data)))
-        self.stream.write(data)  # not concatenated: a frame's vertices are 80 kB
+    def add(self, name: str, data: bytes | list[bytes | memoryview]) -> None:
+        """Member `name` holding `data`, or the concatenation of its pieces (written one by one)."""
+        pieces = [data] if isinstance(data, (bytes, bytearray, memoryview)) else data
+        size = sum(len(p) for p in pieces)
+        pad = -size % _BLOCK
+        self.stream.write(_ustar_header(name, size))
+        for piece in pieces:
+            self.stream.write(piece)
         self.stream.write(_ZEROS[:pad])
-        self.offset += _BLOCK + len(data) + pad
+        self.offset += _BLOCK + size + pad
 
     def close(self) -> None:
         end = self.offset + 2 * _BLOCK
         self.stream.write(b"\0" * (2 * _BLOCK + (-end % _RECORD)))
 
 
-__all__ = ["png", "npz", "canonical_json", "TarWriter", "PNG_LEVEL"]
+__all__ = ["png", "npz", "npz_parts", "canonical_json", "TarWriter", "PNG_LEVEL"]

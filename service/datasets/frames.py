@@ -21,6 +21,7 @@ from service.datasets.cameras import extrinsics, in_frame, intrinsics, project
 from service.datasets.parts import PartMap, part_map
 from service.datasets.sampling import Plan, draw_body, draw_sequence
 from service.datasets.skinning import rest_matrix, skin
+from service.geometry.half import to_half
 from service.motion.anatomy import analyse_skeleton
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
@@ -167,8 +168,10 @@ def sequence_frames(ctx: Context, plan: Plan, sequence: int, frames: list[int], 
         skinned = skin(body.skin_matrix, body.target.rest, world, positions)  # [F, V, 3] float32
     if "vertices" in plan.spec.outputs:
         dtype = plan.spec.vertices_dtype
-        vertices = skinned.astype(dtype) if skinned is not None else skin(
-            body.skin_matrix, body.target.rest, world, positions, dtype)
+        if skinned is None:
+            vertices = skin(body.skin_matrix, body.target.rest, world, positions, dtype)
+        else:
+            vertices = to_half(skinned) if dtype == "float16" else skinned
     t2 = time.perf_counter()
     cams = plan.spec.cameras
     w, h = cams.resolution

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from service.datasets.encode import RLE, canonical_json, npz, png
+from service.datasets.encode import RLE, canonical_json, npz_parts, png
 from service.datasets.frames import Context, SequenceFrames
 from service.datasets.sampling import Plan
 
@@ -64,8 +64,8 @@ def _arrays(ctx: Context, plan: Plan, block: SequenceFrames, row: int) -> dict[s
     return arrays
 
 
-def encode_samples(ctx: Context, plan: Plan, block: SequenceFrames) -> Iterator[list[tuple[str, bytes]]]:
-    """Per row of `block`, (member name, bytes) of its sample, in a fixed order. PNGs: depth with
+def encode_samples(ctx: Context, plan: Plan, block: SequenceFrames) -> Iterator[list[tuple[str, bytes | list]]]:
+    """Per row of `block`, (member name, bytes or consecutive pieces) of its sample, in a fixed order. PNGs: depth with
     the Up filter and run-length zlib, labels run-length, RGB zlib's default (see encode.RLE)."""
     outputs = plan.spec.outputs
     for row, meta in enumerate(_metadata(plan, block)):
@@ -73,7 +73,7 @@ def encode_samples(ctx: Context, plan: Plan, block: SequenceFrames) -> Iterator[
         members = [(f"{key}.json", canonical_json(meta))]
         arrays = _arrays(ctx, plan, block, row)
         if arrays:
-            members.append((f"{key}.npz", npz(arrays)))
+            members.append((f"{key}.npz", npz_parts(arrays)))
         if block.renders is not None:
             for c, render in enumerate(block.renders[row]):
                 if "depth" in outputs:

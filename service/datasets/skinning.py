@@ -14,6 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from service.geometry import quat
+from service.geometry.half import to_half
 
 _CHUNK = 16  # frames per product: its [V, 48] result and the frame-major copy stay in cache
 
@@ -36,7 +37,8 @@ def skin(a: sp.csr_matrix, rest_heads: np.ndarray, world_rotations: np.ndarray, 
     """Skinned vertices [F, V, 3] of `F` frames given each joint's world rotation [F, J, 4] (xyzw,
     from the bind pose) and head position [F, J, 3]. Per block of `_CHUNK` frames: one product,
     its vertex-major result moved frame-major as 12-byte (x, y, z) items (a plain transpose copies
-    single floats at 3x the time), then cast in cache."""
+    single floats at 3x the time), then cast in cache
+    (float16: `service.geometry.half`, numpy's cast is 40x slower)."""
     r = quat.to_matrix(world_rotations).astype(np.float32)  # [F, J, 3, 3]
     t = (positions - np.einsum("fjab,jb->fja", r, rest_heads)).astype(np.float32)
     m = np.concatenate([r, t[..., None]], axis=-1)  # [F, J, 3, 4]
@@ -50,32 +52,10 @@ def skin(a: sp.csr_matrix, rest_heads: np.ndarray, world_rotations: np.ndarray, 
         frame_major = block[: hi - lo]
         frame_major.view("V12")[..., 0] = product.view("V12").T
         if out.dtype == np.float16:
-            _half_into(frame_major, out[lo:hi].view(np.uint16))
+            to_half(frame_major, out[lo:hi])
         else:
             out[lo:hi] = frame_major
     return out
-
-
-def _half_into(x: np.ndarray, out: np.ndarray) -> None:
-    """IEEE float16 bits of float32 `x` (overwritten) into uint16 `out`, rounded to nearest even
-    like `astype(np.float16)` (bit for bit, overflow to inf) at half its time: numpy's cast
-    converts one value at a time where this is a few vectorised integer passes."""
-    b = x.view(np.uint32)
-    sign = b >> 16
-    sign &= np.uint32(0x8000)
-    b &= np.uint32(0x7FFFFFFF)
-    flat = b.reshape(-1)
-    tiny = np.flatnonzero(flat < np.uint32(113 << 23))  # |x| < 2^-14: a subnormal half
-    subnormal = (flat[tiny].view(np.float32) + np.float32(0.5)).view(np.uint32) - np.uint32(126 << 23)
-    odd = b >> 13
-    odd &= np.uint32(1)
-    b += np.uint32((0xFFF - (112 << 23)) & 0xFFFFFFFF)  # rebias the exponent, round half to even
-    b += odd
-    b >>= 13
-    np.minimum(b, np.uint32(0x7C00), out=b)
-    flat[tiny] = subnormal
-    b |= sign
-    np.copyto(out, b, casting="unsafe")
 
 
 __all__ = ["rest_matrix", "skin"]
