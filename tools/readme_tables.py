@@ -1,4 +1,4 @@
-"""Generate the README's settings, accuracy and performance tables (`make readme`).
+"""Generate the README's settings, accuracy, performance and dataset tables (`make readme`).
 
 The figures come from snapshots committed under `docs/figures/`: `report.json` (the default model's
 training report) and `bench.json` (`make bench`'s `bench/results.json`). `--snapshot` copies the
@@ -135,13 +135,57 @@ def performance_table(bench: dict) -> str:
     return "\n".join(lines)
 
 
+def _goal(value: float, goal: float, at_least: bool = True) -> str:
+    return "met" if (value >= goal if at_least else value <= goal) else "**not met**"
+
+
+def dataset_table(data: dict, machine: dict) -> str:
+    """`bench.dataset`'s figures against issue 10's goals, the per-frame stages and bytes."""
+    geo, ren, scale = data["geometry"], data["with_renders"], data["scaling"]
+    rows = [
+        ("annotated frames/s per core: joints3d + keypoints2d (4 cameras) + float16 vertices",
+         f"{geo['frames_per_s_per_core']:,.0f} wall (best {geo['best_frames_per_s_per_core']:,.0f}); "
+         f"{geo['cpu_frames_per_s_per_core']:,.0f} CPU time", f"2,000: {_goal(geo['cpu_frames_per_s_per_core'], 2000)}"),
+        ("the same with depth + segmentation + RGB renders at 320 x 240 (llvmpipe on CPU)",
+         f"{ren['frames_per_s_per_core']:,.1f} wall (best {ren['best_frames_per_s_per_core']:,.1f}); "
+         f"{ren['cpu_frames_per_s_per_core']:,.1f} CPU time", f"100: {_goal(ren['cpu_frames_per_s_per_core'], 100)}"),
+    ]
+    for kind, label in (("local", "local processes"), ("dask", "Dask workers")):
+        ratio = scale[f"{kind}_speedup_2_over_1"]
+        runs = " / ".join(", ".join(f"{r:,.0f}" for r in scale[f"{kind}_{w}"]["runs"]) for w in (1, 2))
+        rows.append((f"2 {label} over 1 (frames/s of 1 / 2 workers: {runs})", f"{ratio:.2f}x", f"1.8x: {_goal(ratio, 1.8)}"))
+    worst = min(scale["dask_over_local_1"], scale["dask_over_local_2"])
+    rows.append(("Dask over local, 1 / 2 workers (medians)",
+                 f"{scale['dask_over_local_1']:.2f} / {scale['dask_over_local_2']:.2f}",
+                 f"within 10 %: {_goal(worst, 0.9)}"))
+    big = data["run_10k_frames_2_local_workers"]
+    peak = max(max(scale[m]["peak_rss_mb_per_worker"]) for m in ("local_1", "local_2", "dask_1", "dask_2"))
+    rows.append((f"peak RSS per worker: {scale['local_1']['frames']:,}-frame runs / {big['frames']:,}-frame run",
+                 f"{peak:.0f} MB / {max(big['peak_rss_mb_per_worker']):.0f} MB", "bounded"))
+    lines = ["| figure | value | goal |", "|---|---|---|"] + [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    stages = ("retarget", "skin", "project", "render", "encode", "write")
+    lines += ["", "Per-frame cost by stage (ms of wall time on one core; `retarget` includes building the "
+              "window's body):", "", "| spec | " + " | ".join(stages) + " |", "|---|" + "---|" * len(stages)]
+    for label, figure in (("geometry", geo), ("with renders", ren)):
+        lines.append(f"| {label} | " + " | ".join(f"{figure['ms_per_frame'].get(s, 0.0):.3f}" for s in stages) + " |")
+    sizes = ren["bytes_per_frame"]
+    lines += ["", "Bytes per frame (4 cameras): " + ", ".join(f"{k} {v:,.0f}" for k, v in sizes.items()) + "."]
+    steal = machine.get("steal_share", {}).get("dataset")
+    lines += ["", f"Spec: {data['spec']}; {machine.get('cpus', '?')} CPUs" +
+              (f", host steal {steal:.0%} during the section." if steal is not None else ".")]
+    return "\n".join(lines)
+
+
 def render(readme: str, figures: Path = FIGURES) -> str:
     """The README with every generated table replaced by what the current sources make."""
     tables = {"settings": settings_table()}
     if (figures / "report.json").exists():
         tables["accuracy"] = accuracy_table(json.loads((figures / "report.json").read_text()))
     if (figures / "bench.json").exists():
-        tables["performance"] = performance_table(json.loads((figures / "bench.json").read_text()))
+        bench = json.loads((figures / "bench.json").read_text())
+        tables["performance"] = performance_table(bench)
+        if "dataset" in bench:
+            tables["dataset"] = dataset_table(bench["dataset"], bench.get("machine", {}))
     for name, table in tables.items():
         pattern = re.compile(rf"(<!-- {name}:begin -->\n).*?(<!-- {name}:end -->)", re.S)
         if not pattern.search(readme):

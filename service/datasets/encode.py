@@ -90,11 +90,6 @@ def npz_parts(arrays: dict[str, np.ndarray]) -> list[bytes | memoryview]:
     return [*parts, directory + end]
 
 
-def npz(arrays: dict[str, np.ndarray]) -> bytes:
-    """`npz_parts` as one bytes object."""
-    return b"".join(npz_parts(arrays))
-
-
 def canonical_json(value: object) -> bytes:
     """Sorted keys, no spaces, UTF-8, one line (orjson: a tenth of `json.dumps`' time a sample)."""
     return orjson.dumps(value, option=orjson.OPT_SORT_KEYS) + b"\n"
@@ -155,4 +150,4 @@ class TarWriter:
         self.stream.write(b"\0" * (2 * _BLOCK + (-end % _RECORD)))
 
 
-__all__ = ["png", "npz", "npz_parts", "canonical_json", "TarWriter", "PNG_LEVEL"]
+__all__ = ["png", "npz_parts", "canonical_json", "TarWriter", "PNG_LEVEL"]

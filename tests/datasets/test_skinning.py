@@ -7,7 +7,7 @@ import pytest
 
 from service.assembly.animate import skin_vertices
 from service.body.assets import BODY_VERTEX_COUNT
-from service.datasets.encode import npz, png
+from service.datasets.encode import npz_parts, png
 from service.datasets.skinning import rest_matrix, skin
 from service.rig.rig import load_rig
 
@@ -38,10 +38,11 @@ def test_npz_and_png_encoders_round_trip():
 
     arrays = {"a": np.arange(12, dtype=np.float32).reshape(4, 3), "b": np.array([True, False]),
               "c": np.ones((2, 2, 2), np.float16), "d": np.arange(7, dtype=np.uint8)}
-    with np.load(io.BytesIO(npz(arrays))) as z:
+    data = b"".join(npz_parts(arrays))
+    with np.load(io.BytesIO(data)) as z:
         for name, value in arrays.items():
             assert z[name].dtype == value.dtype and np.array_equal(z[name], value)
-    assert npz(arrays) == npz(arrays)
+    assert b"".join(npz_parts(arrays)) == data
     rng = np.random.default_rng(0)
     for image in (rng.integers(0, 65535, (5, 7), dtype=np.uint16), rng.integers(0, 255, (5, 7), dtype=np.uint8),
                   rng.integers(0, 255, (5, 7, 3), dtype=np.uint8)):
@@ -81,3 +82,32 @@ def test_the_float16_cast_model_is_what_onnx_writes():
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT16, None)])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8)
     assert cast_model() == model.SerializeToString()
+
+
+def test_the_shard_file_writes_every_piece_in_order_through_short_writes(tmp_path, monkeypatch):
+    """The shard sink batches pieces into writev calls; a call the kernel cuts short resumes mid-piece."""
+    import hashlib
+    import os
+    import tarfile
+
+    from service.datasets.encode import TarWriter
+    from service.datasets.worker import _HashingFile
+
+    rng = np.random.default_rng(3)
+    pieces = [rng.integers(0, 255, n, dtype=np.uint8).tobytes() for n in rng.integers(1, 300_000, 40)]
+    real = os.writev
+    monkeypatch.setattr(os, "writev", lambda fd, views: real(fd, [memoryview(b"".join(views))[:70_001]]))
+    path = tmp_path / "shard.tar"
+    with open(path, "wb", buffering=0) as raw:
+        sink = _HashingFile(raw.fileno())
+        tar = TarWriter(sink)
+        tar.add("0.npz", pieces[:3])
+        for i, piece in enumerate(pieces[3:]):
+            tar.add(f"{i}.bin", piece)
+        tar.close()
+        sink.flush()
+    data = path.read_bytes()
+    assert len(data) == sink.size and hashlib.sha256(data).hexdigest() == sink.sha.hexdigest()
+    with tarfile.open(path) as t:
+        assert t.extractfile("0.npz").read() == b"".join(pieces[:3])
+        assert [t.extractfile(f"{i}.bin").read() for i in range(len(pieces) - 3)] == pieces[3:]
