@@ -6,11 +6,13 @@ arrays (`TargetSkeleton`), the rig layer knows bones and skin weights.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from service.body.assets import BODY_VERTEX_COUNT
-from service.motion.anatomy import MatchError, analyse_skeleton
+from service.motion.anatomy import Anatomy, MatchError, analyse_skeleton
 from service.motion.penetration import arm_points, solid_of
 from service.motion.retarget import TargetSkeleton
 from service.motion.skeleton import children, subtree
@@ -19,6 +21,7 @@ from service.rig.rig import Rig, load_rig
 _SUPPORT_DIRECTIONS = 2048
 _ARM_DIRECTIONS = 512  # support directions of each forearm and hand checked against torso and thighs
 _REST_CLEARANCE = 0.01  # m: arm vertices closer than this to them at rest (the armpit) are not checked
+_SCAN_LIMIT = 200_000  # directions x points below which a plain scan beats the convex hull
 
 
 class RigAnalysisError(RuntimeError):
@@ -32,9 +35,30 @@ def target_from_body(vertices: np.ndarray, rig: Rig | str) -> TargetSkeleton:
     vertices = np.asarray(vertices, dtype=np.float64)
     heads, tails = rig.heads(vertices), rig.tails(vertices)
     parents = np.asarray(rig.parents, dtype=np.int64)
-    sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
-    arms, solids = _arms_and_solids(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
+    try:
+        anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
+    except MatchError as exc:
+        raise RigAnalysisError(f"rig {rig.name!r} on this body: {exc}") from exc
+    sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, anatomy, parents)
+    arms, solids = _arms_and_solids(vertices[:BODY_VERTEX_COUNT], rig, anatomy, parents, heads, tails)
     return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights, arms, solids)
+
+
+@lru_cache(maxsize=8)
+def _skin(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The body vertices' skin joints and weights [V, 4] and each one's dominant joint [V]: the
+    rig's alone, so computed once per rig."""
+    joints = np.asarray(rig.skin_joints[:BODY_VERTEX_COUNT])
+    weights = np.asarray(rig.skin_weights[:BODY_VERTEX_COUNT])
+    return joints, weights, _frozen(joints[np.arange(len(joints)), np.argmax(weights, axis=1)])
+
+
+@lru_cache(maxsize=256)
+def _members(rig: Rig, part: tuple[int, ...], any_weight: bool) -> np.ndarray:
+    """Sorted body vertices with some weight on a joint of `part` (`any_weight`), else dominated
+    by one: a topology fact, the same on every body."""
+    joints, _, dominant = _skin(rig)
+    return _frozen(np.flatnonzero(np.isin(joints, part).any(axis=1) if any_weight else np.isin(dominant, part)))
 
 
 def _dense(joints: np.ndarray, weights: np.ndarray, count: int) -> np.ndarray:
@@ -43,32 +67,37 @@ def _dense(joints: np.ndarray, weights: np.ndarray, count: int) -> np.ndarray:
     return dense / dense.sum(axis=1, keepdims=True)
 
 
-def _arms_and_solids(body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.ndarray,
+def _arms_and_solids(body: np.ndarray, rig: Rig, anatomy: Anatomy, parents: np.ndarray, heads: np.ndarray,
                      tails: np.ndarray) -> tuple[tuple, tuple]:
     """The torso and thigh bones as solids (from the vertices each dominates), and per arm up to
     support points of its forearm and of its hand among the vertices clear of them at rest."""
-    anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
-    joints = np.asarray(rig.skin_joints[: len(body)])
-    weights = np.asarray(rig.skin_weights[: len(body)])
-    dominant = joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
+    joints, weights, _ = _skin(rig)
     bones = [anatomy.hips, *anatomy.chains["spine"].joints, anatomy.chest,
              *anatomy.chains["thigh_l"].owners, *anatomy.chains["thigh_r"].owners]
-    solids = tuple(solid_of(b, heads[b], tails[b], body[dominant == b]) for b in dict.fromkeys(bones)
-                   if np.count_nonzero(dominant == b) >= 20)
+    owned = {b: _members(rig, (b,), False) for b in dict.fromkeys(bones)}
+    solids = tuple(solid_of(b, heads[b], tails[b], body[m]) for b, m in owned.items() if len(m) >= 20)
     kids = children(parents)
     directions = _sphere_directions(_ARM_DIRECTIONS)
-    arms = []
+    parts = []  # per side, the vertices of each part
     for side in ("l", "r"):
         # Forearm and hand (the upper arm always touches the chest at the armpit): the support
         # points of each, the first to go in when it moves into a solid (it is nearly rigid).
         forearm = anatomy.chains[f"forearm_{side}"].joints[0]
         hand = anatomy.chains[f"hand_{side}"].joints[0] if anatomy.chains[f"hand_{side}"].joints else forearm
         whole = set(subtree(kids, forearm))
-        parts = [whole - set(subtree(kids, hand)), set(subtree(kids, hand))] if hand != forearm else [whole]
+        split = [whole - set(subtree(kids, hand)), set(subtree(kids, hand))] if hand != forearm else [whole]
+        parts.append([_members(rig, tuple(sorted(part)), False) for part in split])
+    # Clear of every solid at rest: all parts of both arms in one test per solid.
+    every = np.concatenate([m for side in parts for m in side])
+    clear = np.ones(len(every), dtype=bool)
+    for solid in solids:
+        clear &= solid.depth(body[every], _REST_CLEARANCE) == 0
+    clear = iter(np.split(clear, np.cumsum([len(m) for side in parts for m in side])[:-1]))
+    arms = []
+    for side in parts:
         picked = []
-        for part in parts:
-            members = np.flatnonzero(np.isin(dominant, sorted(part)))
-            members = members[np.all([s.depth(body[members], _REST_CLEARANCE) == 0 for s in solids], axis=0)]
+        for members in side:
+            members = members[next(clear)]
             if len(members):
                 picked.append(members[_lowest_along(-directions, body[members])])
         members = np.unique(np.concatenate(picked)) if picked else np.zeros(0, dtype=np.int64)
@@ -77,59 +106,60 @@ def _arms_and_solids(body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.
 
 
 def _sole_candidates(
-    body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.ndarray, tails: np.ndarray
+    body: np.ndarray, rig: Rig, anatomy: Anatomy, parents: np.ndarray
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Support points of each foot's skinned vertices in 2048 directions, of the whole foot and of
     each of its parts (the lowest point of a nearly rigid part in any orientation is one of them,
     to a fraction of a millimetre), with
     their skin weights as dense rows; None when no body vertex is skinned to a foot."""
-    try:
-        anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
-    except MatchError as exc:
-        raise RigAnalysisError(f"rig {rig.name!r} on this body: {exc}") from exc
-    joints = np.asarray(rig.skin_joints[: len(body)])
-    weights = np.asarray(rig.skin_weights[: len(body)])
+    joints, weights, _ = _skin(rig)
     kids = children(parents)
     directions = _sphere_directions(_SUPPORT_DIRECTIONS)
     picked = []
-    dominant = joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
     for side in ("l", "r"):
         foot = subtree(kids, anatomy.chains[f"foot_{side}"].joints[0])
         # Per rigid part (foot, toes): the toes bend, so support points of the whole foot miss
         # the toe tips when they do.
         for part in [foot] + [[j] for j in foot]:
-            members = np.flatnonzero(np.isin(joints, part).any(axis=1) if len(part) > 1 else dominant == part[0])
+            members = _members(rig, tuple(part), len(part) > 1)
             if len(members):
                 picked.append(members[_lowest_along(directions, body[members])])
     if not picked:
         return None, None
     idx = np.unique(np.concatenate(picked))
-    dense = np.zeros((len(idx), len(parents)))
-    np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
-    dense /= dense.sum(axis=1, keepdims=True)
-    return body[idx], dense
+    return body[idx], _dense(joints[idx], weights[idx], len(parents))
 
 
 def _lowest_along(directions: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Sorted indices of the `points` [N, 3] lowest along some of `directions` [D, 3] (the first
     of equals). Only points on their convex hull can be (its vertices, and the points qhull finds
     within rounding of a facet), so only those are scanned: about a hundred of a part's hundreds
-    or thousands, where the [D, N] products were most of the rig's placement on a body."""
-    try:
-        hull = ConvexHull(points)
-        on = np.union1d(hull.vertices, hull.coplanar[:, 0])
-    except QhullError:  # flat or too few points: scan them all
-        on = np.arange(len(points))
+    or thousands, where the [D, N] products were most of the rig's placement on a body. A small
+    part (a forearm's few hundred points) is scanned whole: cheaper than its hull."""
+    on = np.arange(len(points))
+    if len(directions) * len(points) > _SCAN_LIMIT:
+        try:
+            hull = ConvexHull(points)
+            on = np.union1d(hull.vertices, hull.coplanar[:, 0])
+        except QhullError:  # flat or too few points: scan them all
+            pass
     return on[np.unique(np.argmin(directions @ points[on].T, axis=1))]
 
 
+@lru_cache(maxsize=4)
 def _sphere_directions(count: int) -> np.ndarray:
     """Nearly uniform unit vectors (Fibonacci sphere)."""
     k = np.arange(count) + 0.5
     y = 1.0 - 2.0 * k / count
     r = np.sqrt(1.0 - y * y)
     phi = np.pi * (3.0 - np.sqrt(5.0)) * k
-    return np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
+    return _frozen(np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1))
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    """`array`, read-only: the caches above hand the same array to every caller."""
+    array.flags.writeable = False
+    return array
 
 
 __all__ = ["RigAnalysisError", "target_from_body"]

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -119,10 +120,25 @@ def analyse_skeleton(parents: np.ndarray, rest: np.ndarray, tips: dict[int, np.n
 
     `parents` [J] (root first, -1), `rest` [J, 3] joint positions, `tips` optional end points per
     joint (BVH end sites as world rest points, or rig bone tails). Raises `MatchError`.
+
+    The same skeleton is analysed several times per retarget (the rig placed on a body, then the
+    match of it and of the clip's skeleton), so results are kept by content (`_analysed`): the
+    `Anatomy` returned is shared, its `rest` read-only, and it must not be modified.
     """
-    parents = np.asarray(parents, dtype=np.int64)
-    rest = np.asarray(rest, dtype=np.float64)
+    parents = np.ascontiguousarray(parents, dtype=np.int64)
+    rest = np.ascontiguousarray(rest, dtype=np.float64)
     tips = {} if tips is None else {int(j): np.asarray(p, dtype=np.float64) for j, p in tips.items()}
+    keyed = tuple((j, tips[j].shape, tips[j].tobytes()) for j in sorted(tips))
+    return _analysed(parents.tobytes(), rest.shape, rest.tobytes(), keyed)
+
+
+@lru_cache(maxsize=64)
+def _analysed(parents_bytes: bytes, shape: tuple[int, ...], rest_bytes: bytes,
+              tips_bytes: tuple[tuple[int, tuple[int, ...], bytes], ...]) -> Anatomy:
+    """`analyse_skeleton` of the skeleton these bytes hold (read-only arrays straight from them)."""
+    parents = np.frombuffer(parents_bytes, dtype=np.int64)
+    rest = np.frombuffer(rest_bytes, dtype=np.float64).reshape(shape)
+    tips = {j: np.frombuffer(b, dtype=np.float64).reshape(s) for j, s, b in tips_bytes}
     kids = children(parents)
     ends = [j for j in range(len(parents)) if not kids[j]]
     point = {j: tips.get(j, rest[j]) for j in ends}

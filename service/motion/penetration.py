@@ -161,7 +161,7 @@ def arm_points(points: np.ndarray, weights: np.ndarray, rest: np.ndarray, parent
     bound = spread[:, None] + np.abs(per_bone[:, 3]).T @ tree  # [N, r]: with each used joint as r
     order = np.argsort(cluster, kind="stable")
     start = np.r_[0, np.cumsum(np.bincount(cluster, minlength=one_hot.shape[1]))]
-    reach = np.array([bound[order[a:b]].max(axis=0).min() for a, b in zip(start[:-1], start[1:])])
+    reach = np.maximum.reduceat(bound[order], start[:-1], axis=0).min(axis=1) if len(order) else np.zeros(0)
     return ArmPoints(points, weights, used, blend.astype(np.float32), order, start, centres.astype(np.float32), reach)
 
 
@@ -170,10 +170,10 @@ def _clusters(features: np.ndarray, count: int, iterations: int = 10) -> np.ndar
     if not len(features):
         return np.zeros(0, dtype=np.int64)
     seeds = [0]
-    gap = np.linalg.norm(features - features[0], axis=1)
+    gap = np.sqrt(np.square(features - features[0]).sum(axis=1))  # `np.linalg.norm`, without its overhead
     for _ in range(1, min(count, len(features))):
         seeds.append(int(np.argmax(gap)))
-        gap = np.minimum(gap, np.linalg.norm(features - features[seeds[-1]], axis=1))
+        np.minimum(gap, np.sqrt(np.square(features - features[seeds[-1]]).sum(axis=1)), out=gap)
     centre = features[seeds]
 
     def nearest(centre: np.ndarray) -> np.ndarray:
@@ -189,10 +189,11 @@ def _clusters(features: np.ndarray, count: int, iterations: int = 10) -> np.ndar
 
 def _tree_distances(rest: np.ndarray, parents: np.ndarray, joints: np.ndarray) -> np.ndarray:
     """Bone length along the tree between every two of `joints` [B] ([B, B], m)."""
+    length = np.linalg.norm(rest[1:] - rest[parents[1:]], axis=1)
     depth = np.zeros(len(parents))
     above = np.eye(len(parents), dtype=bool)  # above[j, a]: a is j or one of its ancestors
     for j in range(1, len(parents)):
-        depth[j] = depth[parents[j]] + np.linalg.norm(rest[j] - rest[parents[j]])
+        depth[j] = depth[parents[j]] + length[j - 1]
         above[j] |= above[parents[j]]
     shared = above[joints][:, None] & above[joints][None]  # [B, B, J] common ancestors
     lowest = np.where(shared, depth, -np.inf).max(axis=2)  # the deepest one's depth
@@ -267,11 +268,15 @@ def _probe(arm: ArmPoints, world: np.ndarray, positions: np.ndarray, axes: np.nd
     reach, offset = table
     matrices = skin_matrices(world, positions, np.arange(len(arm.used)), np.float32)  # [F*3, 4B]
     centres = (matrices @ arm.centres).reshape(count, 3, -1)  # [F, 3, K]
-    local = np.matmul(axes.reshape(count, 3 * solids, 3), centres).reshape(count, solids, 3, -1) - shift
-    along, across, up = local[:, :, 0], local[:, :, 1], local[:, :, 2]  # [F, S, K] each
+    # Coordinate-major ([F, 3, S, K]): each coordinate's [S, K] block is contiguous per frame.
+    local = np.matmul(axes.transpose(0, 2, 1, 3).reshape(count, 3 * solids, 3), centres)
+    local = local.reshape(count, 3, solids, -1) - shift.transpose(0, 2, 1, 3)
+    along, across, up = local[:, 0], local[:, 1], local[:, 2]  # [F, S, K] each
     cell = np.clip((along - stack.lo32) * stack.scale32 + offset, 0, reach.shape[2] - 1)
     cell += (np.arange(solids * reach.shape[1], dtype=np.float32) * reach.shape[2]).reshape(solids, -1)
-    f, s, k = np.nonzero(across * across + up * up < np.take(reach, cell.astype(np.intp)))
+    kept = np.flatnonzero(across * across + up * up < np.take(reach, cell.astype(np.intp)))
+    f, k = np.divmod(kept, solids * reach.shape[1])
+    s, k = np.divmod(k, reach.shape[1])
     empty = np.zeros(0, dtype=np.int64)
     if not len(f):
         return empty, np.zeros(0), empty, np.zeros((0, 3)), np.zeros((0, 3))
