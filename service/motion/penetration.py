@@ -94,8 +94,8 @@ def solid_of(bone: int, head: np.ndarray, tail: np.ndarray, vertices: np.ndarray
     """The solid of `bone` (rest `head` -> `tail`) from the rest `vertices` [N, 3] it dominates."""
     axis = quat.unit(np.asarray(tail, float) - head)
     helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    e1 = quat.unit(np.cross(axis, helper))
-    basis = np.stack([e1, np.cross(axis, e1)])
+    e1 = quat.unit(quat.cross(axis, helper))
+    basis = np.stack([e1, quat.cross(axis, e1)])
     along = (vertices - head) @ axis
     empty = Solid(bone, np.asarray(head, float), axis, basis, (float(along.min()), float(along.max())),
                   np.zeros((_SLICES, _ANGLES)), np.zeros((_SLICES, _SLICES)))
@@ -106,10 +106,10 @@ def solid_of(bone: int, head: np.ndarray, tail: np.ndarray, vertices: np.ndarray
     # where a slice has no surface at all).
     ring = np.maximum(np.roll(radius, 1, axis=1), np.roll(radius, -1, axis=1))
     radius = np.where(radius > 0, radius, ring)
-    widest = radius.max(axis=1)
-    envelope = np.zeros((_SLICES, _SLICES))
-    for i in range(_SLICES):
-        envelope[i, i:] = np.maximum.accumulate(widest[i:])
+    # envelope[i, j] = max(widest[i:j + 1]): a running maximum along each row from its diagonal
+    # (radii are >= 0, so the zeros left of it change nothing).
+    upper = np.triu(np.ones((_SLICES, _SLICES), dtype=bool))
+    envelope = np.where(upper, np.maximum.accumulate(np.where(upper, radius.max(axis=1), 0.0), axis=1), 0.0)
     return Solid(empty.bone, empty.head, axis, basis, empty.extent, radius, envelope)
 
 
