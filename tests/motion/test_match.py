@@ -169,6 +169,25 @@ def test_not_a_biped(mocap_dir):
     assert issubclass(MatchError, ValueError)
 
 
+def test_analysis_is_kept_by_content(reference_body):
+    """The rig on a body is analysed by the target, then by the match: the second call hands back
+    the first's (read-only) result for an equal skeleton, a new one for a moved joint."""
+    rig = load_rig("game_engine")
+    heads, tails = rig.heads(reference_body), rig.tails(reference_body)
+    first = analyse_skeleton(rig.parents, heads, dict(enumerate(tails)))
+    assert analyse_skeleton(list(rig.parents), heads.copy(), dict(enumerate(tails.copy()))) is first
+    with pytest.raises(ValueError):
+        first.rest[0, 0] = 1.0
+    heads[0, 0] += 1e-9  # the caller's arrays stay its own: changing one is another skeleton
+    moved = analyse_skeleton(rig.parents, heads, dict(enumerate(tails)))
+    assert moved is not first and moved.rest[0, 0] == heads[0, 0] and first.rest[0, 0] != heads[0, 0]
+    assert {r: c.joints for r, c in moved.chains.items()} == {r: c.joints for r, c in first.chains.items()}
+    with pytest.raises(MatchError):  # failures are not kept: every call raises
+        analyse_skeleton(rig.parents, np.zeros_like(heads))
+    with pytest.raises(MatchError):
+        analyse_skeleton(rig.parents, np.zeros_like(heads))
+
+
 def test_match_command_prints_the_mapping(mocap_dir):
     text = match_command(str(mocap_dir / "cmu_131_01.bvh"), "game_engine")
     assert "rig game_engine: 53 joints" in text
