@@ -9,7 +9,10 @@ animation job makes (`service.assembly.animate`: contact "auto" is `RetargetOpti
 default here), with nothing constrained, contact and leg IK on, and contact plus the arms kept out
 of the body (the default). `job_frames_per_s` adds what the job computes before it per request
 (the rig on the body, `target_from_body`, and the match): everything from parsed clip and body
-vertices to the frames, short of parsing the BVH and encoding the GLB. Then the contact figures on
+vertices to the frames, short of parsing the BVH and encoding the GLB; `fixed_ms` splits it
+into what a dataset sequence pays once per body and per window: the rig on the body, the match
+(its skeleton analyses are kept by content, so a clip's and a body's are computed once) and the
+retarget of a 240-frame window. Then the contact figures on
 every foot vertex (median lowest point of planted feet, their slide per frame, the lowest point
 over the clip); arm penetration into torso and thighs before and after; and bone directions per
 skeleton convention (the clips converted by the test corpus's converter, nothing constrained).
@@ -29,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CLIPS = ("cmu_01_01", "cmu_131_01")
 BODIES = {"152/48": (152.0, 48.0), "190/88": (190.0, 88.0), "170/115": (170.0, 115.0)}
 RIG = "game_engine"
+WINDOW = 240  # output frames of a dataset sequence's window (`bench.dataset`)
 
 
 def _best(fn, repeats: int) -> tuple[float, object]:
@@ -58,8 +62,9 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
         return retarget(motion, mapping, target, RetargetOptions())
 
     job_s, _ = _best(job, repeats)
-    target = target_from_body(vertices, rig)
-    mapping = match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails)
+    target_s, target = _best(lambda: target_from_body(vertices, rig), repeats)
+    match_s, mapping = _best(lambda: match_skeleton(motion, rig.bones, rig.parents, target.rest, target.tails), repeats)
+    window_s, _ = _best(lambda: retarget(motion, mapping, target, RetargetOptions(end=(WINDOW - 1) / 30.0)), repeats)
     full_s, full = _best(lambda: retarget(motion, mapping, target, RetargetOptions()), repeats)
     on_s, on = _best(lambda: retarget(motion, mapping, target, RetargetOptions(penetration=False)), repeats)
     off_s, off = _best(lambda: retarget(motion, mapping, target, RetargetOptions(contact=False, penetration=False)),
@@ -87,6 +92,8 @@ def _clip_body(motion, vertices: np.ndarray, repeats: int) -> dict:
     return {"output_frames": frames, "contact_on_frames_per_s": frames / on_s,
             "contact_off_frames_per_s": frames / off_s,
             "contact_and_penetration_on_frames_per_s": frames / full_s, "job_frames_per_s": frames / job_s,
+            "fixed_ms": {"target_from_body": target_s * 1e3, "match_skeleton": match_s * 1e3,
+                         f"retarget_{WINDOW}_frames": window_s * 1e3},
             **figures, "leg_bones_moved_by_ik_mean_deg": float(legs.mean()),
             "leg_bones_moved_by_ik_p99_deg": float(np.percentile(legs, 99)),
             "arm_bones_moved_out_of_the_body_mean_deg": float(arms.mean()),

@@ -169,11 +169,15 @@ def _clusters(features: np.ndarray, count: int, iterations: int = 10) -> np.ndar
     """Cluster of each row of `features` [N, D]: k-means from farthest-point seeds (deterministic)."""
     if not len(features):
         return np.zeros(0, dtype=np.int64)
+    # Squared distances between all rows at once (a few hundred): the seeding loop is then only
+    # a minimum and an argmax per seed.
+    square = np.einsum("nd,nd->n", features, features)
+    apart = np.maximum(square[:, None] + square[None] - 2 * features @ features.T, 0.0)
     seeds = [0]
-    gap = np.sqrt(np.square(features - features[0]).sum(axis=1))  # `np.linalg.norm`, without its overhead
+    gap = apart[0].copy()
     for _ in range(1, min(count, len(features))):
         seeds.append(int(np.argmax(gap)))
-        np.minimum(gap, np.sqrt(np.square(features - features[seeds[-1]]).sum(axis=1)), out=gap)
+        np.minimum(gap, apart[seeds[-1]], out=gap)
     centre = features[seeds]
 
     def nearest(centre: np.ndarray) -> np.ndarray:
