@@ -6,17 +6,22 @@ arrays (`TargetSkeleton`), the rig layer knows bones and skin weights.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from service.body.assets import BODY_VERTEX_COUNT
-from service.motion.anatomy import Anatomy, MatchError, analyse_skeleton
+from service.motion.anatomy import MatchError, analyse_skeleton
 from service.motion.penetration import arm_points, solid_of
 from service.motion.retarget import TargetSkeleton
 from service.motion.skeleton import children, subtree
 from service.rig.rig import Rig, load_rig
+
+if TYPE_CHECKING:  # an auto-rigged mesh's rig, skinned like a `Rig` (`service.assembly.autorigged`)
+    from service.rig.autorig import AutoRig
 
 _SUPPORT_DIRECTIONS = 2048
 _ARM_DIRECTIONS = 512  # support directions of each forearm and hand checked against torso and thighs
@@ -35,30 +40,45 @@ def target_from_body(vertices: np.ndarray, rig: Rig | str) -> TargetSkeleton:
     vertices = np.asarray(vertices, dtype=np.float64)
     heads, tails = rig.heads(vertices), rig.tails(vertices)
     parents = np.asarray(rig.parents, dtype=np.int64)
-    try:
-        anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
-    except MatchError as exc:
-        raise RigAnalysisError(f"rig {rig.name!r} on this body: {exc}") from exc
-    sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, anatomy, parents)
-    arms, solids = _arms_and_solids(vertices[:BODY_VERTEX_COUNT], rig, anatomy, parents, heads, tails)
+    sole, weights = _sole_candidates(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
+    arms, solids = _arms_and_solids(vertices[:BODY_VERTEX_COUNT], rig, parents, heads, tails)
     return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights, arms, solids)
 
 
+@dataclass(frozen=True, eq=False)
+class _Skin:
+    """A rig's skin on its mesh's first vertices (joints and weights [V, 4], each vertex's dominant
+    joint [V]) and the vertex set of every part asked for: topology facts, the same on every body,
+    so kept per `Rig` (`_skin`). Arrays handed out are read-only: callers share them."""
+
+    joints: np.ndarray
+    weights: np.ndarray
+    dominant: np.ndarray
+    parts: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, rig: Rig | AutoRig, count: int) -> "_Skin":
+        joints, weights = np.asarray(rig.skin_joints[:count]), np.asarray(rig.skin_weights[:count])
+        return cls(joints, weights, _frozen(joints[np.arange(len(joints)), np.argmax(weights, axis=1)]))
+
+    def members(self, part: tuple[int, ...], any_weight: bool) -> np.ndarray:
+        """Sorted vertices with some weight on a joint of `part` (`any_weight`), else dominated by one."""
+        key = (part, any_weight)
+        if key not in self.parts:
+            mask = np.isin(self.joints, part).any(axis=1) if any_weight else np.isin(self.dominant, part)
+            self.parts[key] = _frozen(np.flatnonzero(mask))
+        return self.parts[key]
+
+
+def _skin(rig: Rig | AutoRig, count: int) -> _Skin:
+    """`_Skin` of `rig` on `count` vertices: kept for the service's rigs, afresh for an auto-rig
+    (one mesh's, never seen again)."""
+    return _rig_skin(rig, count) if isinstance(rig, Rig) else _Skin.of(rig, count)
+
+
 @lru_cache(maxsize=8)
-def _skin(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The body vertices' skin joints and weights [V, 4] and each one's dominant joint [V]: the
-    rig's alone, so computed once per rig."""
-    joints = np.asarray(rig.skin_joints[:BODY_VERTEX_COUNT])
-    weights = np.asarray(rig.skin_weights[:BODY_VERTEX_COUNT])
-    return joints, weights, _frozen(joints[np.arange(len(joints)), np.argmax(weights, axis=1)])
-
-
-@lru_cache(maxsize=256)
-def _members(rig: Rig, part: tuple[int, ...], any_weight: bool) -> np.ndarray:
-    """Sorted body vertices with some weight on a joint of `part` (`any_weight`), else dominated
-    by one: a topology fact, the same on every body."""
-    joints, _, dominant = _skin(rig)
-    return _frozen(np.flatnonzero(np.isin(joints, part).any(axis=1) if any_weight else np.isin(dominant, part)))
+def _rig_skin(rig: Rig, count: int) -> _Skin:
+    return _Skin.of(rig, count)
 
 
 def _dense(joints: np.ndarray, weights: np.ndarray, count: int) -> np.ndarray:
@@ -67,14 +87,16 @@ def _dense(joints: np.ndarray, weights: np.ndarray, count: int) -> np.ndarray:
     return dense / dense.sum(axis=1, keepdims=True)
 
 
-def _arms_and_solids(body: np.ndarray, rig: Rig, anatomy: Anatomy, parents: np.ndarray, heads: np.ndarray,
+def _arms_and_solids(body: np.ndarray, rig: Rig | AutoRig, parents: np.ndarray, heads: np.ndarray,
                      tails: np.ndarray) -> tuple[tuple, tuple]:
     """The torso and thigh bones as solids (from the vertices each dominates), and per arm up to
     support points of its forearm and of its hand among the vertices clear of them at rest."""
-    joints, weights, _ = _skin(rig)
+    anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))  # `_sole_candidates`' own, kept
+    skin = _skin(rig, len(body))
+    joints, weights = skin.joints, skin.weights
     bones = [anatomy.hips, *anatomy.chains["spine"].joints, anatomy.chest,
              *anatomy.chains["thigh_l"].owners, *anatomy.chains["thigh_r"].owners]
-    owned = {b: _members(rig, (b,), False) for b in dict.fromkeys(bones)}
+    owned = {b: skin.members((b,), False) for b in dict.fromkeys(bones)}
     solids = tuple(solid_of(b, heads[b], tails[b], body[m]) for b, m in owned.items() if len(m) >= 20)
     kids = children(parents)
     directions = _sphere_directions(_ARM_DIRECTIONS)
@@ -86,7 +108,7 @@ def _arms_and_solids(body: np.ndarray, rig: Rig, anatomy: Anatomy, parents: np.n
         hand = anatomy.chains[f"hand_{side}"].joints[0] if anatomy.chains[f"hand_{side}"].joints else forearm
         whole = set(subtree(kids, forearm))
         split = [whole - set(subtree(kids, hand)), set(subtree(kids, hand))] if hand != forearm else [whole]
-        parts.append([_members(rig, tuple(sorted(part)), False) for part in split])
+        parts.append([skin.members(tuple(sorted(part)), False) for part in split])
     # Clear of every solid at rest: all parts of both arms in one test per solid.
     every = np.concatenate([m for side in parts for m in side])
     clear = np.ones(len(every), dtype=bool)
@@ -106,13 +128,18 @@ def _arms_and_solids(body: np.ndarray, rig: Rig, anatomy: Anatomy, parents: np.n
 
 
 def _sole_candidates(
-    body: np.ndarray, rig: Rig, anatomy: Anatomy, parents: np.ndarray
+    body: np.ndarray, rig: Rig | AutoRig, parents: np.ndarray, heads: np.ndarray, tails: np.ndarray
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Support points of each foot's skinned vertices in 2048 directions, of the whole foot and of
     each of its parts (the lowest point of a nearly rigid part in any orientation is one of them,
     to a fraction of a millimetre), with
     their skin weights as dense rows; None when no body vertex is skinned to a foot."""
-    joints, weights, _ = _skin(rig)
+    try:
+        anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
+    except MatchError as exc:
+        raise RigAnalysisError(f"rig {rig.name!r} on this body: {exc}") from exc
+    skin = _skin(rig, len(body))
+    joints, weights = skin.joints, skin.weights
     kids = children(parents)
     directions = _sphere_directions(_SUPPORT_DIRECTIONS)
     picked = []
@@ -121,7 +148,7 @@ def _sole_candidates(
         # Per rigid part (foot, toes): the toes bend, so support points of the whole foot miss
         # the toe tips when they do.
         for part in [foot] + [[j] for j in foot]:
-            members = _members(rig, tuple(part), len(part) > 1)
+            members = skin.members(tuple(part), len(part) > 1)
             if len(members):
                 picked.append(members[_lowest_along(directions, body[members])])
     if not picked:

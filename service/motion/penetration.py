@@ -353,8 +353,7 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
         for _ in range(_PASSES):
             if not len(candidates):
                 break
-            bones = np.ix_(candidates, arm.used)
-            w, p = world[bones], positions[bones]
+            w, p = _rows(world, candidates, arm.used), _rows(positions, candidates, arm.used)
             if applied[side].any():
                 w, p = _turned(total[candidates], w, p, pivot[candidates])
             rows, worst, which, point, normal = _probe(arm, w, p, axes[candidates], shift[candidates], stack, table,
@@ -380,10 +379,17 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
             candidates = np.flatnonzero(maximum_filter1d(hit, 2 * ease + 1) > 0)  # where it went in
         moved = np.flatnonzero(applied[side] > 0)
         if len(moved):
-            arm_joints = np.ix_(moved, np.array(subtree(kids, shoulder), dtype=np.int64))
-            world[arm_joints], positions[arm_joints] = _turned(total[moved], world[arm_joints], positions[arm_joints],
-                                                               pivot[moved])
+            joints = np.array(subtree(kids, shoulder), dtype=np.int64)
+            world[np.ix_(moved, joints)], positions[np.ix_(moved, joints)] = _turned(
+                total[moved], _rows(world, moved, joints), _rows(positions, moved, joints), pivot[moved])
     return applied
+
+
+def _rows(values: np.ndarray, frames: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """`values[frames][:, joints]` ([F, J, k] -> [f, j, k]) as one flat gather: several times faster
+    than the 2-d fancy index."""
+    at = (frames[:, None] * values.shape[1] + joints[None]).ravel()
+    return np.take(values.reshape(-1, values.shape[2]), at, axis=0).reshape(len(frames), len(joints), -1)
 
 
 def _rotation(turn: np.ndarray) -> np.ndarray:

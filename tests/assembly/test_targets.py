@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.assembly import targets
-from service.assembly.targets import _lowest_along, _members, _sphere_directions, target_from_body
+from service.assembly.targets import _lowest_along, _skin, _sphere_directions, target_from_body
 from service.body.assets import BODY_VERTEX_COUNT, load_assets
 from service.motion.anatomy import analyse_skeleton
 from service.motion.skeleton import children, subtree
@@ -30,7 +30,7 @@ def test_lowest_along_is_the_plain_scan(body, monkeypatch, limit):
     rig = load_rig("game_engine")
     directions = _sphere_directions(2048)
     for bone in ("foot_l", "ball_r", "hand_l", "lowerarm_r"):
-        points = body[:BODY_VERTEX_COUNT][_members(rig, (rig.index(bone),), False)]
+        points = body[:BODY_VERTEX_COUNT][_skin(rig, BODY_VERTEX_COUNT).members((rig.index(bone),), False)]
         np.testing.assert_array_equal(_lowest_along(directions, points), _scanned(directions, points))
     flat = np.c_[np.random.default_rng(0).random((50, 2)), np.zeros(50)]  # qhull refuses it: scanned
     np.testing.assert_array_equal(_lowest_along(directions, flat), _scanned(directions, flat))
@@ -58,8 +58,10 @@ def test_sole_candidates_are_every_foot_part_scanned(body):
 def test_cached_arrays_are_read_only(body):
     rig = load_rig("game_engine")
     target_from_body(body, rig)
-    members = _members(rig, (rig.index("foot_l"),), False)
-    assert _members(rig, (rig.index("foot_l"),), False) is members
-    for shared in (members, _sphere_directions(512), targets._skin(rig)[2]):
+    skin = _skin(rig, BODY_VERTEX_COUNT)
+    assert _skin(rig, BODY_VERTEX_COUNT) is skin  # kept per rig and vertex count
+    members = skin.members((rig.index("foot_l"),), False)
+    assert skin.members((rig.index("foot_l"),), False) is members
+    for shared in (members, _sphere_directions(512), skin.dominant):
         with pytest.raises(ValueError):
             shared[0] = 0
