@@ -6,6 +6,10 @@ arrays (`TargetSkeleton`), the rig layer knows bones and skin weights.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
@@ -16,9 +20,13 @@ from service.motion.retarget import TargetSkeleton
 from service.motion.skeleton import children, subtree
 from service.rig.rig import Rig, load_rig
 
+if TYPE_CHECKING:  # an auto-rigged mesh's rig, skinned like a `Rig` (`service.assembly.autorigged`)
+    from service.rig.autorig import AutoRig
+
 _SUPPORT_DIRECTIONS = 2048
 _ARM_DIRECTIONS = 512  # support directions of each forearm and hand checked against torso and thighs
 _REST_CLEARANCE = 0.01  # m: arm vertices closer than this to them at rest (the armpit) are not checked
+_SCAN_LIMIT = 200_000  # directions x points below which a plain scan beats the convex hull
 
 
 class RigAnalysisError(RuntimeError):
@@ -37,38 +45,81 @@ def target_from_body(vertices: np.ndarray, rig: Rig | str) -> TargetSkeleton:
     return TargetSkeleton(list(rig.bones), parents, heads, tails, sole, weights, arms, solids)
 
 
+@dataclass(frozen=True, eq=False)
+class _Skin:
+    """A rig's skin on its mesh's first vertices (joints and weights [V, 4], each vertex's dominant
+    joint [V]) and the vertex set of every part asked for: topology facts, the same on every body,
+    so kept per `Rig` (`_skin`). Arrays handed out are read-only: callers share them."""
+
+    joints: np.ndarray
+    weights: np.ndarray
+    dominant: np.ndarray
+    parts: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, rig: Rig | AutoRig, count: int) -> "_Skin":
+        joints, weights = np.asarray(rig.skin_joints[:count]), np.asarray(rig.skin_weights[:count])
+        return cls(joints, weights, _frozen(joints[np.arange(len(joints)), np.argmax(weights, axis=1)]))
+
+    def members(self, part: tuple[int, ...], any_weight: bool) -> np.ndarray:
+        """Sorted vertices with some weight on a joint of `part` (`any_weight`), else dominated by one."""
+        key = (part, any_weight)
+        if key not in self.parts:
+            mask = np.isin(self.joints, part).any(axis=1) if any_weight else np.isin(self.dominant, part)
+            self.parts[key] = _frozen(np.flatnonzero(mask))
+        return self.parts[key]
+
+
+def _skin(rig: Rig | AutoRig, count: int) -> _Skin:
+    """`_Skin` of `rig` on `count` vertices: kept for the service's rigs, afresh for an auto-rig
+    (one mesh's, never seen again)."""
+    return _rig_skin(rig, count) if isinstance(rig, Rig) else _Skin.of(rig, count)
+
+
+@lru_cache(maxsize=8)
+def _rig_skin(rig: Rig, count: int) -> _Skin:
+    return _Skin.of(rig, count)
+
+
 def _dense(joints: np.ndarray, weights: np.ndarray, count: int) -> np.ndarray:
     dense = np.zeros((len(joints), count))
     np.add.at(dense, (np.repeat(np.arange(len(joints)), joints.shape[1]), joints.ravel()), weights.ravel())
     return dense / dense.sum(axis=1, keepdims=True)
 
 
-def _arms_and_solids(body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.ndarray,
+def _arms_and_solids(body: np.ndarray, rig: Rig | AutoRig, parents: np.ndarray, heads: np.ndarray,
                      tails: np.ndarray) -> tuple[tuple, tuple]:
     """The torso and thigh bones as solids (from the vertices each dominates), and per arm up to
     support points of its forearm and of its hand among the vertices clear of them at rest."""
-    anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
-    joints = np.asarray(rig.skin_joints[: len(body)])
-    weights = np.asarray(rig.skin_weights[: len(body)])
-    dominant = joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
+    anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))  # `_sole_candidates`' own, kept
+    skin = _skin(rig, len(body))
+    joints, weights = skin.joints, skin.weights
     bones = [anatomy.hips, *anatomy.chains["spine"].joints, anatomy.chest,
              *anatomy.chains["thigh_l"].owners, *anatomy.chains["thigh_r"].owners]
-    solids = tuple(solid_of(b, heads[b], tails[b], body[dominant == b]) for b in dict.fromkeys(bones)
-                   if np.count_nonzero(dominant == b) >= 20)
+    owned = {b: skin.members((b,), False) for b in dict.fromkeys(bones)}
+    solids = tuple(solid_of(b, heads[b], tails[b], body[m]) for b, m in owned.items() if len(m) >= 20)
     kids = children(parents)
     directions = _sphere_directions(_ARM_DIRECTIONS)
-    arms = []
+    parts = []  # per side, the vertices of each part
     for side in ("l", "r"):
         # Forearm and hand (the upper arm always touches the chest at the armpit): the support
         # points of each, the first to go in when it moves into a solid (it is nearly rigid).
         forearm = anatomy.chains[f"forearm_{side}"].joints[0]
         hand = anatomy.chains[f"hand_{side}"].joints[0] if anatomy.chains[f"hand_{side}"].joints else forearm
         whole = set(subtree(kids, forearm))
-        parts = [whole - set(subtree(kids, hand)), set(subtree(kids, hand))] if hand != forearm else [whole]
+        split = [whole - set(subtree(kids, hand)), set(subtree(kids, hand))] if hand != forearm else [whole]
+        parts.append([skin.members(tuple(sorted(part)), False) for part in split])
+    # Clear of every solid at rest: all parts of both arms in one test per solid.
+    every = np.concatenate([m for side in parts for m in side])
+    clear = np.ones(len(every), dtype=bool)
+    for solid in solids:
+        clear &= solid.depth(body[every], _REST_CLEARANCE) == 0
+    clear = iter(np.split(clear, np.cumsum([len(m) for side in parts for m in side])[:-1]))
+    arms = []
+    for side in parts:
         picked = []
-        for part in parts:
-            members = np.flatnonzero(np.isin(dominant, sorted(part)))
-            members = members[np.all([s.depth(body[members], _REST_CLEARANCE) == 0 for s in solids], axis=0)]
+        for members in side:
+            members = members[next(clear)]
             if len(members):
                 picked.append(members[_lowest_along(-directions, body[members])])
         members = np.unique(np.concatenate(picked)) if picked else np.zeros(0, dtype=np.int64)
@@ -77,7 +128,7 @@ def _arms_and_solids(body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.
 
 
 def _sole_candidates(
-    body: np.ndarray, rig: Rig, parents: np.ndarray, heads: np.ndarray, tails: np.ndarray
+    body: np.ndarray, rig: Rig | AutoRig, parents: np.ndarray, heads: np.ndarray, tails: np.ndarray
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Support points of each foot's skinned vertices in 2048 directions, of the whole foot and of
     each of its parts (the lowest point of a nearly rigid part in any orientation is one of them,
@@ -87,49 +138,55 @@ def _sole_candidates(
         anatomy = analyse_skeleton(parents, heads, dict(enumerate(tails)))
     except MatchError as exc:
         raise RigAnalysisError(f"rig {rig.name!r} on this body: {exc}") from exc
-    joints = np.asarray(rig.skin_joints[: len(body)])
-    weights = np.asarray(rig.skin_weights[: len(body)])
+    skin = _skin(rig, len(body))
+    joints, weights = skin.joints, skin.weights
     kids = children(parents)
     directions = _sphere_directions(_SUPPORT_DIRECTIONS)
     picked = []
-    dominant = joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
     for side in ("l", "r"):
         foot = subtree(kids, anatomy.chains[f"foot_{side}"].joints[0])
         # Per rigid part (foot, toes): the toes bend, so support points of the whole foot miss
         # the toe tips when they do.
         for part in [foot] + [[j] for j in foot]:
-            members = np.flatnonzero(np.isin(joints, part).any(axis=1) if len(part) > 1 else dominant == part[0])
+            members = skin.members(tuple(part), len(part) > 1)
             if len(members):
                 picked.append(members[_lowest_along(directions, body[members])])
     if not picked:
         return None, None
     idx = np.unique(np.concatenate(picked))
-    dense = np.zeros((len(idx), len(parents)))
-    np.add.at(dense, (np.repeat(np.arange(len(idx)), joints.shape[1]), joints[idx].ravel()), weights[idx].ravel())
-    dense /= dense.sum(axis=1, keepdims=True)
-    return body[idx], dense
+    return body[idx], _dense(joints[idx], weights[idx], len(parents))
 
 
 def _lowest_along(directions: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Sorted indices of the `points` [N, 3] lowest along some of `directions` [D, 3] (the first
     of equals). Only points on their convex hull can be (its vertices, and the points qhull finds
     within rounding of a facet), so only those are scanned: about a hundred of a part's hundreds
-    or thousands, where the [D, N] products were most of the rig's placement on a body."""
-    try:
-        hull = ConvexHull(points)
-        on = np.union1d(hull.vertices, hull.coplanar[:, 0])
-    except QhullError:  # flat or too few points: scan them all
-        on = np.arange(len(points))
+    or thousands, where the [D, N] products were most of the rig's placement on a body. A small
+    part (a forearm's few hundred points) is scanned whole: cheaper than its hull."""
+    on = np.arange(len(points))
+    if len(directions) * len(points) > _SCAN_LIMIT:
+        try:
+            hull = ConvexHull(points)
+            on = np.union1d(hull.vertices, hull.coplanar[:, 0])
+        except QhullError:  # flat or too few points: scan them all
+            pass
     return on[np.unique(np.argmin(directions @ points[on].T, axis=1))]
 
 
+@lru_cache(maxsize=4)
 def _sphere_directions(count: int) -> np.ndarray:
     """Nearly uniform unit vectors (Fibonacci sphere)."""
     k = np.arange(count) + 0.5
     y = 1.0 - 2.0 * k / count
     r = np.sqrt(1.0 - y * y)
     phi = np.pi * (3.0 - np.sqrt(5.0)) * k
-    return np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
+    return _frozen(np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1))
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    """`array`, read-only: the caches above hand the same array to every caller."""
+    array.flags.writeable = False
+    return array
 
 
 __all__ = ["RigAnalysisError", "target_from_body"]

@@ -94,8 +94,8 @@ def solid_of(bone: int, head: np.ndarray, tail: np.ndarray, vertices: np.ndarray
     """The solid of `bone` (rest `head` -> `tail`) from the rest `vertices` [N, 3] it dominates."""
     axis = quat.unit(np.asarray(tail, float) - head)
     helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    e1 = quat.unit(np.cross(axis, helper))
-    basis = np.stack([e1, np.cross(axis, e1)])
+    e1 = quat.unit(quat.cross(axis, helper))
+    basis = np.stack([e1, quat.cross(axis, e1)])
     along = (vertices - head) @ axis
     empty = Solid(bone, np.asarray(head, float), axis, basis, (float(along.min()), float(along.max())),
                   np.zeros((_SLICES, _ANGLES)), np.zeros((_SLICES, _SLICES)))
@@ -106,10 +106,10 @@ def solid_of(bone: int, head: np.ndarray, tail: np.ndarray, vertices: np.ndarray
     # where a slice has no surface at all).
     ring = np.maximum(np.roll(radius, 1, axis=1), np.roll(radius, -1, axis=1))
     radius = np.where(radius > 0, radius, ring)
-    widest = radius.max(axis=1)
-    envelope = np.zeros((_SLICES, _SLICES))
-    for i in range(_SLICES):
-        envelope[i, i:] = np.maximum.accumulate(widest[i:])
+    # envelope[i, j] = max(widest[i:j + 1]): a running maximum along each row from its diagonal
+    # (radii are >= 0, so the zeros left of it change nothing).
+    upper = np.triu(np.ones((_SLICES, _SLICES), dtype=bool))
+    envelope = np.where(upper, np.maximum.accumulate(np.where(upper, radius.max(axis=1), 0.0), axis=1), 0.0)
     return Solid(empty.bone, empty.head, axis, basis, empty.extent, radius, envelope)
 
 
@@ -161,7 +161,7 @@ def arm_points(points: np.ndarray, weights: np.ndarray, rest: np.ndarray, parent
     bound = spread[:, None] + np.abs(per_bone[:, 3]).T @ tree  # [N, r]: with each used joint as r
     order = np.argsort(cluster, kind="stable")
     start = np.r_[0, np.cumsum(np.bincount(cluster, minlength=one_hot.shape[1]))]
-    reach = np.array([bound[order[a:b]].max(axis=0).min() for a, b in zip(start[:-1], start[1:])])
+    reach = np.maximum.reduceat(bound[order], start[:-1], axis=0).min(axis=1) if len(order) else np.zeros(0)
     return ArmPoints(points, weights, used, blend.astype(np.float32), order, start, centres.astype(np.float32), reach)
 
 
@@ -169,11 +169,15 @@ def _clusters(features: np.ndarray, count: int, iterations: int = 10) -> np.ndar
     """Cluster of each row of `features` [N, D]: k-means from farthest-point seeds (deterministic)."""
     if not len(features):
         return np.zeros(0, dtype=np.int64)
+    # Squared distances between all rows at once (a few hundred): the seeding loop is then only
+    # a minimum and an argmax per seed.
+    square = np.einsum("nd,nd->n", features, features)
+    apart = np.maximum(square[:, None] + square[None] - 2 * features @ features.T, 0.0)
     seeds = [0]
-    gap = np.linalg.norm(features - features[0], axis=1)
+    gap = apart[0].copy()
     for _ in range(1, min(count, len(features))):
         seeds.append(int(np.argmax(gap)))
-        gap = np.minimum(gap, np.linalg.norm(features - features[seeds[-1]], axis=1))
+        np.minimum(gap, apart[seeds[-1]], out=gap)
     centre = features[seeds]
 
     def nearest(centre: np.ndarray) -> np.ndarray:
@@ -189,10 +193,11 @@ def _clusters(features: np.ndarray, count: int, iterations: int = 10) -> np.ndar
 
 def _tree_distances(rest: np.ndarray, parents: np.ndarray, joints: np.ndarray) -> np.ndarray:
     """Bone length along the tree between every two of `joints` [B] ([B, B], m)."""
+    length = np.linalg.norm(rest[1:] - rest[parents[1:]], axis=1)
     depth = np.zeros(len(parents))
     above = np.eye(len(parents), dtype=bool)  # above[j, a]: a is j or one of its ancestors
     for j in range(1, len(parents)):
-        depth[j] = depth[parents[j]] + np.linalg.norm(rest[j] - rest[parents[j]])
+        depth[j] = depth[parents[j]] + length[j - 1]
         above[j] |= above[parents[j]]
     shared = above[joints][:, None] & above[joints][None]  # [B, B, J] common ancestors
     lowest = np.where(shared, depth, -np.inf).max(axis=2)  # the deepest one's depth
@@ -267,11 +272,15 @@ def _probe(arm: ArmPoints, world: np.ndarray, positions: np.ndarray, axes: np.nd
     reach, offset = table
     matrices = skin_matrices(world, positions, np.arange(len(arm.used)), np.float32)  # [F*3, 4B]
     centres = (matrices @ arm.centres).reshape(count, 3, -1)  # [F, 3, K]
-    local = np.matmul(axes.reshape(count, 3 * solids, 3), centres).reshape(count, solids, 3, -1) - shift
-    along, across, up = local[:, :, 0], local[:, :, 1], local[:, :, 2]  # [F, S, K] each
+    # Coordinate-major ([F, 3, S, K]): each coordinate's [S, K] block is contiguous per frame.
+    local = np.matmul(axes.transpose(0, 2, 1, 3).reshape(count, 3 * solids, 3), centres)
+    local = local.reshape(count, 3, solids, -1) - shift.transpose(0, 2, 1, 3)
+    along, across, up = local[:, 0], local[:, 1], local[:, 2]  # [F, S, K] each
     cell = np.clip((along - stack.lo32) * stack.scale32 + offset, 0, reach.shape[2] - 1)
     cell += (np.arange(solids * reach.shape[1], dtype=np.float32) * reach.shape[2]).reshape(solids, -1)
-    f, s, k = np.nonzero(across * across + up * up < np.take(reach, cell.astype(np.intp)))
+    kept = np.flatnonzero(across * across + up * up < np.take(reach, cell.astype(np.intp)))
+    f, k = np.divmod(kept, solids * reach.shape[1])
+    s, k = np.divmod(k, reach.shape[1])
     empty = np.zeros(0, dtype=np.int64)
     if not len(f):
         return empty, np.zeros(0), empty, np.zeros((0, 3)), np.zeros((0, 3))
@@ -344,8 +353,7 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
         for _ in range(_PASSES):
             if not len(candidates):
                 break
-            bones = np.ix_(candidates, arm.used)
-            w, p = world[bones], positions[bones]
+            w, p = _rows(world, candidates, arm.used), _rows(positions, candidates, arm.used)
             if applied[side].any():
                 w, p = _turned(total[candidates], w, p, pivot[candidates])
             rows, worst, which, point, normal = _probe(arm, w, p, axes[candidates], shift[candidates], stack, table,
@@ -371,10 +379,17 @@ def limit_penetration(world: np.ndarray, positions: np.ndarray, rest: np.ndarray
             candidates = np.flatnonzero(maximum_filter1d(hit, 2 * ease + 1) > 0)  # where it went in
         moved = np.flatnonzero(applied[side] > 0)
         if len(moved):
-            arm_joints = np.ix_(moved, np.array(subtree(kids, shoulder), dtype=np.int64))
-            world[arm_joints], positions[arm_joints] = _turned(total[moved], world[arm_joints], positions[arm_joints],
-                                                               pivot[moved])
+            joints = np.array(subtree(kids, shoulder), dtype=np.int64)
+            world[np.ix_(moved, joints)], positions[np.ix_(moved, joints)] = _turned(
+                total[moved], _rows(world, moved, joints), _rows(positions, moved, joints), pivot[moved])
     return applied
+
+
+def _rows(values: np.ndarray, frames: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """`values[frames][:, joints]` ([F, J, k] -> [f, j, k]) as one flat gather: several times faster
+    than the 2-d fancy index."""
+    at = (frames[:, None] * values.shape[1] + joints[None]).ravel()
+    return np.take(values.reshape(-1, values.shape[2]), at, axis=0).reshape(len(frames), len(joints), -1)
 
 
 def _rotation(turn: np.ndarray) -> np.ndarray:
