@@ -210,16 +210,10 @@ class ReducedMeasurements:
         values use (`_stack_rows`: one copy in cache for both), planned once per set of names:
         refinement evaluates the same set 2-3 times per body, and one product plus index
         arithmetic costs a third of a call per measurement (measured)."""
-        key = tuple(names)
-        plan = self._plans.get(key)
-        if plan is None:
-            if len(self._plans) >= MAX_PLANS:  # bounded however many distinct sets clients send
-                self._plans.clear()
-            plan = self._plans[key] = self._plan(key)
-        vertical, others = plan
+        vertical, others = self._plan_of(names)
         n = len(w)
-        values = np.empty((n, len(key)))
-        jac = np.empty((n, len(key), self.k)) if grad else None
+        values = np.empty((n, len(names)))
+        jac = np.empty((n, len(names), self.k)) if grad else None
         if vertical:
             r0, bt, b = self._rows[0], self._rows[1], self._row_map
             y = w @ bt + r0  # [n, R]
@@ -236,6 +230,52 @@ class ReducedMeasurements:
             if grad:
                 jac[:, j] = g
         return values, jac
+
+    def evaluate_one(self, w: np.ndarray, names: list[str], grad: bool = True):
+        """`evaluate_batch` of one body's weights [K], the served path: values [M] and Jacobian
+        [M, K] (None without `grad`). 1-D products (`dot`), scalar argmax and the mass's own
+        one-body form: at this size a numpy call's overhead is its cost, and the batched 2-D
+        reductions, fancy indexing and matmul wrappers took 2.5x as long (measured)."""
+        vertical, others = self._plan_of(names)
+        values = np.empty(len(names))
+        jac = np.empty((len(names), self.k)) if grad else None
+        if vertical:
+            b = self._row_map
+            y = w.dot(self._rows[1])
+            y += self._rows[0]
+            for j, ((t0, t1, top), (b0, b1, bottom)) in vertical:
+                ti = t0 + int(y[t0:t1].argmax()) if top else t0
+                bi = b0 + int(y[b0:b1].argmin()) if bottom else b0
+                values[j] = (y[ti] - y[bi]) * M.M_TO_CM
+                if grad:
+                    np.subtract(b[ti], b[bi], out=jac[j])
+                    jac[j] *= M.M_TO_CM
+        for j, name in others:
+            if self.ms[name].kind == "mass":
+                values[j], g = self._mass_one(w, grad)
+            else:
+                value, g = self.value_and_grad_batch(name, w[None], grad)
+                values[j], g = value[0], None if g is None else g[0]
+            if grad:
+                jac[j] = g
+        return values, jac
+
+    def _mass_one(self, w: np.ndarray, grad: bool):
+        """`_mass_batch` of one body's weights [K]: (mass, gradient [K] or None)."""
+        c0, c1, c2, _ = self._mass
+        sww = self._cubic2.dot(w).reshape(self.k, self.k).dot(w)  # S[w, w]
+        value = c0 + w.dot(c1) + w.dot(w.dot(c2) + sww)
+        return (value, c1 + w.dot(self._c2_sym) + 3.0 * sww) if grad else (value, None)
+
+    def _plan_of(self, names: list[str]):
+        """The cached `_plan` of a set of names."""
+        key = tuple(names)
+        plan = self._plans.get(key)
+        if plan is None:
+            if len(self._plans) >= MAX_PLANS:  # bounded however many distinct sets clients send
+                self._plans.clear()
+            plan = self._plans[key] = self._plan(key)
+        return plan
 
     def _plan(self, names: tuple[str, ...]):
         """([(column, row ranges in `_stack_rows`' map)] of the vertical names, [(column, name)]

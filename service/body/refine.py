@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.linalg.lapack import dgesv
 
 from service.body.prior import Prior
 from service.body.reduced import ReducedMeasurements
@@ -75,7 +76,9 @@ def refine_batch(reduced: ReducedMeasurements, targets: list[dict[str, float]], 
     tol = np.array([TOLERANCE[reduced.ms[n].unit] for n in names])
     u = _whiten(prior, starts.astype(np.float64) - means)
     iterations = np.zeros(len(t), dtype=int)
-    if max_iter:
+    if max_iter and len(t) == 1:  # a served body
+        iterations[0] = _iterate_one(reduced, names, t[0], tol, u[0], means[0], plausible, max_iter)
+    elif max_iter:
         _iterate(reduced, names, t, tol, u, means, plausible, max_iter, iterations)
     w = means + _colour(prior, u)
     achieved = reduced.values_batch(w)
@@ -134,6 +137,47 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
         if not cheap:
             m, jac = reduced.evaluate_batch(w, names)
             r = ta - m
+
+
+def _iterate_one(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol: np.ndarray, u: np.ndarray,
+                 mean: np.ndarray, plausible: Plausible, max_iter: int) -> int:
+    """`_iterate` for one request (the served path), u [K] in place; returns the steps taken.
+    The same steps on 1-D arrays: `dot` products, LAPACK's LU solve called directly (np.linalg.solve's
+    wrapper costs 6x the solve at this size) and no active-row bookkeeping; a third of the
+    batched loop's time per body (measured)."""
+    chol = None if plausible.prior.identity else plausible.prior.chol
+    cheap = all(reduced.ms[n].kind in CHEAP_GRADIENTS for n in names)
+    done, tol_rows, diagonal = tol * 1e-3, tol[:, None], slice(None, None, len(names) + 1)
+    m, jac = reduced.evaluate_one(mean + _colour_one(chol, u), names)
+    r = t - m
+    for step in range(max_iter):
+        if (np.abs(r) < done).all():
+            return step
+        js = (jac if chol is None else jac.dot(chol)) / tol_rows  # equalise cm and kg rows
+        gram = js.dot(js.T)
+        gram.flat[diagonal] += gram.trace() * (1e-9 / len(names))
+        lam, info = dgesv(gram, r / tol + js.dot(u), overwrite_a=True, overwrite_b=True)[2:]
+        if info:
+            raise np.linalg.LinAlgError("singular Gauss-Newton system")
+        u_new = lam.dot(js)
+        norm = np.sqrt(u_new.dot(u_new))
+        if norm > plausible.radius:
+            u_new *= plausible.radius / norm
+        moving = np.abs(u_new - u).max() >= 1e-9
+        u[:] = u_new
+        if not moving:
+            return step + 1
+        w = mean + _colour_one(chol, u)
+        m, jac = reduced.evaluate_one(w, names, grad=cheap)  # as in `_iterate`: cheap rows reused
+        r = t - m
+        if not cheap and not (np.abs(r) < done).all():
+            m, jac = reduced.evaluate_one(w, names)
+            r = t - m
+    return max_iter
+
+
+def _colour_one(chol: np.ndarray | None, u: np.ndarray) -> np.ndarray:
+    return u if chol is None else chol.dot(u)
 
 
 def _whiten(prior: Prior, centred: np.ndarray) -> np.ndarray:
