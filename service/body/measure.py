@@ -70,8 +70,11 @@ def _hull_edges(p2: np.ndarray):
     dimension of 2 took 1.2x as long) and the end points are gathered per coordinate with flat
     indices (fancy indexing of [..., 2] rows and of a rolled axis took 4x as long; measured on
     the 8 girths of a served body)."""
-    points = p2.shape[-2]
-    flat = np.moveaxis(p2, -1, 0).reshape(2, -1)  # [2, B*P]
+    return _hull_edges_flat(np.moveaxis(p2, -1, 0).reshape(2, -1), p2.shape[-2])
+
+
+def _hull_edges_flat(flat: np.ndarray, points: int):
+    """`_hull_edges` of rings of `points` points given as coordinate rows [2, B*P]."""
     dots = (_HALF_DIRECTIONS @ flat).reshape(HULL_DIRECTIONS // 2, -1, points)  # [A/2, B, P]: contiguous P
     a = np.concatenate([dots.argmax(axis=-1), dots.argmin(axis=-1)]) + np.arange(dots.shape[1]) * points
     b = a.take(_NEXT, axis=0)
@@ -83,6 +86,12 @@ def _hull_edges(p2: np.ndarray):
 def _hull_length(p2: np.ndarray) -> np.ndarray:
     """Perimeter [...] of the convex hull of points [..., P, 2] (the value alone)."""
     return _hull_edges(p2)[4].sum(axis=0).reshape(p2.shape[:-2])
+
+
+def hull_lengths(flat: np.ndarray, points: int) -> np.ndarray:
+    """`_hull_length` of rings of `points` points given as coordinate rows [2, B*P]: [B]. The
+    layout the served body's girths are decoded in (no transposing copy per body)."""
+    return _hull_edges_flat(flat, points)[4].sum(axis=0)
 
 
 def hull_perimeter(p2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -80,8 +80,8 @@ class BodyModel:
     def names(self) -> list[str]:
         return self.measurements.names
 
-    @property
-    def ranges(self) -> dict[str, tuple[float, float]]:
+    @cached_property
+    def ranges(self) -> dict[str, tuple[float, float]]:  # cached: `validate` reads it per request
         return {n: tuple(r) for n, r in self.manifest["ranges"].items()}
 
     @property
@@ -177,14 +177,15 @@ class BodyModel:
 
     def validate(self, targets: dict[str, float], sex: str | None = None, age: float | None = None) -> None:
         errors = self._condition_errors(sex, age)
+        ranges = self.ranges
         for name, value in targets.items():
-            if name not in self.ranges:
+            if name not in ranges:
                 errors.append({"field": f"measurements.{name}", "reason": "unknown measurement",
                                "allowed": self.names})
                 continue
-            lo, hi = self.ranges[name]
-            unit = self.measurements[name].unit
-            if not np.isfinite(value) or not lo <= value <= hi:
+            lo, hi = ranges[name]
+            if not lo <= value <= hi:  # a NaN compares False: refused, as an infinity is
+                unit = self.measurements[name].unit
                 errors.append({"field": f"measurements.{name}", "reason": f"{value} {unit} is outside the valid range",
                                "min": lo, "max": hi, "unit": unit})
         if errors:

@@ -11,6 +11,7 @@ whitened coordinates u = L^-1 (w - mu), so ||u|| is the Mahalanobis norm under t
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -47,9 +48,14 @@ class Prior:
         return float(np.linalg.norm(self.whiten(w)))
 
 
+@lru_cache(maxsize=8)
 def pooled_prior(k: int) -> Prior:
-    """The prior of a request without sex or age: N(0, I), the shape space itself."""
-    return Prior(POOLED, np.zeros(k), np.eye(k), identity=True)
+    """The prior of a request without sex or age: N(0, I), the shape space itself. Made once per
+    dimension (most requests use it; its arrays are read-only, as they are shared)."""
+    mean, chol = np.zeros(k), np.eye(k)
+    mean.setflags(write=False)
+    chol.setflags(write=False)
+    return Prior(POOLED, mean, chol, identity=True)
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,7 @@ class ReducedMeasurements:
                 p0 = np.einsum("pkc,pk->pc", mean[m.idx], m.w)
                 b = np.einsum("spkc,pk->pcs", basis[:, m.idx], m.w)  # [P, 3, K]
                 self._affine[m.name] = (p0, b, b.reshape(-1, self.k))
+        self._mass_columns = [j for j, m in enumerate(ms.measurements) if m.kind == "mass"]
         self._girths = self._stack_girths()
         self._plans: dict = {}
         self._rows = self._stack_rows()
@@ -85,7 +86,8 @@ class ReducedMeasurements:
             p0[g] = (gp0 @ m.axes.T)[pad]
             b[g] = np.einsum("pck,ac->pak", gb, m.axes)[pad]
         columns = [self.ms.names.index(m.name) for m in girths]
-        return columns, p0, b.reshape(len(girths), size * 2, self.k)
+        # coordinate rows (x of every ring point, then y): the layout `M.hull_lengths` takes
+        return columns, p0.transpose(2, 0, 1).reshape(-1), np.ascontiguousarray(b.transpose(2, 0, 1, 3).reshape(-1, self.k).T), size
 
     def _stack_rows(self):
         """Every vertical and path measurement's affine heights and points as one map, so their
@@ -294,14 +296,37 @@ class ReducedMeasurements:
         n = len(w)
         out = np.empty((n, len(self.ms.measurements)))
         if self._girths is not None:
-            columns, p0, b = self._girths
-            p2 = p0 + (w @ b.reshape(-1, self.k).T).reshape(n, *p0.shape)  # [n, G, P, 2]
-            out[:, columns] = M._hull_length(p2) * M.M_TO_CM
+            columns, p0, bt, size = self._girths
+            flat = np.moveaxis((w @ bt + p0).reshape(n, 2, -1), 1, 0).reshape(2, -1)  # [2, n*G*P]
+            out[:, columns] = M.hull_lengths(flat, size).reshape(n, -1) * M.M_TO_CM
         if self._rows is not None:
             self._row_values(w, out)
-        for j, m in enumerate(self.ms.measurements):
-            if m.kind == "mass":
-                out[:, j] = self._mass_batch(w, grad=False)[0]
+        for j in self._mass_columns:
+            out[:, j] = self._mass_batch(w, grad=False)[0]
+        return out
+
+    def values_one(self, w: np.ndarray) -> np.ndarray:
+        """`values_batch` of one body's weights [K], the served body's achieved values [M_all]:
+        1-D products and scalar reductions, as `evaluate_one`."""
+        out = np.empty(len(self.ms.measurements))
+        if self._girths is not None:
+            columns, p0, bt, size = self._girths
+            flat = w.dot(bt)
+            flat += p0
+            out[columns] = M.hull_lengths(flat.reshape(2, -1), size) * M.M_TO_CM
+        if self._rows is not None:
+            r0, bt, ends, verticals, path = self._rows
+            y = w.dot(bt)
+            y += r0
+            heights = [(y[lo:hi].max() if top else y[lo:hi].min()) if extreme else y[lo] for lo, hi, extreme, top in ends]
+            for j, top, bottom in verticals:
+                out[j] = (heights[top] - heights[bottom]) * M.M_TO_CM
+            if path is not None:
+                starts, stops, segments, columns = path
+                d = y[stops] - y[starts]  # [S, 3]
+                out[columns] = np.sqrt(np.einsum("si,si->s", d, d)).dot(segments) * M.M_TO_CM
+        for j in self._mass_columns:
+            out[j] = self._mass_one(w, grad=False)[0]
         return out
 
     def values(self, w: np.ndarray) -> dict[str, float]:

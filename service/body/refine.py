@@ -81,7 +81,7 @@ def refine_batch(reduced: ReducedMeasurements, targets: list[dict[str, float]], 
     elif max_iter:
         _iterate(reduced, names, t, tol, u, means, plausible, max_iter, iterations)
     w = means + _colour(prior, u)
-    achieved = reduced.values_batch(w)
+    achieved = reduced.values_one(w[0])[None] if len(t) == 1 else reduced.values_batch(w)
     return [_solution(reduced, names, targets[i], w[i], achieved[i], u[i], iterations[i], plausible, tol)
             for i in range(len(t))]
 
