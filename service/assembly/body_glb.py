@@ -36,12 +36,14 @@ def incidence_matrix(faces: np.ndarray, vertex_count: int) -> sp.csr_matrix:
 class FaceTable:
     """The faces around each vertex, for summing face normals with gathers instead of a sparse
     product: the first `width` of each vertex as a [width, V] table of face indices (a vertex with
-    fewer points at face F, a zero area appended to the F faces), the rest as (vertex, face)
-    pairs. Almost every body vertex has 4 quads (170 have 3, 168 have 5): the table's gathers
-    read no sparse data array and take 3 % less of a served GLB than the product (measured)."""
+    fewer points at face F, a zero area appended to the F faces), the rest as layers of (vertex,
+    face) pairs, each naming a vertex at most once (so a layer is one fancy-indexed add; np.add.at
+    took 8x as long for the body's 168 pairs). Almost every body vertex has 4 quads (170 have 3,
+    168 have 5): the table's gathers read no sparse data array and take 3 % less of a served GLB
+    than the product (measured)."""
 
     first: np.ndarray  # [width, V] intp
-    rest: tuple[np.ndarray, np.ndarray]  # vertices [E], faces [E], in vertex then face order
+    rest: tuple[tuple[np.ndarray, np.ndarray], ...]  # per layer: vertices [E] (distinct), faces [E]
     face_count: int
 
 
@@ -59,7 +61,8 @@ def face_table(incidence: sp.csr_matrix) -> FaceTable:
     first = np.full((width, vertices), faces, dtype=np.intp)
     kept = slot < width
     first[slot[kept], rows[kept]] = columns[kept]
-    return FaceTable(first, (rows[~kept], columns[~kept]), faces)
+    layers = tuple((rows[slot == s], columns[slot == s]) for s in range(width, int(slot.max(initial=0)) + 1))
+    return FaceTable(first, layers, faces)
 
 
 @lru_cache(maxsize=1)
@@ -106,15 +109,14 @@ def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, table: FaceTabl
         np.multiply(u[a], v[b], out=areas[axis, :faces])
         areas[axis, :faces] -= u[b] * v[a]
     around = areas.take(table.first, axis=1, mode="wrap")  # [3, width, V]
-    normals = around[:, 0].copy()
-    for k in range(1, around.shape[1]):
+    normals = around[:, 0] + around[:, 1] if around.shape[1] > 1 else around[:, 0].copy()
+    for k in range(2, around.shape[1]):
         normals += around[:, k]
-    rows, extra = table.rest
-    if len(rows):
-        np.add.at(normals, (slice(None), rows), areas[:, extra])
+    for rows, extra in table.rest:
+        normals[:, rows] += areas[:, extra]
     length = np.sqrt(np.einsum("av,av->v", normals, normals))
     degenerate = length <= 1e-12
-    normals /= np.maximum(length, 1e-30)
+    normals /= np.maximum(length, 1e-30, out=length)
     if degenerate.any():
         normals[:, degenerate] = np.array([[0.0], [1.0], [0.0]], dtype=normals.dtype)
     return normals

@@ -51,7 +51,9 @@ class ShapeGlb:
 
     def columns(self, weights: np.ndarray) -> np.ndarray:
         """Vertex positions [3, S] float32 (x, y, z rows, split order) of weights [K]."""
-        return (self._mean + np.asarray(weights).astype(np.float32) @ self._basis).reshape(3, -1)
+        columns = np.asarray(weights).astype(np.float32) @ self._basis
+        columns += self._mean  # in place: one pass over the body less
+        return columns.reshape(3, -1)
 
     def normals(self, columns: np.ndarray) -> np.ndarray:
         """Unit smoothed normals [3, S] float32 of positions [3, S]."""
