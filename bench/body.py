@@ -10,10 +10,12 @@ routing, sending and the client cost. One core (BLAS limited to one thread), as 
 
 from __future__ import annotations
 
+import importlib
 import json
 import time
 
 import numpy as np
+import orjson
 
 from bench.http import fresh_bodies, stats
 
@@ -57,51 +59,61 @@ def _route_runs(service, runs: int, glb: bool, seed: int) -> dict:
     return stats(times[20:])
 
 
-def _profile(service, runs: int, seed: int) -> dict:
-    """Median ms of each stage of a fresh GLB request, and their sum."""
-    from service.api.body_ids import encode_id
-    from service.api.body_service import glb_etag
-    from service.api.schemas import BodyRequest
-    from service.body.refine import refine
+STAGES = ("parse + validate JSON", "canonical request + id", "ranges", "start (forest / conditional)",
+          "Gauss-Newton iterations", "achieved measurements", "report", "decode (positions)", "normals + joints",
+          "GLB (patched template + extras)", "ETag + headers")
 
+
+def profile_request(service, body: dict, package: str = "service") -> list[float]:
+    """Seconds of each of STAGES for one fresh GLB request, with the functions the route calls
+    (of `package`: `bench.fresh_ab` profiles another revision's too). The Gauss-Newton stage
+    includes the achieved measurements (refine computes them): `_profile` subtracts them."""
+    encode_id = importlib.import_module(f"{package}.api.body_ids").encode_id
+    glb_etag = importlib.import_module(f"{package}.api.body_service").glb_etag
+    request = importlib.import_module(f"{package}.api.schemas").BodyRequest
+    refine = importlib.import_module(f"{package}.body.refine").refine
     model, exporter = service.model, service._exporter("game_engine")
-    stages: dict[str, list[float]] = {k: [] for k in (
-        "parse + validate JSON", "canonical request + id", "ranges", "start (forest / conditional)",
-        "Gauss-Newton iterations", "achieved measurements", "report", "decode (positions)", "normals + joints",
-        "GLB (patched template + extras)", "ETag + headers")}
-    for body in fresh_bodies(seed, runs):
-        t = [time.perf_counter()]
-        spec = BodyRequest.model_validate_json(json.dumps(body))
-        t.append(time.perf_counter())
-        canon = service.canonical(spec.measurements, spec.rig, spec.solver, spec.strict)
-        body_id = encode_id(canon)
-        t.append(time.perf_counter())
-        model.validate(canon["m"])
-        t.append(time.perf_counter())
-        start = model.regress("forest", canon["m"])
-        start = model.conditional_start(canon["m"]) if start is None else start
-        t.append(time.perf_counter())
-        sol = refine(model.reduced, canon["m"], start, model.plausible())
-        t.append(time.perf_counter())
-        model.reduced.values(sol.weights)  # refine computed these too: subtracted from its stage below
-        t.append(time.perf_counter())
-        report = sol.report(canon["m"])
-        t.append(time.perf_counter())
-        columns = exporter.columns(sol.weights)
-        t.append(time.perf_counter())
-        normals = exporter.normals(columns)
-        heads = exporter.heads(sol.weights)
-        t.append(time.perf_counter())
-        exporter.render(columns, normals, heads, {"semantic_bodies": {"id": body_id, **report}})
-        t.append(time.perf_counter())
-        glb_etag(body_id, "game_engine"), json.dumps(report["achieved"], separators=(",", ":"))
-        t.append(time.perf_counter())
-        for name, a, b in zip(stages, t[:-1], t[1:]):
-            stages[name].append(b - a)
-    out = {name: float(np.median(v) * 1e3) for name, v in stages.items()}
+    t = [time.perf_counter()]
+    spec = request.model_validate_json(json.dumps(body))
+    t.append(time.perf_counter())
+    canon = service.canonical(spec.measurements, spec.rig, spec.solver, spec.strict)
+    body_id = encode_id(canon)
+    t.append(time.perf_counter())
+    model.validate(canon["m"])
+    t.append(time.perf_counter())
+    start = model.regress("forest", canon["m"])
+    start = model.conditional_start(canon["m"]) if start is None else start
+    t.append(time.perf_counter())
+    sol = refine(model.reduced, canon["m"], start, model.plausible())
+    t.append(time.perf_counter())
+    model.reduced.values(sol.weights)  # refine computed these too: subtracted from its stage
+    t.append(time.perf_counter())
+    report = sol.report(canon["m"])
+    t.append(time.perf_counter())
+    columns = exporter.columns(sol.weights)
+    t.append(time.perf_counter())
+    normals = exporter.normals(columns)
+    heads = exporter.heads(sol.weights)
+    t.append(time.perf_counter())
+    exporter.render(columns, normals, heads, {"semantic_bodies": {"id": body_id, **report}})
+    t.append(time.perf_counter())
+    glb_etag(body_id, "game_engine"), orjson.dumps(report["achieved"]).decode()  # as `glb_response`
+    t.append(time.perf_counter())
+    return [b - a for a, b in zip(t[:-1], t[1:])]
+
+
+def profile_table(samples: list[list[float]]) -> dict:
+    """Median ms per stage of `profile_request` samples, and their sum."""
+    medians = np.median(np.asarray(samples), axis=0) * 1e3
+    out = {name: float(m) for name, m in zip(STAGES, medians)}
     out["Gauss-Newton iterations"] -= out["achieved measurements"]
     out["sum of medians"] = sum(out.values())
     return out
+
+
+def _profile(service, runs: int, seed: int) -> dict:
+    """Median ms of each stage of a fresh GLB request, and their sum."""
+    return profile_table([profile_request(service, body) for body in fresh_bodies(seed, runs)])
 
 
 __all__ = ["bench_in_process"]

@@ -7,8 +7,9 @@ revision's `service` package is exported (`git archive`) under another name with
 rewritten, so both load side by side. Each side gets its own model and caches; every request is
 fresh for both. Reports median and p90 of wall time and of the thread's CPU time (which leaves out
 time the host took the core away), and checks the outputs agree: GLB bytes, achieved measurements.
+Then `bench.body`'s stage profile of a fresh GLB request, both sides alternated the same way.
 
-    python -m bench.fresh_ab --model /work/main/model_store/default --rev main --runs 500
+    python -m bench.fresh_ab --model /work/main/model_store/default --rev main --runs 500 [--out bench/fresh_ab.json]
 """
 
 from __future__ import annotations
@@ -27,11 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.body import GLB_HEADERS
+from bench.body import GLB_HEADERS, profile_request, profile_table
 from bench.http import fresh_bodies
 
 ROOT = Path(__file__).resolve().parents[1]
 OLD = "service_ab_old"
+PACKAGES = {"old": OLD, "new": "service"}
 
 
 def export_revision(rev: str, into: Path) -> None:
@@ -44,10 +46,14 @@ def export_revision(rev: str, into: Path) -> None:
         path.write_text(re.sub(r"(?<![\w.])service\.", f"{OLD}.", path.read_text()))
 
 
-def _route(package: str, model: str):
-    """(glb(raw) -> bytes, json(raw) -> (response, achieved)) of one package's route work."""
+def _service(package: str, model: str):
     service = importlib.import_module(f"{package}.api.body_service").BodyService(model)
     service.load()
+    return service
+
+
+def _route(package: str, service) -> tuple:
+    """(glb(raw) -> bytes, json(raw) -> (response, achieved)) of one package's route work."""
     routes = importlib.import_module(f"{package}.api.routers.bodies")
     schema = importlib.import_module(f"{package}.api.schemas").BodyRequest
 
@@ -80,7 +86,8 @@ def run(model: str, rev: str, runs: int, warm: int = 40) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         export_revision(rev, Path(tmp))
         sys.path.insert(0, tmp)
-        sides = {"old": _route(OLD, model), "new": _route("service", model)}
+        services = {side: _service(package, model) for side, package in PACKAGES.items()}
+        sides = {side: _route(PACKAGES[side], service) for side, service in services.items()}
         out: dict = {"rev": rev}
         with threadpool_limits(1):
             for kind, index, seed in (("fresh_glb", 0, 41), ("fresh_json", 1, 42)):
@@ -104,8 +111,21 @@ def run(model: str, rev: str, runs: int, warm: int = 40) -> dict:
                 out[kind] = {side: {"wall": _stats(wall[side]), "cpu": _stats(cpu[side])} for side in wall}
                 out[kind]["agree"] = ({"glb_byte_identical": f"{same}/{runs + warm}"} if index == 0
                                       else {"achieved_max_abs_diff": worst})
+            out["profile_fresh_glb"] = _profiles(services, runs + warm, warm)
         sys.path.remove(tmp)
     return out
+
+
+def _profiles(services: dict, count: int, warm: int) -> dict:
+    """`bench.body`'s stage profile of a fresh GLB request on both sides, alternated request by
+    request: median ms per stage of each side."""
+    samples: dict[str, list[list[float]]] = {"old": [], "new": []}
+    for i, request in enumerate(fresh_bodies(43, count)):
+        for side in ("old", "new") if i % 2 else ("new", "old"):
+            stages = profile_request(services[side], request, PACKAGES[side])
+            if i >= warm:
+                samples[side].append(stages)
+    return {side: profile_table(rows) for side, rows in samples.items()}
 
 
 def main() -> int:
@@ -113,8 +133,12 @@ def main() -> int:
     p.add_argument("--model", default="model_store/default")
     p.add_argument("--rev", default="main", help="the revision to compare the working tree against")
     p.add_argument("--runs", type=int, default=500)
+    p.add_argument("--out", type=Path, help="also write the figures to this JSON file (e.g. bench/fresh_ab.json)")
     args = p.parse_args()
-    print(json.dumps(run(args.model, args.rev, args.runs), indent=2))
+    text = json.dumps(run(args.model, args.rev, args.runs), indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
     return 0
 
 

@@ -331,4 +331,4 @@ class ReducedMeasurements:
 
     def values(self, w: np.ndarray) -> dict[str, float]:
         """Every measurement of one body's weights [K], by name."""
-        return dict(zip(self.ms.names, self.values_batch(w[None])[0].tolist()))
+        return dict(zip(self.ms.names, self.values_one(w).tolist()))
