@@ -46,9 +46,10 @@ def _numbers(values: list[float]) -> str:
 
 
 def _rows(values: np.ndarray) -> list[str]:
-    """One JSON array per row of a [J, 3] float array: orjson formats all rows at once (shortest
-    round-trip floats, as `_numbers`; 5x faster for the 53 joints of a rig)."""
-    return ["[" + row + "]" for row in orjson.dumps(values.tolist()).decode()[2:-2].split("],[")]
+    """The numbers of each row of a [J, 3] float array, comma-separated, without brackets (the
+    template has them): orjson formats all rows at once (shortest round-trip floats, as
+    `_numbers`; 5x faster for the 53 joints of a rig)."""
+    return orjson.dumps(values.tolist()).decode()[2:-2].split("],[")
 
 
 def _ancestry(parents: np.ndarray) -> np.ndarray:
@@ -113,7 +114,9 @@ class SkinnedGlbTemplate:
         doc["scenes"][0]["extras"] = _PLACEHOLDER % "extras"
         parts = re.split(r'"@@([a-z0-9]+)@@"', json.dumps(doc, separators=(",", ":"), sort_keys=True))
         index = {"min": 0, "max": 1, "extras": 2} | {f"t{j}": 3 + j for j in range(len(self.joint_nodes))}
-        fmt = "%s".join(part.replace("%", "%%") for part in parts[::2])
+        fields = ["[%s]" if key.startswith("t") else "%s" for key in parts[1::2]]  # a translation's brackets
+        literals = [part.replace("%", "%%") for part in parts[::2]]
+        fmt = "".join(literal + field for literal, field in zip(literals, fields + [""]))
         return fmt, operator.itemgetter(*(index[key] for key in parts[1::2]))
 
     def render(self, positions: np.ndarray, normals: np.ndarray, joint_positions: np.ndarray,

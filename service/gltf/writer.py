@@ -245,8 +245,10 @@ def _check_animation(animation: Animation, joint_count: int) -> None:
 def rest_offsets(joint_positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
     """Joint node translations: head minus parent head (root: its world position)."""
     positions = np.asarray(joint_positions, dtype=np.float64)
-    parent_positions = np.where(parents[:, None] >= 0, positions[np.maximum(parents, 0)], 0.0)
-    return np.round(positions - parent_positions, _OFFSET_DECIMALS)
+    offsets = positions - positions[np.maximum(parents, 0)]
+    roots = parents < 0
+    offsets[roots] = positions[roots]
+    return np.round(offsets, _OFFSET_DECIMALS)
 
 
 def inverse_bind_matrices(offsets: np.ndarray, parents: np.ndarray) -> np.ndarray:
