@@ -59,6 +59,8 @@ class ReducedMeasurements:
                 k = self.k
                 self._cubic2 = _symmetric(self._mass[3]).reshape(k * k, k)  # S as [K*K, K]: S w is one product
                 self._c2_sym = self._mass[2] + self._mass[2].T
+                # one body's mass terms in one product: S w [K*K], c2^T w and (c2 + c2^T) w [K each]
+                self._mass_one_map = np.ascontiguousarray(np.vstack([self._cubic2, self._mass[2].T, self._c2_sym]))
             elif m.kind == "vertical":
                 self._affine[m.name] = [self._vertical_row(mean, basis, m.idx[r], m.w[r], top=r == 0) for r in range(2)]
             else:
@@ -264,10 +266,12 @@ class ReducedMeasurements:
 
     def _mass_one(self, w: np.ndarray, grad: bool):
         """`_mass_batch` of one body's weights [K]: (mass, gradient [K] or None)."""
-        c0, c1, c2, _ = self._mass
-        sww = self._cubic2.dot(w).reshape(self.k, self.k).dot(w)  # S[w, w]
-        value = c0 + w.dot(c1) + w.dot(w.dot(c2) + sww)
-        return (value, c1 + w.dot(self._c2_sym) + 3.0 * sww) if grad else (value, None)
+        c0, c1 = self._mass[:2]
+        k2 = self.k * self.k
+        terms = self._mass_one_map.dot(w)
+        sww = terms[:k2].reshape(self.k, self.k).dot(w)  # S[w, w]
+        value = c0 + w.dot(c1) + w.dot(terms[k2 : k2 + self.k] + sww)
+        return (value, c1 + terms[k2 + self.k :] + 3.0 * sww) if grad else (value, None)
 
     def _plan_of(self, names: list[str]):
         """The cached `_plan` of a set of names."""
