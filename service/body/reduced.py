@@ -10,6 +10,8 @@ Measured: about 10x faster per refinement step than decode + vertex-space Jacobi
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from service.body import measure as M
@@ -17,6 +19,10 @@ from service.body.measure import Measurement, MeasurementSet
 
 MASS_CHUNK = 1024
 EXTREME_BAND = 0.06  # m
+# Within ||w|| <= NEAR_NORM (SD units; the pooled prior's plausible ball is 7.3 for the default
+# model) an extreme is taken over the candidates that can reach it there (`_near_rows`): 0.4x the
+# rows for the default model's heights. NEAR_MARGIN (m) keeps float rounding on the safe side.
+NEAR_NORM, NEAR_MARGIN = 8.0, 1e-9
 MAX_PLANS = 1024  # cached evaluation plans (one per distinct set of requested measurements)
 
 
@@ -45,6 +51,42 @@ def _symmetric(c3: np.ndarray) -> np.ndarray:
     return sum(c3.transpose(p) for p in perms) / 6.0
 
 
+class Rows(NamedTuple):
+    """The vertical and path measurements' affine heights and points, stacked (`_stack_rows`)."""
+
+    r0: np.ndarray  # [R]
+    bt: np.ndarray  # [K, R]: heights = w @ bt + r0
+    row_map: np.ndarray  # [R, K]: the Jacobian rows of the candidates refinement picks
+    ranges: dict  # name -> [(lo, hi, extreme or None)] per end (a path: one range of its points)
+    ends: list  # distinct [(lo, hi, extreme, top)]
+    verticals: list  # [(column, top end, bottom end)]
+    path: tuple | None  # (segment starts [S, 3], stops [S, 3] into R, segments to columns [S, C], columns)
+
+
+def _near_rows(rows: Rows) -> Rows:
+    """`rows` without the extreme candidates that cannot be the extreme while ||w|| <= NEAR_NORM:
+    candidate i of a block whose extreme at w = 0 is j stays below it (or above, for a bottom) when
+    its height gap exceeds ||b_i - b_j|| NEAR_NORM, since the gap changes by (b_i - b_j) . w. Same
+    extremes (and argmax/argmin rows) as `rows` for every such w."""
+    keep = np.ones(len(rows.r0), dtype=bool)
+    for lo, hi, extreme, _ in rows.ends:
+        if extreme:
+            keep[lo:hi] = False
+    for lo, hi, extreme, top in rows.ends:
+        if extreme:
+            y, b = rows.r0[lo:hi], rows.row_map[lo:hi]
+            j = int(y.argmax() if top else y.argmin())
+            gap = y[j] - y if top else y - y[j]
+            keep[lo:hi] |= gap <= np.linalg.norm(b - b[j], axis=1) * NEAR_NORM + NEAR_MARGIN
+    before = np.concatenate([[0], np.cumsum(keep)])  # old row -> its index among the kept ones
+    ranges = {name: [(int(before[lo]), int(before[hi]), extreme) for lo, hi, extreme in parts]
+              for name, parts in rows.ranges.items()}
+    ends = [(int(before[lo]), int(before[hi]), extreme, top) for lo, hi, extreme, top in rows.ends]
+    path = None if rows.path is None else (before[rows.path[0]], before[rows.path[1]], *rows.path[2:])
+    return Rows(rows.r0[keep], np.ascontiguousarray(rows.bt[:, keep]), np.ascontiguousarray(rows.row_map[keep]),
+                ranges, ends, rows.verticals, path)
+
+
 class ReducedMeasurements:
     """Values [M] and Jacobians [M, K] of a MeasurementSet at PCA weights w."""
 
@@ -71,6 +113,7 @@ class ReducedMeasurements:
         self._girths = self._stack_girths()
         self._plans: dict = {}
         self._rows = self._stack_rows()
+        self._near = None if self._rows is None else _near_rows(self._rows)
 
     def _stack_girths(self):
         """All girths' ring points projected on their planes, padded to one array, so every girth
@@ -95,15 +138,11 @@ class ReducedMeasurements:
         """Every vertical and path measurement's affine heights and points as one map, so their
         values for a served body are one product, a reduction per distinct candidate block and
         one product summing the path segments (they cost 4x as much one measurement at a time).
-        Returns (r0 [R], map [K, R], ends [(lo, hi, extreme, top)], verticals [(column, top end,
-        bottom end)], segment starts and stops [S, 3] into R, segments to path columns [S, C],
-        path columns), or None."""
+        Returns their `Rows`, or None."""
         names = [m.name for m in self.ms.measurements if m.kind in ("vertical", "path")]
         if not names:
             return None
         r0, rows, plan = self._stack(names)
-        self._row_map = rows  # [R, K]: the Jacobian rows of the candidates refinement picks
-        self._ranges = {name: ranges for name, _, ranges in plan}
         column = {name: j for j, name in enumerate(self.ms.names)}
         ends, verticals, starts, stops, paths = [], [], [], [], []
         for name, kind, ranges in plan:
@@ -122,7 +161,8 @@ class ReducedMeasurements:
         for p, (lo, hi) in enumerate(zip(first[:-1], first[1:])):
             segments[lo:hi, p] = 1.0
         path = (np.concatenate(starts), np.concatenate(stops), segments, [c for c, _ in paths]) if paths else None
-        return r0, np.ascontiguousarray(rows.T), ends, verticals, path
+        return Rows(r0, np.ascontiguousarray(rows.T), rows, {name: ranges for name, _, ranges in plan}, ends, verticals,
+                    path)
 
     def _stack(self, names: list[str]):
         """`_stack_rows` of some vertical and path measurements. A block of candidate heights that
@@ -150,7 +190,7 @@ class ReducedMeasurements:
     def _row_values(self, w: np.ndarray, out: np.ndarray) -> None:
         """The vertical and path measurements (see `_stack_rows`) at weights [n, K] into their
         columns of out [n, M_all]."""
-        r0, rows, ends, verticals, path = self._rows
+        r0, rows, _, _, ends, verticals, path = self._stack_for(np.einsum("nk,nk->n", w, w).max())
         y = w @ rows + r0  # [n, R]
         heights = [(y[:, lo:hi].max(axis=1) if top else y[:, lo:hi].min(axis=1)) if extreme else y[:, lo]
                    for lo, hi, extreme, top in ends]
@@ -214,12 +254,13 @@ class ReducedMeasurements:
         values use (`_stack_rows`: one copy in cache for both), planned once per set of names:
         refinement evaluates the same set 2-3 times per body, and one product plus index
         arithmetic costs a third of a call per measurement (measured)."""
-        vertical, others = self._plan_of(names)
+        stack = None if self._rows is None else self._stack_for(np.einsum("nk,nk->n", w, w).max())
+        vertical, others = self._plan_of(names, stack)
         n = len(w)
         values = np.empty((n, len(names)))
         jac = np.empty((n, len(names), self.k)) if grad else None
         if vertical:
-            r0, bt, b = self._rows[0], self._rows[1], self._row_map
+            r0, bt, b = stack.r0, stack.bt, stack.row_map
             y = w @ bt + r0  # [n, R]
             at = np.arange(n)
             for j, ((t0, t1, top), (b0, b1, bottom)) in vertical:
@@ -240,13 +281,14 @@ class ReducedMeasurements:
         [M, K] (None without `grad`). 1-D products (`dot`), scalar argmax and the mass's own
         one-body form: at this size a numpy call's overhead is its cost, and the batched 2-D
         reductions, fancy indexing and matmul wrappers took 2.5x as long (measured)."""
-        vertical, others = self._plan_of(names)
+        stack = None if self._rows is None else self._stack_for(w.dot(w))
+        vertical, others = self._plan_of(names, stack)
         values = np.empty(len(names))
         jac = np.empty((len(names), self.k)) if grad else None
         if vertical:
-            b = self._row_map
-            y = w.dot(self._rows[1])
-            y += self._rows[0]
+            b = stack.row_map
+            y = w.dot(stack.bt)
+            y += stack.r0
             for j, ((t0, t1, top), (b0, b1, bottom)) in vertical:
                 ti = t0 + int(y[t0:t1].argmax()) if top else t0
                 bi = b0 + int(y[b0:b1].argmin()) if bottom else b0
@@ -273,20 +315,24 @@ class ReducedMeasurements:
         value = c0 + w.dot(c1) + w.dot(terms[k2 : k2 + self.k] + sww)
         return (value, c1 + terms[k2 + self.k :] + 3.0 * sww) if grad else (value, None)
 
-    def _plan_of(self, names: list[str]):
-        """The cached `_plan` of a set of names."""
-        key = tuple(names)
+    def _stack_for(self, norm2: float) -> "Rows":
+        """The rows to evaluate weights of squared norm at most `norm2` with."""
+        return self._near if norm2 <= NEAR_NORM * NEAR_NORM else self._rows
+
+    def _plan_of(self, names: list[str], stack: "Rows | None"):
+        """The cached `_plan` of a set of names in one of the row stacks."""
+        key = (tuple(names), stack is self._near)
         plan = self._plans.get(key)
         if plan is None:
             if len(self._plans) >= MAX_PLANS:  # bounded however many distinct sets clients send
                 self._plans.clear()
-            plan = self._plans[key] = self._plan(key)
+            plan = self._plans[key] = self._plan(key[0], stack)
         return plan
 
-    def _plan(self, names: tuple[str, ...]):
-        """([(column, row ranges in `_stack_rows`' map)] of the vertical names, [(column, name)]
-        of the others)."""
-        vertical = [(j, self._ranges[name]) for j, name in enumerate(names) if self.ms[name].kind == "vertical"]
+    def _plan(self, names: tuple[str, ...], stack: "Rows | None"):
+        """([(column, row ranges in the stack's map)] of the vertical names, [(column, name)] of
+        the others)."""
+        vertical = [(j, stack.ranges[name]) for j, name in enumerate(names) if self.ms[name].kind == "vertical"]
         others = [(j, name) for j, name in enumerate(names) if self.ms[name].kind != "vertical"]
         return vertical, others
 
@@ -319,7 +365,7 @@ class ReducedMeasurements:
             flat += p0
             out[columns] = M.hull_lengths(flat.reshape(2, -1), size) * M.M_TO_CM
         if self._rows is not None:
-            r0, bt, ends, verticals, path = self._rows
+            r0, bt, _, _, ends, verticals, path = self._stack_for(w.dot(w))
             y = w.dot(bt)
             y += r0
             heights = [(y[lo:hi].max() if top else y[lo:hi].min()) if extreme else y[lo] for lo, hi, extreme, top in ends]

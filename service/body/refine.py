@@ -13,6 +13,7 @@ could not meet are reported as moved, by how much, under which prior.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -198,7 +199,7 @@ def _solution(reduced: ReducedMeasurements, names: list[str], targets: dict[str,
     achieved = dict(zip(reduced.ms.names, achieved_row.tolist()))
     residuals = {n: achieved[n] - targets[n] for n in names}
     unmet = {n: r for (n, r), tl in zip(residuals.items(), tol) if abs(r) > tl}
-    norm = float(np.linalg.norm(u))
+    norm = math.sqrt(u.dot(u))  # what np.linalg.norm computes, without its wrapper
     return Solution(w, achieved, residuals, norm, unmet, int(iterations), plausible.prior.name,
                     _warnings(reduced, unmet, norm, plausible))
 

@@ -70,3 +70,41 @@ def test_hull_perimeter_matches_scipy_on_a_circle_and_its_gradient_on_random_poi
     eps, direction = 1e-7, rng.normal(size=batch.shape)
     fd = (M._hull_length(batch + eps * direction) - M._hull_length(batch - eps * direction)) / (2 * eps)
     np.testing.assert_allclose(fd, (grad * direction).sum(axis=(1, 2)), rtol=1e-5)
+
+
+def test_one_body_forms_match_the_batched_ones(small_model, weights):
+    """`values_one` / `evaluate_one` (the served body's path) give the batched results."""
+    reduced = small_model.reduced
+    every = reduced.values_batch(weights)
+    for names in SETS:
+        names = names or small_model.names
+        values, jac = reduced.evaluate_batch(weights, names)
+        for i, w in enumerate(weights):
+            np.testing.assert_allclose(reduced.values_one(w), every[i], rtol=0, atol=1e-9)
+            one, one_jac = reduced.evaluate_one(w, names)
+            np.testing.assert_allclose(one, values[i], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(one_jac, jac[i], rtol=0, atol=1e-9)
+            assert reduced.evaluate_one(w, names, grad=False)[1] is None
+
+
+def test_near_rows_keep_every_extreme_within_their_ball(small_model):
+    """The pruned candidate rows give the same extreme heights and rows as all candidates for
+    weights with ||w|| up to NEAR_NORM (on its sphere too), and fewer rows; beyond it the full
+    rows are used."""
+    from service.body.reduced import NEAR_NORM
+
+    reduced = small_model.reduced
+    full, near = reduced._rows, reduced._near
+    assert len(near.r0) < len(full.r0)
+    rng = np.random.default_rng(5)
+    w = rng.normal(size=(2000, small_model.k))
+    w *= NEAR_NORM * rng.uniform(0.0, 1.0, (len(w), 1)) ** 0.2 / np.linalg.norm(w, axis=1, keepdims=True)
+    w[:200] *= NEAR_NORM / np.linalg.norm(w[:200], axis=1, keepdims=True)
+    y_full, y_near = w @ full.bt + full.r0, w @ near.bt + near.r0
+    for (lo, hi, extreme, top), (nlo, nhi, _, _) in zip(full.ends, near.ends):
+        if extreme:
+            pick = np.argmax if top else np.argmin
+            i, j = lo + pick(y_full[:, lo:hi], axis=1), nlo + pick(y_near[:, nlo:nhi], axis=1)
+            np.testing.assert_array_equal(full.row_map[i], near.row_map[j])
+            np.testing.assert_allclose(y_full[np.arange(len(w)), i], y_near[np.arange(len(w)), j], rtol=0, atol=1e-12)
+    assert reduced._stack_for(NEAR_NORM**2 * 1.01) is full and reduced._stack_for(NEAR_NORM**2) is near
