@@ -87,6 +87,17 @@ def _near_rows(rows: Rows) -> Rows:
                 ranges, ends, rows.verticals, path)
 
 
+class OneBody(NamedTuple):
+    """`evaluate_one` of one body: values [M], Jacobian [M, K] (None without its `grad`), and what
+    `values_one` of the same weights can reuse: the row stack's heights [R] (None when no vertical
+    measurement was asked) and the mass (None when not asked)."""
+
+    values: np.ndarray
+    jac: np.ndarray | None
+    heights: np.ndarray | None
+    mass: float | None
+
+
 class ReducedMeasurements:
     """Values [M] and Jacobians [M, K] of a MeasurementSet at PCA weights w."""
 
@@ -132,7 +143,8 @@ class ReducedMeasurements:
             b[g] = np.einsum("pck,ac->pak", gb, m.axes)[pad]
         columns = [self.ms.names.index(m.name) for m in girths]
         # coordinate rows (x of every ring point, then y): the layout `M.hull_lengths` takes
-        return columns, p0.transpose(2, 0, 1).reshape(-1), np.ascontiguousarray(b.transpose(2, 0, 1, 3).reshape(-1, self.k).T), size
+        bt = np.ascontiguousarray(b.transpose(2, 0, 1, 3).reshape(-1, self.k).T)  # [K, 2 * G * P]
+        return columns, p0.transpose(2, 0, 1).reshape(-1), bt, size
 
     def _stack_rows(self):
         """Every vertical and path measurement's affine heights and points as one map, so their
@@ -276,15 +288,16 @@ class ReducedMeasurements:
                 jac[:, j] = g
         return values, jac
 
-    def evaluate_one(self, w: np.ndarray, names: list[str], grad: bool = True):
-        """`evaluate_batch` of one body's weights [K], the served path: values [M] and Jacobian
-        [M, K] (None without `grad`). 1-D products (`dot`), scalar argmax and the mass's own
-        one-body form: at this size a numpy call's overhead is its cost, and the batched 2-D
-        reductions, fancy indexing and matmul wrappers took 2.5x as long (measured)."""
+    def evaluate_one(self, w: np.ndarray, names: list[str], grad: bool = True) -> "OneBody":
+        """`evaluate_batch` of one body's weights [K], the served path. 1-D products (`dot`),
+        scalar argmax and the mass's own one-body form: at this size a numpy call's overhead is
+        its cost, and the batched 2-D reductions, fancy indexing and matmul wrappers took 2.5x as
+        long (measured)."""
         stack = None if self._rows is None else self._stack_for(w.dot(w))
         vertical, others = self._plan_of(names, stack)
         values = np.empty(len(names))
         jac = np.empty((len(names), self.k)) if grad else None
+        y, mass = None, None
         if vertical:
             b = stack.row_map
             y = w.dot(stack.bt)
@@ -298,13 +311,14 @@ class ReducedMeasurements:
                     jac[j] *= M.M_TO_CM
         for j, name in others:
             if self.ms[name].kind == "mass":
-                values[j], g = self._mass_one(w, grad)
+                mass, g = self._mass_one(w, grad)
+                values[j] = mass
             else:
                 value, g = self.value_and_grad_batch(name, w[None], grad)
                 values[j], g = value[0], None if g is None else g[0]
             if grad:
                 jac[j] = g
-        return values, jac
+        return OneBody(values, jac, y, mass)
 
     def _mass_one(self, w: np.ndarray, grad: bool):
         """`_mass_batch` of one body's weights [K]: (mass, gradient [K] or None)."""
@@ -355,9 +369,10 @@ class ReducedMeasurements:
             out[:, j] = self._mass_batch(w, grad=False)[0]
         return out
 
-    def values_one(self, w: np.ndarray) -> np.ndarray:
+    def values_one(self, w: np.ndarray, known: "OneBody | None" = None) -> np.ndarray:
         """`values_batch` of one body's weights [K], the served body's achieved values [M_all]:
-        1-D products and scalar reductions, as `evaluate_one`."""
+        1-D products and scalar reductions, as `evaluate_one`; `known` (`evaluate_one` of the
+        same weights, refinement's last) lends its heights and mass instead of recomputing them."""
         out = np.empty(len(self.ms.measurements))
         if self._girths is not None:
             columns, p0, bt, size = self._girths
@@ -366,9 +381,12 @@ class ReducedMeasurements:
             out[columns] = M.hull_lengths(flat.reshape(2, -1), size) * M.M_TO_CM
         if self._rows is not None:
             r0, bt, _, _, ends, verticals, path = self._stack_for(w.dot(w))
-            y = w.dot(bt)
-            y += r0
-            heights = [(y[lo:hi].max() if top else y[lo:hi].min()) if extreme else y[lo] for lo, hi, extreme, top in ends]
+            y = None if known is None else known.heights
+            if y is None:
+                y = w.dot(bt)
+                y += r0
+            heights = [(y[lo:hi].max() if top else y[lo:hi].min()) if extreme else y[lo]
+                       for lo, hi, extreme, top in ends]
             for j, top, bottom in verticals:
                 out[j] = (heights[top] - heights[bottom]) * M.M_TO_CM
             if path is not None:
@@ -376,7 +394,7 @@ class ReducedMeasurements:
                 d = y[stops] - y[starts]  # [S, 3]
                 out[columns] = np.sqrt(np.einsum("si,si->s", d, d)).dot(segments) * M.M_TO_CM
         for j in self._mass_columns:
-            out[j] = self._mass_one(w, grad=False)[0]
+            out[j] = known.mass if known is not None and known.mass is not None else self._mass_one(w, grad=False)[0]
         return out
 
     def values(self, w: np.ndarray) -> dict[str, float]:

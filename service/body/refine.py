@@ -77,12 +77,18 @@ def refine_batch(reduced: ReducedMeasurements, targets: list[dict[str, float]], 
     tol = np.array([TOLERANCE[reduced.ms[n].unit] for n in names])
     u = _whiten(prior, starts.astype(np.float64) - means)
     iterations = np.zeros(len(t), dtype=int)
+    last = None
     if max_iter and len(t) == 1:  # a served body
-        iterations[0] = _iterate_one(reduced, names, t[0], tol, u[0], means[0], plausible, max_iter)
+        iterations[0], last = _iterate_one(reduced, names, t[0], tol, u[0], means[0], plausible, max_iter)
     elif max_iter:
         _iterate(reduced, names, t, tol, u, means, plausible, max_iter, iterations)
     w = means + _colour(prior, u)
-    achieved = reduced.values_one(w[0])[None] if len(t) == 1 else reduced.values_batch(w)
+    if last is not None:
+        w[0] = last[0]  # the weights refinement evaluated last (the same, up to rounding of the colouring)
+    if len(t) == 1:
+        achieved = reduced.values_one(w[0], None if last is None else last[1])[None]
+    else:
+        achieved = reduced.values_batch(w)
     return [_solution(reduced, names, targets[i], w[i], achieved[i], u[i], iterations[i], plausible, tol)
             for i in range(len(t))]
 
@@ -141,19 +147,21 @@ def _iterate(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol:
 
 
 def _iterate_one(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, tol: np.ndarray, u: np.ndarray,
-                 mean: np.ndarray, plausible: Plausible, max_iter: int) -> int:
-    """`_iterate` for one request (the served path), u [K] in place; returns the steps taken.
+                 mean: np.ndarray, plausible: Plausible, max_iter: int) -> tuple[int, tuple | None]:
+    """`_iterate` for one request (the served path), u [K] in place; returns the steps taken and
+    the last evaluation (weights, `OneBody`) when it is of the final u (else None).
     The same steps on 1-D arrays: `dot` products, LAPACK's LU solve called directly (np.linalg.solve's
     wrapper costs 6x the solve at this size) and no active-row bookkeeping; a third of the
     batched loop's time per body (measured)."""
     chol = None if plausible.prior.identity else plausible.prior.chol
     cheap = all(reduced.ms[n].kind in CHEAP_GRADIENTS for n in names)
     done, tol_rows, diagonal = tol * 1e-3, tol[:, None], slice(None, None, len(names) + 1)
-    m, jac = reduced.evaluate_one(mean + _colour_one(chol, u), names)
-    r = t - m
+    w = mean + _colour_one(chol, u)
+    last = reduced.evaluate_one(w, names)
+    r, jac = t - last.values, last.jac
     for step in range(max_iter):
         if (np.abs(r) < done).all():
-            return step
+            return step, (w, last)
         js = (jac if chol is None else jac.dot(chol)) / tol_rows  # equalise cm and kg rows
         gram = js.dot(js.T)
         gram.flat[diagonal] += gram.trace() * (1e-9 / len(names))
@@ -167,14 +175,14 @@ def _iterate_one(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, 
         moving = np.abs(u_new - u).max() >= 1e-9
         u[:] = u_new
         if not moving:
-            return step + 1
+            return step + 1, None
         w = mean + _colour_one(chol, u)
-        m, jac = reduced.evaluate_one(w, names, grad=cheap)  # as in `_iterate`: cheap rows reused
-        r = t - m
+        last = reduced.evaluate_one(w, names, grad=cheap)  # as in `_iterate`: cheap rows reused
+        r, jac = t - last.values, last.jac
         if not cheap and not (np.abs(r) < done).all():
-            m, jac = reduced.evaluate_one(w, names)
-            r = t - m
-    return max_iter
+            last = reduced.evaluate_one(w, names)
+            r, jac = t - last.values, last.jac
+    return max_iter, (w, last)
 
 
 def _colour_one(chol: np.ndarray | None, u: np.ndarray) -> np.ndarray:

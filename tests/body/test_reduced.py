@@ -81,10 +81,11 @@ def test_one_body_forms_match_the_batched_ones(small_model, weights):
         values, jac = reduced.evaluate_batch(weights, names)
         for i, w in enumerate(weights):
             np.testing.assert_allclose(reduced.values_one(w), every[i], rtol=0, atol=1e-9)
-            one, one_jac = reduced.evaluate_one(w, names)
-            np.testing.assert_allclose(one, values[i], rtol=0, atol=1e-9)
-            np.testing.assert_allclose(one_jac, jac[i], rtol=0, atol=1e-9)
-            assert reduced.evaluate_one(w, names, grad=False)[1] is None
+            one = reduced.evaluate_one(w, names)
+            np.testing.assert_allclose(one.values, values[i], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(one.jac, jac[i], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(reduced.values_one(w, one), every[i], rtol=0, atol=1e-9)  # reusing it
+            assert reduced.evaluate_one(w, names, grad=False).jac is None
 
 
 def test_near_rows_keep_every_extreme_within_their_ball(small_model):
