@@ -202,7 +202,7 @@ class ReducedMeasurements:
     def _row_values(self, w: np.ndarray, out: np.ndarray) -> None:
         """The vertical and path measurements (see `_stack_rows`) at weights [n, K] into their
         columns of out [n, M_all]."""
-        r0, rows, _, _, ends, verticals, path = self._stack_for(np.einsum("nk,nk->n", w, w).max())
+        r0, rows, _, _, ends, verticals, path = self._stack_for(np.einsum("nk,nk->n", w, w).max(initial=0.0))
         y = w @ rows + r0  # [n, R]
         heights = [(y[:, lo:hi].max(axis=1) if top else y[:, lo:hi].min(axis=1)) if extreme else y[:, lo]
                    for lo, hi, extreme, top in ends]
@@ -266,7 +266,7 @@ class ReducedMeasurements:
         values use (`_stack_rows`: one copy in cache for both), planned once per set of names:
         refinement evaluates the same set 2-3 times per body, and one product plus index
         arithmetic costs a third of a call per measurement (measured)."""
-        stack = None if self._rows is None else self._stack_for(np.einsum("nk,nk->n", w, w).max())
+        stack = None if self._rows is None else self._stack_for(np.einsum("nk,nk->n", w, w).max(initial=0.0))
         vertical, others = self._plan_of(names, stack)
         n = len(w)
         values = np.empty((n, len(names)))
@@ -288,7 +288,7 @@ class ReducedMeasurements:
                 jac[:, j] = g
         return values, jac
 
-    def evaluate_one(self, w: np.ndarray, names: list[str], grad: bool = True) -> "OneBody":
+    def evaluate_one(self, w: np.ndarray, names: list[str], grad: bool = True) -> OneBody:
         """`evaluate_batch` of one body's weights [K], the served path. 1-D products (`dot`),
         scalar argmax and the mass's own one-body form: at this size a numpy call's overhead is
         its cost, and the batched 2-D reductions, fancy indexing and matmul wrappers took 2.5x as
@@ -329,11 +329,11 @@ class ReducedMeasurements:
         value = c0 + w.dot(c1) + w.dot(terms[k2 : k2 + self.k] + sww)
         return (value, c1 + terms[k2 + self.k :] + 3.0 * sww) if grad else (value, None)
 
-    def _stack_for(self, norm2: float) -> "Rows":
+    def _stack_for(self, norm2: float) -> Rows:
         """The rows to evaluate weights of squared norm at most `norm2` with."""
         return self._near if norm2 <= NEAR_NORM * NEAR_NORM else self._rows
 
-    def _plan_of(self, names: list[str], stack: "Rows | None"):
+    def _plan_of(self, names: list[str], stack: Rows | None):
         """The cached `_plan` of a set of names in one of the row stacks."""
         key = (tuple(names), stack is self._near)
         plan = self._plans.get(key)
@@ -343,7 +343,7 @@ class ReducedMeasurements:
             plan = self._plans[key] = self._plan(key[0], stack)
         return plan
 
-    def _plan(self, names: tuple[str, ...], stack: "Rows | None"):
+    def _plan(self, names: tuple[str, ...], stack: Rows | None):
         """([(column, row ranges in the stack's map)] of the vertical names, [(column, name)] of
         the others)."""
         vertical = [(j, stack.ranges[name]) for j, name in enumerate(names) if self.ms[name].kind == "vertical"]
@@ -369,7 +369,7 @@ class ReducedMeasurements:
             out[:, j] = self._mass_batch(w, grad=False)[0]
         return out
 
-    def values_one(self, w: np.ndarray, known: "OneBody | None" = None) -> np.ndarray:
+    def values_one(self, w: np.ndarray, known: OneBody | None = None) -> np.ndarray:
         """`values_batch` of one body's weights [K], the served body's achieved values [M_all]:
         1-D products and scalar reductions, as `evaluate_one`; `known` (`evaluate_one` of the
         same weights, refinement's last) lends its heights and mass instead of recomputing them."""
