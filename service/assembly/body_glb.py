@@ -95,23 +95,27 @@ def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, table: FaceTabl
     """`vertex_normals` on vertex columns [3, V] float32, faces transposed [3 or 4, F] (intp: no
     conversion per call; in range, not checked here) and their `FaceTable`: unit normals [3, V].
     The hot path's form (the server keeps `faces_t` and takes the columns as they are decoded)."""
-    # [axis, corner, face]: one gather; mode="wrap" skips the bounds check (the indices are the
-    # mesh's own, in range) and takes 20 % less time than the default, measured
-    corners = columns.take(faces_t, axis=1, mode="wrap")
-    if faces_t.shape[0] == 4:
-        u, v = corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 1]
-    else:
-        u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    # One corner at a time (mode="wrap" skips the bounds check: the indices are the mesh's own, in
+    # range; 20 % less time than the default): a [3, corners, F] gather and a [3, width, V] one
+    # would keep 1.3 MB more in cache per body, and a served GLB's decode needs its basis to stay
+    # there (the decode takes 3x as long once 8 MB have passed through the cache since).
+    (u1, u0), (v1, v0) = ((2, 0), (3, 1)) if faces_t.shape[0] == 4 else ((1, 0), (2, 0))
+    u = columns.take(faces_t[u1], axis=1, mode="wrap")
+    u -= columns.take(faces_t[u0], axis=1, mode="wrap")
+    v = columns.take(faces_t[v1], axis=1, mode="wrap")
+    v -= columns.take(faces_t[v0], axis=1, mode="wrap")
     faces = table.face_count
-    areas = np.zeros((3, faces + 1), dtype=u.dtype)  # [3, F + 1]: the cross products, then a zero face
+    areas = np.empty((3, faces + 1), dtype=u.dtype)  # [3, F + 1]: the cross products, then a zero face
+    areas[:, faces] = 0.0
     for axis in range(3):
         a, b = (axis + 1) % 3, (axis + 2) % 3
         np.multiply(u[a], v[b], out=areas[axis, :faces])
         areas[axis, :faces] -= u[b] * v[a]
-    around = areas.take(table.first, axis=1, mode="wrap")  # [3, width, V]
-    normals = around[:, 0] + around[:, 1] if around.shape[1] > 1 else around[:, 0].copy()
-    for k in range(2, around.shape[1]):
-        normals += around[:, k]
+    normals = areas.take(table.first[0], axis=1, mode="wrap")
+    if len(table.first) > 1:
+        face = np.empty_like(normals)
+        for k in range(1, len(table.first)):
+            normals += areas.take(table.first[k], axis=1, mode="wrap", out=face)
     for rows, extra in table.rest:
         normals[:, rows] += areas[:, extra]
     length = np.sqrt(np.einsum("av,av->v", normals, normals))
