@@ -26,6 +26,9 @@ import numpy as np
 
 BODY_DENSITY_KG_M3 = 1010.0  # whole-body density of adults, lungs at rest (Siri-style two-compartment range)
 HULL_DIRECTIONS = 256  # support directions for the hull: vertices skipped have exterior angles < 1.4 deg
+# directions whose support points are found together: a served body's 8 girths hold 120 KB of dot
+# products at a time instead of 480 KB (the same time alone; less for the decode of a GLB after)
+HULL_CHUNK = 32
 M_TO_CM = 100.0
 
 
@@ -75,8 +78,13 @@ def _hull_edges(p2: np.ndarray):
 
 def _hull_edges_flat(flat: np.ndarray, points: int):
     """`_hull_edges` of rings of `points` points given as coordinate rows [2, B*P]."""
-    dots = (_HALF_DIRECTIONS @ flat).reshape(HULL_DIRECTIONS // 2, -1, points)  # [A/2, B, P]: contiguous P
-    a = np.concatenate([dots.argmax(axis=-1), dots.argmin(axis=-1)]) + np.arange(dots.shape[1]) * points
+    half, rings = HULL_DIRECTIONS // 2, flat.shape[1] // points
+    a = np.empty((HULL_DIRECTIONS, rings), dtype=np.intp)
+    for lo in range(0, half, HULL_CHUNK):  # dots [chunk, B, P] (contiguous P), a quarter at a time
+        dots = (_HALF_DIRECTIONS[lo : lo + HULL_CHUNK] @ flat).reshape(-1, rings, points)
+        dots.argmax(axis=-1, out=a[lo : lo + HULL_CHUNK])
+        dots.argmin(axis=-1, out=a[half + lo : half + lo + HULL_CHUNK])
+    a += np.arange(rings) * points
     b = a.take(_NEXT, axis=0)
     x, y = flat
     dx, dy = x.take(b) - x.take(a), y.take(b) - y.take(a)
