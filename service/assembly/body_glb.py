@@ -38,7 +38,7 @@ class FaceTable:
     product: the first `width` of each vertex as a [width, V] table of face indices (a vertex with
     fewer points at face F, a zero area appended to the F faces), the rest as layers of (vertex,
     face) pairs, each naming a vertex at most once (so a layer is one fancy-indexed add; np.add.at
-    took 8x as long for the body's 168 pairs). Almost every body vertex has 4 quads (170 have 3,
+    took 1.2x as long for the body's 168 pairs). Almost every body vertex has 4 quads (170 have 3,
     168 have 5): the table's gathers read no sparse data array and take 3 % less of a served GLB
     than the product (measured)."""
 
