@@ -97,7 +97,7 @@ def normals_of_columns(columns: np.ndarray, faces_t: np.ndarray, table: FaceTabl
     The hot path's form (the server keeps `faces_t` and takes the columns as they are decoded)."""
     # One corner at a time (mode="wrap" skips the bounds check: the indices are the mesh's own, in
     # range; 20 % less time than the default): a [3, corners, F] gather and a [3, width, V] one
-    # would keep 1.3 MB more in cache per body, and a served GLB's decode needs its basis to stay
+    # would keep 1 MB more in cache per body, and a served GLB's decode needs its basis to stay
     # there (the decode takes 3x as long once 8 MB have passed through the cache since).
     (u1, u0), (v1, v0) = ((2, 0), (3, 1)) if faces_t.shape[0] == 4 else ((1, 0), (2, 0))
     u = columns.take(faces_t[u1], axis=1, mode="wrap")

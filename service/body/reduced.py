@@ -291,8 +291,8 @@ class ReducedMeasurements:
     def evaluate_one(self, w: np.ndarray, names: list[str], grad: bool = True) -> OneBody:
         """`evaluate_batch` of one body's weights [K], the served path. 1-D products (`dot`),
         scalar argmax and the mass's own one-body form: at this size a numpy call's overhead is
-        its cost, and the batched 2-D reductions, fancy indexing and matmul wrappers took 2.5x as
-        long (measured)."""
+        its cost, and the batched 2-D reductions, fancy indexing and matmul wrappers took 2.2-2.5x
+        as long for height and weight (measured; a girth's gradient costs the same either way)."""
         stack = None if self._rows is None else self._stack_for(w.dot(w))
         vertical, others = self._plan_of(names, stack)
         values = np.empty(len(names))

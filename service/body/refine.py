@@ -151,8 +151,8 @@ def _iterate_one(reduced: ReducedMeasurements, names: list[str], t: np.ndarray, 
     """`_iterate` for one request (the served path), u [K] in place; returns the steps taken and
     the last evaluation (weights, `OneBody`) when it is of the final u (else None).
     The same steps on 1-D arrays: `dot` products, LAPACK's LU solve called directly (np.linalg.solve's
-    wrapper costs 6x the solve at this size) and no active-row bookkeeping; a third of the
-    batched loop's time per body (measured)."""
+    wrapper costs 6x the solve at this size) and no active-row bookkeeping: 0.3-0.5x the batched
+    loop's time for a height and weight request (measured)."""
     chol = None if plausible.prior.identity else plausible.prior.chol
     cheap = all(reduced.ms[n].kind in CHEAP_GRADIENTS for n in names)
     done, tol_rows, diagonal = tol * 1e-3, tol[:, None], slice(None, None, len(names) + 1)
