@@ -152,3 +152,24 @@ def test_rejects_bad_input(bodies):
     bad[5, 1] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         body_glb(bad)
+
+
+@pytest.mark.parametrize("corners", [3, 4])
+def test_vertex_normals_sum_the_faces_around_each_vertex(corners):
+    """Against the plain sum of vector areas on a random mesh whose valences vary widely (so the
+    face table has several layers beyond its width), with an unused vertex (+Y)."""
+    rng = np.random.default_rng(corners)
+    vertices = rng.normal(size=(300, 3))
+    faces = rng.integers(0, 299, (900, corners))  # vertex 299 is in no face
+    faces[:40, 0] = 7  # one vertex in many faces
+    corner = vertices[faces].astype(np.float32)
+    if corners == 4:
+        area = np.cross(corner[:, 2] - corner[:, 0], corner[:, 3] - corner[:, 1])
+    else:
+        area = np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0])
+    summed = np.zeros((len(vertices), 3))
+    for k in range(corners):
+        np.add.at(summed, faces[:, k], area)
+    summed[299] = (0.0, 1.0, 0.0)
+    expected = summed / np.linalg.norm(summed, axis=1, keepdims=True)
+    np.testing.assert_allclose(vertex_normals(vertices, faces), expected, atol=1e-5)
