@@ -26,6 +26,9 @@ import numpy as np
 
 BODY_DENSITY_KG_M3 = 1010.0  # whole-body density of adults, lungs at rest (Siri-style two-compartment range)
 HULL_DIRECTIONS = 256  # support directions for the hull: vertices skipped have exterior angles < 1.4 deg
+# directions whose support points are found together: a served body's 8 girths hold 120 KB of dot
+# products at a time instead of 480 KB (the same time alone; less for the decode of a GLB after)
+HULL_CHUNK = 32
 M_TO_CM = 100.0
 
 
@@ -70,10 +73,18 @@ def _hull_edges(p2: np.ndarray):
     dimension of 2 took 1.2x as long) and the end points are gathered per coordinate with flat
     indices (fancy indexing of [..., 2] rows and of a rolled axis took 4x as long; measured on
     the 8 girths of a served body)."""
-    points = p2.shape[-2]
-    flat = np.moveaxis(p2, -1, 0).reshape(2, -1)  # [2, B*P]
-    dots = (_HALF_DIRECTIONS @ flat).reshape(HULL_DIRECTIONS // 2, -1, points)  # [A/2, B, P]: contiguous P
-    a = np.concatenate([dots.argmax(axis=-1), dots.argmin(axis=-1)]) + np.arange(dots.shape[1]) * points
+    return _hull_edges_flat(np.moveaxis(p2, -1, 0).reshape(2, -1), p2.shape[-2])
+
+
+def _hull_edges_flat(flat: np.ndarray, points: int):
+    """`_hull_edges` of rings of `points` points given as coordinate rows [2, B*P]."""
+    half, rings = HULL_DIRECTIONS // 2, flat.shape[1] // points
+    a = np.empty((HULL_DIRECTIONS, rings), dtype=np.intp)
+    for lo in range(0, half, HULL_CHUNK):  # dots [chunk, B, P] (contiguous P), a quarter at a time
+        dots = (_HALF_DIRECTIONS[lo : lo + HULL_CHUNK] @ flat).reshape(-1, rings, points)
+        dots.argmax(axis=-1, out=a[lo : lo + HULL_CHUNK])
+        dots.argmin(axis=-1, out=a[half + lo : half + lo + HULL_CHUNK])
+    a += np.arange(rings) * points
     b = a.take(_NEXT, axis=0)
     x, y = flat
     dx, dy = x.take(b) - x.take(a), y.take(b) - y.take(a)
@@ -83,6 +94,12 @@ def _hull_edges(p2: np.ndarray):
 def _hull_length(p2: np.ndarray) -> np.ndarray:
     """Perimeter [...] of the convex hull of points [..., P, 2] (the value alone)."""
     return _hull_edges(p2)[4].sum(axis=0).reshape(p2.shape[:-2])
+
+
+def hull_lengths(flat: np.ndarray, points: int) -> np.ndarray:
+    """`_hull_length` of rings of `points` points given as coordinate rows [2, B*P]: [B]. The
+    layout the served body's girths are decoded in (no transposing copy per body)."""
+    return _hull_edges_flat(flat, points)[4].sum(axis=0)
 
 
 def hull_perimeter(p2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
