@@ -54,6 +54,7 @@ services:
     command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nthreads", "1"]
     environment:
       BODIES_DATA: /data
+      DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED: "False"  # see WORKER_ENV in service/datasets/executors.py
     volumes:
       - bodies-data:/data
     deploy:

@@ -113,12 +113,16 @@ def _free_port() -> int:
 
 
 class _Cluster:
-    """A `dask scheduler` and `workers` `dask worker` processes (one thread each) on loopback."""
+    """A `dask scheduler` and `workers` `dask worker` processes (one thread each) on loopback, the
+    workers with the environment the README gives them (`WORKER_ENV`: no statistical profiler)."""
 
     def __init__(self, workers: int, logs: Path):
+        from service.datasets.executors import WORKER_ENV
+
         port = _free_port()
         self.address = f"tcp://127.0.0.1:{port}"
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        worker_env = {**env, **WORKER_ENV}
         log = open(logs / f"dask-{workers}.log", "wb")
         self.procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port",
                                         str(port), "--dashboard-address", ":0", "--no-show"], stdout=log,
@@ -127,7 +131,7 @@ class _Cluster:
         self.procs += [subprocess.Popen([sys.executable, "-m", "dask", "worker", self.address, "--nthreads", "1",
                                          "--host", "127.0.0.1", "--dashboard-address", ":0", "--no-nanny",
                                          "--local-directory", str(logs / f"w{workers}-{i}")],
-                                        stdout=log, stderr=subprocess.STDOUT, env=env) for i in range(workers)]
+                                        stdout=log, stderr=subprocess.STDOUT, env=worker_env) for i in range(workers)]
         from distributed import Client
 
         with Client(self.address, timeout="60s") as client:

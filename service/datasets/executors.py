@@ -15,6 +15,11 @@ from service.datasets.sampling import Plan
 from service.datasets.worker import compute_shard
 
 DASK_RETRIES = 3  # a task that fails (raises) this many times fails the run; a lost worker is not a failure
+#: The environment the README and compose.yaml give dataset workers: Dask's statistical profiler
+#: walks the running task's stack every 10 ms on the worker's event loop, which took 3 % of a core
+#: per worker on geometry shards (event loop 8.5 % -> 5.5 %) and put Dask 7-11 % behind local
+#: processes on 2 cores (measured by bench.dataset's scaling runs; 2-3 % behind without it).
+WORKER_ENV = {"DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}
 
 
 def run_local(plan: Plan, shards: list[int], out_dir: str, workers: int) -> Iterator[dict]:
@@ -50,4 +55,4 @@ def run_dask(plan: Plan, shards: list[int], out_dir: str, scheduler: str,
             client.cancel(futures)
 
 
-__all__ = ["run_local", "run_dask", "DASK_RETRIES"]
+__all__ = ["run_local", "run_dask", "DASK_RETRIES", "WORKER_ENV"]

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from service.datasets.executors import WORKER_ENV
+
 REPO = Path(__file__).resolve().parents[2]
 SMALL_SPEC = REPO / "examples" / "datasets" / "small.yaml"
 
@@ -61,7 +63,7 @@ def _wait_workers(address: str, count: int, timeout: float = 90.0) -> None:
 @pytest.fixture(scope="session")
 def dask_cluster(tmp_path_factory):
     """`dask scheduler` + two `dask worker` processes (one thread each, with a nanny that
-    restarts a killed worker) on 127.0.0.1; yields the scheduler address."""
+    restarts a killed worker, the README's worker environment) on 127.0.0.1; yields the scheduler address."""
     port, logs = _free_port(), tmp_path_factory.mktemp("dask")
     address = f"tcp://127.0.0.1:{port}"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -75,7 +77,7 @@ def dask_cluster(tmp_path_factory):
                                        "--nworkers", "1", "--host", "127.0.0.1", "--dashboard-address", ":0",
                                        "--name", f"w{i}", "--local-directory", str(logs / f"w{i}")],
                                       stdout=open(logs / f"worker{i}.log", "wb"), stderr=subprocess.STDOUT,
-                                      env=env, start_new_session=True))
+                                      env={**env, **WORKER_ENV}, start_new_session=True))
     try:
         _wait_workers(address, 2)
         yield address
