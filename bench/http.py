@@ -170,7 +170,12 @@ def _httpx_runs(port: int, total: int, seed: int) -> dict:
 
 
 def _batch_run(port: int, clients: int, batches: int, seed: int) -> dict:
-    """`clients` httpx clients at once, each posting `batches` batches of BATCH fresh bodies."""
+    """`clients` httpx clients at once, each posting `batches` batches of BATCH fresh bodies.
+
+    A keep-alive connection stays with the worker that accepted it, and the kernel often hands two
+    connections to the same one of two workers (measured: 1,600-3,200 bodies/s from run to run
+    with 2 clients on 2 workers, at the same server CPU per body), so the figure uses twice as many
+    clients as workers."""
     import httpx
 
     counts, errors, lock = [], [0], threading.Lock()
@@ -213,7 +218,7 @@ def bench_http(model_path: str, total: int = 600) -> dict:
                 out["post_glb_cache_hit_w1_c1"] = _load(port, [raw_post(fresh_bodies(seed + 30, 1)[0])] * total, 1)
                 out.update(_httpx_runs(port, total, seed + 40))
             else:
-                out["batch_w2"] = _batch_run(port, 2, 3, seed + 50)
+                out["batch_w2"] = _batch_run(port, 4, 2, seed + 50)
             out[f"get_glb_304_w{workers}_c8"] = _cached_get(port, total)
             out[f"worker_rss_mib_w{workers}"] = _worker_rss_mib(proc.pid)
         finally:
