@@ -9,6 +9,10 @@ closed. Past `BODIES_MAX_CONNECTIONS` open connections, a new one gets a 503 wit
 once (uvicorn's `limit_concurrency` answers plain text, and only once the headers are in).
 uvicorn's own 400 for an unparsable request is sent as problem+json. The body read timeout is
 the ASGI body guard's (`middleware.BodyGuard`); `serve` passes the protocol to uvicorn by name.
+
+uvicorn writes a response's status line and headers, then its body, as two sends: the client wakes
+twice, and on a machine whose cores the client shares each wake-up can preempt the server.
+`CoalescingTransport` joins the writes of one event-loop turn into one send.
 """
 
 from __future__ import annotations
@@ -42,6 +46,33 @@ def raw_problem(status: int, slug: str, detail: str, extra: dict[str, str] | Non
     return ("\r\n".join(head) + "\r\n\r\n").encode("ascii") + body
 
 
+class CoalescingTransport:
+    """A connection's transport whose writes within one event-loop turn reach the socket as one
+    `writelines` at the end of the turn (a response's head and body are written in one turn: the
+    ASGI sends between them do not wait); `close` sends what is pending first. Everything else is
+    the wrapped transport's."""
+
+    def __init__(self, transport: asyncio.Transport, loop: asyncio.AbstractEventLoop):
+        self._transport, self._loop, self._pending = transport, loop, []
+
+    def write(self, data: bytes) -> None:
+        if not self._pending:
+            self._loop.call_soon(self._flush)
+        self._pending.append(data)
+
+    def _flush(self) -> None:
+        pending, self._pending = self._pending, []
+        if pending and not self._transport.is_closing():
+            self._transport.writelines(pending)
+
+    def close(self) -> None:
+        self._flush()
+        self._transport.close()
+
+    def __getattr__(self, name: str):
+        return getattr(self._transport, name)
+
+
 class EdgeProtocol(HttpToolsProtocol):
     """See the module docstring."""
 
@@ -49,6 +80,7 @@ class EdgeProtocol(HttpToolsProtocol):
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
+        self.transport = CoalescingTransport(transport, self.loop)  # type: ignore[assignment]
         timeout, cap = limits()
         if len(self.connections) > cap:
             self._refuse(503, "overloaded", f"more than {cap} open connections; retry shortly", {"retry-after": "1"})
@@ -91,4 +123,4 @@ class EdgeProtocol(HttpToolsProtocol):
             self.transport.close()
 
 
-__all__ = ["EdgeProtocol", "PROTOCOL", "limits", "raw_problem"]
+__all__ = ["EdgeProtocol", "CoalescingTransport", "PROTOCOL", "limits", "raw_problem"]

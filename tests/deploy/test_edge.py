@@ -130,3 +130,45 @@ def test_keys_guard_the_live_server(server):
     r = httpx.get(server.url + "/model")
     assert r.status_code == 401 and r.headers["content-type"].startswith("application/problem+json")
     assert httpx.get(server.url + "/model", headers={"Authorization": f"Bearer {KEY}"}).status_code == 200
+
+
+def test_writes_of_one_loop_turn_leave_as_one():
+    """A response's head and body (written in one event-loop turn) reach the socket in one
+    `writelines`; `close` sends what is pending before closing; nothing is written once closing."""
+    import asyncio
+
+    from service.api.edge import CoalescingTransport
+
+    class Recorder:
+        def __init__(self):
+            self.sent, self.closed = [], False
+
+        def writelines(self, pieces):
+            self.sent.append(list(pieces))
+
+        def is_closing(self):
+            return self.closed
+
+        def close(self):
+            self.closed = True
+
+        def get_extra_info(self, name):
+            return ("127.0.0.1", 1) if name == "peername" else None
+
+    async def scenario():
+        raw = Recorder()
+        transport = CoalescingTransport(raw, asyncio.get_running_loop())
+        transport.write(b"HTTP/1.1 200 OK\r\n\r\n")
+        transport.write(b"{}")
+        assert raw.sent == []  # not before the turn ends
+        await asyncio.sleep(0)
+        assert raw.sent == [[b"HTTP/1.1 200 OK\r\n\r\n", b"{}"]]
+        transport.write(b"last")
+        transport.close()
+        assert raw.sent[-1] == [b"last"] and raw.closed
+        transport.write(b"late")
+        await asyncio.sleep(0)
+        assert raw.sent[-1] == [b"last"]
+        assert transport.get_extra_info("peername") == ("127.0.0.1", 1)
+
+    asyncio.run(scenario())
