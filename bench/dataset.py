@@ -154,7 +154,7 @@ class _Cluster:
                 p.wait()
 
 
-def _scaling(make_plan_for, work: Path, repeats: int = 3) -> dict:
+def _scaling(make_plan_for, work: Path, repeats: int = 5) -> dict:
     """Local and Dask runs of one 9,600-frame spec, interleaved (local 1, Dask 1, local 2, Dask 2,
     `repeats` times) so the shared machine's drift reaches every mode alike; medians. One cluster
     of 2 workers serves both Dask counts (a 1-worker run is restricted to the first worker; the
