@@ -44,12 +44,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(model_path: str, workers: int, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, int]:
-    """`bodies serve` on a free port, once ready; the rate quota off unless `env` sets it."""
+def start_server(model_path: str, workers: int, env: dict[str, str] | None = None,
+                 root: str | None = None) -> tuple[subprocess.Popen, int]:
+    """`bodies serve` on a free port, once ready; the rate quota off unless `env` sets it; the
+    `service` package of the checkout at `root` (default: this one)."""
     port = _free_port()
     env = {**os.environ, "BODIES_QUOTA_RATE": "0", **(env or {})}  # the service's speed, not the per-client rate limit
+    if root is not None:
+        env["PYTHONPATH"] = root
     proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--port", str(port), "--workers", str(workers),
-                             "--model", model_path], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                             "--model", os.path.abspath(model_path)], cwd=root, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env)
     deadline = time.time() + 60
     while time.time() < deadline:
         try:
