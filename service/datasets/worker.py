@@ -28,31 +28,59 @@ TMP_PREFIX = ".tmp-"
 _ONE_AT_A_TIME = threading.Lock()  # a Dask worker with several threads still renders one shard at a time
 
 
+_FADVISE = hasattr(os, "posix_fadvise")  # not on macOS
+
+
 class _HashingFile:
     """A write-only file that hashes what passes through it (no second read of the shard) and
     hands the pieces to the kernel about 1 MB at a time, one `os.writev` each: 10 ms a 19 MB
-    geometry shard against 18 for a write per piece (7,000 pieces). A piece must not change
-    until `flush`."""
+    geometry shard against 18 for a write per piece. Pieces under `_SMALL` bytes (tar headers,
+    padding, JSON, zip records, the small arrays: a dozen a frame) are copied into one run, so a
+    geometry frame reaches the hash and the kernel as two pieces, not fourteen. A larger piece is
+    passed by reference and must not change until `flush`."""
 
-    _BATCH_BYTES, _BATCH_PIECES = 1 << 20, 512  # the piece count stays under IOV_MAX (1,024)
+    _BATCH_BYTES, _BATCH_PIECES, _SMALL = 1 << 20, 512, 16384  # the piece count stays under IOV_MAX (1,024)
 
     def __init__(self, fd: int):
         self.fd, self.sha, self.size = fd, hashlib.sha256(), 0
-        self.pending: list[memoryview] = []
-        self.pending_bytes = 0
+        self.pending: list = []
+        self.pending_bytes = self.written = 0
+        self.run = bytearray()
 
     def write(self, data) -> int:
-        view = memoryview(data).cast("B")
-        self.sha.update(view)
-        self.size += len(view)
-        self.pending.append(view)
-        self.pending_bytes += len(view)
+        if not isinstance(data, bytes):
+            data = memoryview(data).cast("B")
+        size = len(data)
+        self.size += size
+        if size < self._SMALL:
+            self.run += data
+            if len(self.run) >= self._SMALL:
+                self._end_run()
+        else:
+            self._end_run()
+            self._piece(data)
+        return size
+
+    def _end_run(self) -> None:
+        if self.run:
+            run, self.run = self.run, bytearray()
+            self._piece(run)
+
+    def _piece(self, piece) -> None:
+        self.sha.update(piece)
+        self.pending.append(piece)
+        self.pending_bytes += len(piece)
         if self.pending_bytes >= self._BATCH_BYTES or len(self.pending) >= self._BATCH_PIECES:
-            self.flush()
-        return len(view)
+            self._write_pending()
 
     def flush(self) -> None:
-        views = self.pending
+        self._end_run()
+        self._write_pending()
+
+    def _write_pending(self) -> None:
+        views = [memoryview(v) for v in self.pending]
+        self.pending = []
+        start = self.written
         while views:
             written = os.writev(self.fd, views)
             while views and written >= len(views[0]):  # a short write resumes mid-piece
@@ -60,7 +88,12 @@ class _HashingFile:
                 views.pop(0)
             if views:
                 views[0] = views[0][written:]
+        self.written += self.pending_bytes
         self.pending_bytes = 0
+        if self.written > start and _FADVISE:
+            # Start the disk write of this batch now (Linux: DONTNEED queues dirty pages for
+            # writeback without waiting), so the fsync ending the shard waits for the last batch only.
+            os.posix_fadvise(self.fd, start, self.written - start, os.POSIX_FADV_DONTNEED)
 
 
 _CONTEXTS: dict[str, Context] = {}  # per process: the plan it last worked on
