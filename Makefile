@@ -81,6 +81,7 @@ run: venv model studio
 test: install studio chromium egl postgresql blender
 	$(BODIES) assets
 	$(VENV)/bin/lint-imports
+	$(VENV)/bin/ruff check service bench tools tests
 	$(PY) -m pytest -q
 
 # Skips the `slow` tests (training, live servers, subprocess CLIs): under a minute. The small test
@@ -89,6 +90,7 @@ TEST_MODEL = .cache/test-model-$(shell cat service/body/*.py service/training/*.
 test-fast: install studio
 	$(BODIES) assets
 	$(VENV)/bin/lint-imports
+	$(VENV)/bin/ruff check service bench tools tests
 	BODIES_TEST_MODEL=$(TEST_MODEL) $(PY) -m pytest -q -m "not slow"
 
 bench: install model

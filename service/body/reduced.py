@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from service.body import measure as M
-from service.body.measure import Measurement, MeasurementSet
+from service.body.measure import MeasurementSet
 
 MASS_CHUNK = 1024
 EXTREME_BAND = 0.06  # m

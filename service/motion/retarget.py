@@ -184,7 +184,6 @@ def retarget(
     number[read] = np.arange(len(read))
     parents = np.asarray(target.parents)
     world = _world_rotations(clip, number, mapping.source, plan, parents)
-    count = len(parents)
     animated = plan.kind != FOLLOW
 
     # Root: hips follow the scaled source hips.

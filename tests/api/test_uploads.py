@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 from fastapi.testclient import TestClient
-from motion.test_bvh import SIMPLE, edit
+from motion.test_bvh import edit
 
 from service.api.app import create_app
 from service.api.body_service import BodyService

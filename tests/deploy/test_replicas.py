@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import time
 
-import httpx
 import pytest
 from live_server import LiveServer
 from postgres_server import postgres

@@ -11,7 +11,6 @@ written with `write_bvh` in the convention's units and up axis. Tests compare a 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
