@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ import numpy as np
 
 from bench.body import bench_in_process
 from bench.http import _warm, bench_http, start_server
+from service.datasets.worker import peak_rss_mb
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results.json"
@@ -31,7 +31,8 @@ MOCAP = ROOT.parent / "shared" / "data" / "mocap"
 def bench_population(count: int = 1000) -> dict:
     """Population of `count` bodies plus PCA, in a fresh process so the peak RSS is its own."""
     code = f"""
-import json, resource, time
+import json, time
+from service.datasets.worker import peak_rss_mb
 from service.body.assets import load_assets
 from service.body.definitions import define_measurements
 from service.body.template import load_template
@@ -44,7 +45,7 @@ t1 = time.perf_counter()
 space = fit_pca(pop.vertices.astype('float32'))
 t2 = time.perf_counter()
 print(json.dumps({{"bodies": {count}, "population_s": t1 - t0, "pca_s": t2 - t1, "total_s": t2 - t0,
-                  "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+                  "peak_rss_gib": peak_rss_mb() / 1024,
                   "explained_variance_25": float(space.explained_variance_ratio[:25].sum())}}))
 """
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
@@ -156,7 +157,7 @@ def main() -> int:
         steal[name] = _steal_share(before, _cpu_ticks())
     _add_http_overhead(results)
     results["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0],
-                          "bench_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+                          "bench_rss_gib": peak_rss_mb() / 1024,
                           "steal_share": steal}
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))

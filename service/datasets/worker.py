@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 import threading
 import time
 import uuid
@@ -150,13 +151,24 @@ def compute_shard(plan: Plan, shard: int, out_dir: str) -> dict:
     os.replace(tmp, final)
     return {"name": final.name, "index": shard, "sha256": sink.sha.hexdigest(), "bytes": sink.size,
             "samples": count, "first": plan.shard_samples(shard).start, "timings": dict(timings),
-            "worker_pid": os.getpid(), "peak_rss_mb": _peak_rss_mb()}
+            "worker_pid": os.getpid(), "peak_rss_mb": peak_rss_mb()}
 
 
-def _peak_rss_mb() -> float:
+def peak_rss_mb() -> float:
+    """This process' peak resident set size in MB. Linux: the address space's high-water mark
+    (VmHWM), because getrusage's ru_maxrss survives exec: a worker started from a 1.1 GB parent
+    reported 1,161 MB whatever it used itself."""
+    try:
+        with open("/proc/self/status", "rb") as status:
+            for line in status:
+                if line.startswith(b"VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
     import resource
 
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kilobytes
+    scale = 1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0  # bytes on macOS, kB elsewhere
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / scale
 
 
-__all__ = ["compute_shard", "TMP_PREFIX"]
+__all__ = ["compute_shard", "peak_rss_mb", "TMP_PREFIX"]
