@@ -116,7 +116,8 @@ def performance_table(bench: dict) -> str:
         rows.append((f"BVH parse, {parse['frames']:,} frames x {parse['joints']} joints", f"{parse['seconds']:.2f} s"))
     clip = motion.get("cmu_01_01")
     if clip:
-        rows.append((f"retarget cmu_01_01 ({clip['source_joints']} -> {clip['target_joints']} joints), one core",
+        rows.append((f"retarget cmu_01_01 ({clip['source_joints']} -> {clip['target_joints']} joints), one core, "
+                     "ground contact and arm penetration on (the defaults)",
                      f"{clip['retarget_native_frames_per_s']:,.0f} frames/s (every frame); "
                      f"{clip['retarget_30fps_output_frames_per_s']:,.0f} output frames/s at 30 fps"))
     job = motion.get("http_job")
