@@ -33,13 +33,19 @@ RENDERS = ["depth", "segmentation", "rgb"]
 WINDOW = 240
 
 
+def spec_dict(name: str, bodies: int, outputs: list[str], clips: Path, window: int = WINDOW,
+              shard: int = WINDOW) -> dict:
+    """The benchmark's dataset spec (4 cameras at 320 x 240, the clips of `clips`), unparsed."""
+    return {"name": name, "seed": 1, "shard_size": shard, "bodies": {"count": bodies},
+            "motions": {"bvh_dir": str(clips), "window": window, "fps": 30, "stride": 10},
+            "cameras": {"count": 4, "focal_mm": 50, "distance": [2.5, 3.5], "resolution": [320, 240]},
+            "outputs": outputs}
+
+
 def _spec(name: str, bodies: int, outputs: list[str], clips: Path, window: int = WINDOW, shard: int = WINDOW):
     from service.datasets.spec import parse_spec
 
-    return parse_spec({"name": name, "seed": 1, "shard_size": shard, "bodies": {"count": bodies},
-                       "motions": {"bvh_dir": str(clips), "window": window, "fps": 30, "stride": 10},
-                       "cameras": {"count": 4, "focal_mm": 50, "distance": [2.5, 3.5], "resolution": [320, 240]},
-                       "outputs": outputs})
+    return parse_spec(spec_dict(name, bodies, outputs, clips, window, shard))
 
 
 def _bytes_per_output(shard: Path, samples: int) -> dict[str, float]:
