@@ -30,6 +30,36 @@ def test_skin_matches_the_service_skinning():
     assert half.dtype == np.float16 and np.abs(half - expected).max() < 2e-3
 
 
+def test_rest_matrix_skips_zero_influences_without_changing_a_bit():
+    """The stored matrix leaves out zero-weight influences and merges a joint repeated in a row; the
+    skinned vertices are bit for bit those of the matrix built from every (vertex, influence) entry."""
+    import scipy.sparse as sp
+
+    rig = load_rig("game_engine")
+    rng = np.random.default_rng(5)
+    joints = np.array(rig.skin_joints[:BODY_VERTEX_COUNT])
+    weights = np.array(rig.skin_weights[:BODY_VERTEX_COUNT])
+    joints[:50, 1] = joints[:50, 0]  # a joint twice with nonzero weights: one stored element
+    weights[:50, 1] = np.where(weights[:50, 1] > 0, weights[:50, 1], 0.25)
+    weights /= weights.sum(axis=1, keepdims=True)
+    rest = rng.uniform(-1, 1, (BODY_VERTEX_COUNT, 3))
+    homogeneous = np.concatenate([rest, np.ones((BODY_VERTEX_COUNT, 1))], axis=1)
+    values = (weights[:, :, None] * homogeneous[:, None, :]).astype(np.float32).ravel()
+    columns = (joints[:, :, None] * 4 + np.arange(4)).ravel()
+    rows = np.repeat(np.arange(BODY_VERTEX_COUNT), 16)
+    every = sp.csr_matrix((values, (rows, columns)), shape=(BODY_VERTEX_COUNT, rig.joint_count * 4))
+    every.sum_duplicates()
+    stored = rest_matrix(rest, joints, weights, rig.joint_count)
+    assert stored.nnz == 4 * np.count_nonzero(weights) - 4 * 50 < every.nnz
+    heads = rng.uniform(-1, 1, (rig.joint_count, 3))
+    quats = rng.standard_normal((20, rig.joint_count, 4))
+    quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
+    positions = rng.uniform(-1, 1, (20, rig.joint_count, 3))
+    for dtype in ("float32", "float16"):
+        assert (skin(stored, heads, quats, positions, dtype).tobytes()
+                == skin(every, heads, quats, positions, dtype).tobytes())
+
+
 def test_npz_and_png_encoders_round_trip():
     import io
 
