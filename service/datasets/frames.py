@@ -20,7 +20,8 @@ from service.body.template import load_template
 from service.datasets.cameras import extrinsics, in_frame, intrinsics, project
 from service.datasets.parts import PartMap, part_map
 from service.datasets.sampling import Plan, draw_body, draw_sequence
-from service.datasets.skinning import rest_matrix, skin
+from service.datasets.skinning import skin
+from service.motion.skinning import rest_matrix
 from service.geometry.half import to_half
 from service.motion.anatomy import analyse_skeleton
 from service.motion.io.bvh_read import parse_bvh

@@ -7,7 +7,8 @@ import numpy as np
 from service.assembly.animate import skin_vertices
 from service.body.assets import BODY_VERTEX_COUNT
 from service.datasets.encode import npz_parts, png
-from service.datasets.skinning import rest_matrix, skin
+from service.datasets.skinning import skin
+from service.motion.skinning import rest_matrix
 from service.rig.rig import load_rig
 
 
