@@ -1,4 +1,4 @@
-"""The datasets' one-product skinning agrees with the service's linear blend skinning."""
+"""The one-product skinnings (datasets: float32; baked animations: float64) against the definition."""
 
 from __future__ import annotations
 
@@ -12,20 +12,38 @@ from service.motion.skinning import rest_matrix
 from service.rig.rig import load_rig
 
 
-def test_skin_matches_the_service_skinning():
+def _reference_lbs(rest, joints, weights, heads, quats, positions):
+    """v' = sum_k w_k (p_jk + R_jk (v - h_jk)), influence by influence: the definition, in float64."""
+    from service.geometry import quat
+
+    r = quat.to_matrix(quats)  # [F, J, 3, 3]
+    out = np.zeros((len(quats), len(rest), 3))
+    for k in range(joints.shape[1]):
+        j = joints[:, k]
+        local = rest - heads[j]  # [V, 3]
+        out += weights[None, :, k, None] * (np.einsum("fvab,vb->fva", r[:, j], local) + positions[:, j])
+    return out
+
+
+def test_both_skinnings_match_the_definition():
+    """The datasets' float32 product and the animations' float64 one (`skin_vertices`) against
+    linear blend skinning written out influence by influence."""
     rig = load_rig("game_engine")
     rng = np.random.default_rng(3)
     joints = np.asarray(rig.skin_joints[:BODY_VERTEX_COUNT])
     weights = np.asarray(rig.skin_weights[:BODY_VERTEX_COUNT])
     rest = rng.uniform(-1, 1, (BODY_VERTEX_COUNT, 3))
     heads = rng.uniform(-1, 1, (rig.joint_count, 3))
-    frames = 37  # not a multiple of the chunk
+    frames = 37  # not a multiple of either chunk
     quats = rng.standard_normal((frames, rig.joint_count, 4))
     quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
     positions = rng.uniform(-1, 1, (frames, rig.joint_count, 3))
-    expected = skin_vertices(rest, joints, weights, heads, quats, positions)
+    expected = _reference_lbs(rest, joints, weights, heads, quats, positions)
+    service = skin_vertices(rest, joints, weights, heads, quats, positions)
+    assert service.dtype == np.float32 and service.shape == (frames, BODY_VERTEX_COUNT, 3)
+    np.testing.assert_allclose(service, expected, atol=1e-6)  # float32 rounding of values up to ~4
     got = skin(rest_matrix(rest, joints, weights, rig.joint_count), heads, quats, positions)
-    assert got.shape == expected.shape == (frames, BODY_VERTEX_COUNT, 3)
+    assert got.shape == expected.shape
     np.testing.assert_allclose(got, expected, atol=2e-5)
     half = skin(rest_matrix(rest, joints, weights, rig.joint_count), heads, quats, positions, "float16")
     assert half.dtype == np.float16 and np.abs(half - expected).max() < 2e-3
