@@ -42,7 +42,12 @@ say "stack up: $(podman ps --filter "label=io.podman.compose.project=$PROJECT" -
 A=http://127.0.0.1:8001 B=http://127.0.0.1:8002 AUTH="Authorization: Bearer $KEY"
 for url in $A $B; do
   for _ in $(seq 600); do curl -sf "$url/readyz" >/dev/null && break; sleep 0.2; done
-  curl -sf "$url/readyz" >/dev/null || { echo "compose: $url not ready after 120 s"; exit 1; }
+  curl -sf "$url/readyz" >/dev/null || {
+    # What the replica answered (its code and body, or curl's error: a refused port is podman's
+    # forwarding, a 503 the replica's own state) and where podman says the port goes.
+    echo "compose: $url not ready after 120 s: $(curl -sS -m 5 -w ' (HTTP %{http_code})' "$url/readyz" 2>&1 | head -c 600)"
+    podman ps --filter "label=io.podman.compose.project=$PROJECT" --format '{{.Names}} {{.Status}} {{.Ports}}'
+    exit 1; }
 done
 say "both replicas ready"
 field() { python3 -c "import json, sys; print(json.load(sys.stdin)[sys.argv[1]])" "$1"; }
