@@ -40,9 +40,16 @@ compose up -d --no-build >"$work/up.log" 2>&1 || { cat "$work/up.log"; exit 1; }
 say "stack up: $(podman ps --filter "label=io.podman.compose.project=$PROJECT" --format '{{.Names}}' | tr '\n' ' ')"
 
 A=http://127.0.0.1:8001 B=http://127.0.0.1:8002 AUTH="Authorization: Bearer $KEY"
+# A replica is ready when each of its uvicorn workers has loaded the model: they load on their own
+# and share the port, so one 200 can come from one worker while the other still answers 503 (the
+# model is loading). Ten answers of 200 in a row leave a loading worker unseen once in a thousand.
 for url in $A $B; do
-  for _ in $(seq 600); do curl -sf "$url/readyz" >/dev/null && break; sleep 0.2; done
-  curl -sf "$url/readyz" >/dev/null || {
+  ok=0
+  for _ in $(seq 600); do
+    if curl -sf "$url/readyz" >/dev/null; then ok=$((ok + 1)); [ "$ok" -ge 10 ] && break
+    else ok=0; sleep 0.2; fi
+  done
+  [ "$ok" -ge 10 ] || {
     # What the replica answered (its code and body, or curl's error: a refused port is podman's
     # forwarding, a 503 the replica's own state) and where podman says the port goes.
     echo "compose: $url not ready after 120 s: $(curl -sS -m 5 -w ' (HTTP %{http_code})' "$url/readyz" 2>&1 | head -c 600)"
