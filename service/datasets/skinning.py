@@ -1,12 +1,11 @@
-"""Linear blend skinning for datasets: one sparse product per block of frames.
+"""Linear blend skinning for datasets: one sparse product per block of frames, in float32.
 
-`service.assembly.animate.skin_vertices` blends each joint's 3x4 transform per vertex (a sparse
-[V, J] product, then a per-vertex einsum with the rest position). Here the rest positions are
-folded into the sparse matrix once per body (`service.motion.skinning.rest_matrix`), A[v, (j, b)] = w_vj * [v; 1]_b (4 entries a nonzero
-influence, at most 16 a row), so a block of frames is the single product A @ M with
-M [(j, b), (f, a)] the joints' transforms: measured 0.06 ms a frame against 1.0 ms for the
-two-step form (one core, 13,380 vertices, 53 joints), which is what lets a worker annotate
-thousands of frames a second.
+The formulation is `service.motion.skinning`'s (the rest vertices folded into a sparse [V, 4J]
+matrix once per body, `rest_matrix`; a block of frames is its product with the joints'
+transforms, `transform_columns`): 0.06 ms a frame against 1.0 ms for blending each vertex's
+transform first (one core, 13,380 vertices, 53 joints), which is what lets a worker annotate
+thousands of frames a second. Here it is specialised for the shards: float32 products in blocks
+that stay in cache, moved frame-major and cast to float16 there.
 """
 
 from __future__ import annotations

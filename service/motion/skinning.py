@@ -16,6 +16,7 @@ ms for blending each vertex's transform first (one core, 13,380 vertices, 53 joi
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,7 +108,8 @@ def _layout(skin_joints: np.ndarray, used: np.ndarray, joint_count: int) -> _Lay
     kept by content (a dataset has one skin); entries of a joint repeated in a row share one element."""
     key = (hashlib.blake2b(skin_joints.tobytes() + np.packbits(used).tobytes(), digest_size=16).digest(),
            skin_joints.shape, joint_count)
-    layout = _LAYOUTS.get(key)
+    with _LAYOUTS_LOCK:
+        layout = _LAYOUTS.get(key)
     if layout is None:
         count_v, influences = skin_joints.shape
         v, k = np.nonzero(used)
@@ -118,11 +120,14 @@ def _layout(skin_joints: np.ndarray, used: np.ndarray, joint_count: int) -> _Lay
         first = np.r_[True, (v[1:] != v[:-1]) | (columns[1:] != columns[:-1])]
         starts = None if first.all() else np.flatnonzero(first)
         indptr = np.searchsorted(v[first], np.arange(count_v + 1))
-        layout = _Layout(v * influences + k, v * 4 + b, starts, columns[first].astype(np.int32), indptr.astype(np.int32))
-        if len(_LAYOUTS) >= 4:  # a process serving several rigs keeps each one's
-            _LAYOUTS.pop(next(iter(_LAYOUTS)))
-        _LAYOUTS[key] = layout
+        layout = _Layout(v * influences + k, v * 4 + b, starts, columns[first].astype(np.int32),
+                         indptr.astype(np.int32))
+        with _LAYOUTS_LOCK:
+            if len(_LAYOUTS) >= 4:  # a process serving several rigs keeps each one's
+                _LAYOUTS.pop(next(iter(_LAYOUTS)))
+            _LAYOUTS[key] = layout
     return layout
 
 
 _LAYOUTS: dict[tuple, _Layout] = {}
+_LAYOUTS_LOCK = threading.Lock()  # an API process skins in several threads
