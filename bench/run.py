@@ -21,7 +21,7 @@ import numpy as np
 
 from bench.body import bench_in_process
 from bench.http import _warm, bench_http, start_server
-from service.datasets.worker import peak_rss_mb
+from service.datasets.memory import peak_rss_mb
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results.json"
@@ -32,7 +32,7 @@ def bench_population(count: int = 1000) -> dict:
     """Population of `count` bodies plus PCA, in a fresh process so the peak RSS is its own."""
     code = f"""
 import json, time
-from service.datasets.worker import peak_rss_mb
+from service.datasets.memory import peak_rss_mb
 from service.body.assets import load_assets
 from service.body.definitions import define_measurements
 from service.body.template import load_template

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import sys
 import threading
 import time
 import uuid
@@ -21,6 +20,7 @@ from pathlib import Path
 from threadpoolctl import threadpool_limits
 
 from service.datasets.frames import Context, SequenceFrames, sequence_frames
+from service.datasets.memory import peak_rss_mb
 from service.datasets.sampling import Plan
 from service.datasets.encode import TarWriter
 from service.datasets.samples import encode_samples
@@ -154,21 +154,4 @@ def compute_shard(plan: Plan, shard: int, out_dir: str) -> dict:
             "worker_pid": os.getpid(), "peak_rss_mb": peak_rss_mb()}
 
 
-def peak_rss_mb() -> float:
-    """This process' peak resident set size in MB. Linux: the address space's high-water mark
-    (VmHWM), because getrusage's ru_maxrss survives exec: a worker started from a 1.1 GB parent
-    reported 1,161 MB whatever it used itself."""
-    try:
-        with open("/proc/self/status", "rb") as status:
-            for line in status:
-                if line.startswith(b"VmHWM:"):
-                    return int(line.split()[1]) / 1024.0  # kB
-    except OSError:
-        pass
-    import resource
-
-    scale = 1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0  # bytes on macOS, kB elsewhere
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / scale
-
-
-__all__ = ["compute_shard", "peak_rss_mb", "TMP_PREFIX"]
+__all__ = ["compute_shard", "TMP_PREFIX"]

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-CHILD = ("import resource; from service.datasets.worker import peak_rss_mb; "
+CHILD = ("import resource; from service.datasets.memory import peak_rss_mb; "
          "print(peak_rss_mb(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
 
 
