@@ -92,7 +92,7 @@ def test_body_glb(rig_name, body_name, bodies):
     assert np.array_equal(skeleton["parents"], rig.parents)
     np.testing.assert_allclose(skeleton["positions"], expected_positions, atol=1e-6)
     np.testing.assert_allclose(skeleton["skin_weights"].sum(axis=1), 1.0, atol=1e-6)
-    np.testing.assert_allclose(skeleton["uvs"], load_template().split_uv, atol=1e-7)
+    np.testing.assert_allclose(skeleton["uvs"], load_template().split_uv, atol=0.5 / 65535 + 1e-9)  # normalized uint16
     assert np.abs(rest_skinned(skeleton) - vertices[split]).max() < 1e-5
 
     joints = forward_kinematics_glb(glb)[0]

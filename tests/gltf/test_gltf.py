@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import struct
+from dataclasses import replace
 
 import numpy as np
 import pygltflib as gl
@@ -149,6 +150,26 @@ def test_accessor_component_types(mesh: SkinnedMesh) -> None:
     assert gltf.accessors[primitive.indices].componentType == gl.UNSIGNED_SHORT
     ibm_view = gltf.bufferViews[gltf.accessors[gltf.skins[0].inverseBindMatrices].bufferView]
     assert ibm_view.target is None and ibm_view.byteStride is None
+
+
+def test_uvs_in_the_unit_square_are_normalized_shorts(mesh: SkinnedMesh) -> None:
+    glb = write_glb(mesh)
+    gltf = gltf_json(glb)
+    uvs = gltf.accessors[gltf.meshes[0].primitives[0].attributes.TEXCOORD_0]
+    assert (uvs.componentType, uvs.normalized) == (gl.UNSIGNED_SHORT, True)
+    assert gltf.bufferViews[uvs.bufferView].byteStride == 4
+    read = read_glb_skinned(glb)["uvs"]
+    assert np.abs(read - mesh.uvs).max() <= 0.5 / 65535 + 1e-9
+    assert read.min() == 0.0 and read.max() == 1.0  # the tube's seam and rim land exactly
+
+
+def test_uvs_outside_the_unit_square_stay_float(mesh: SkinnedMesh) -> None:
+    tiled = replace(mesh, uvs=mesh.uvs * 2.0 - 0.25)  # tiling textures use coordinates outside [0, 1]
+    glb = write_glb(tiled)
+    assert_valid(glb)
+    gltf = gltf_json(glb)
+    assert gltf.accessors[gltf.meshes[0].primitives[0].attributes.TEXCOORD_0].componentType == gl.FLOAT
+    np.testing.assert_array_equal(read_glb_skinned(glb)["uvs"], tiled.uvs)
 
 
 def test_many_joints_use_unsigned_short_joints() -> None:
