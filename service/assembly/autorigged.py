@@ -41,12 +41,12 @@ def rig_mesh(vertices: np.ndarray, faces: np.ndarray, rig: str = "game_engine") 
 
 def rigged_mesh(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, uvs: np.ndarray | None = None,
                 name: str = "body") -> SkinnedMesh:
-    """The skinned mesh of an auto-rigged mesh (UVs zero when the input had none)."""
+    """The skinned mesh of an auto-rigged mesh (no texture coordinates when none are given)."""
     vertices = np.asarray(vertices, dtype=np.float64)
     return SkinnedMesh(
         positions=vertices.astype(np.float32),
         normals=vertex_normals(vertices, faces).astype(np.float32),
-        uvs=np.zeros((len(vertices), 2), np.float32) if uvs is None else np.asarray(uvs, np.float32),
+        uvs=None if uvs is None else np.asarray(uvs, np.float32),
         indices=np.asarray(faces, dtype=np.int64),
         joint_names=list(rigged.bones),
         parents=np.asarray(rigged.parents),

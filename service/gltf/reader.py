@@ -100,7 +100,7 @@ def _read_animation(gltf: gl.GLTF2, blob: bytes, joints: list[int]) -> dict | No
 def read_glb_skinned(data: bytes) -> dict:
     """Parse a GLB written by `write_glb` (first skinned mesh, skin and animation).
 
-    Returns arrays: positions, normals, uvs, indices [T, 3], skin_joints, skin_weights
+    Returns arrays: positions, normals, uvs (None when the mesh has none), indices [T, 3], skin_joints, skin_weights
     (dequantised), joint_names, parents (indices into the skin's joints), local rest
     translations / rotations (xyzw) / scales, inverse_bind_matrices [J, 4, 4]
     (row-major, column vectors), skeleton_parent_matrix (world transform above the root
@@ -120,7 +120,7 @@ def read_glb_skinned(data: bytes) -> dict:
     skeleton = {
         "positions": _accessor_array(gltf, blob, attributes.POSITION),
         "normals": _accessor_array(gltf, blob, attributes.NORMAL),
-        "uvs": _accessor_array(gltf, blob, attributes.TEXCOORD_0),
+        "uvs": None if attributes.TEXCOORD_0 is None else _accessor_array(gltf, blob, attributes.TEXCOORD_0),
         "indices": _accessor_array(gltf, blob, primitive.indices).astype(np.int64).reshape(-1, 3),
         "skin_joints": _accessor_array(gltf, blob, attributes.JOINTS_0).astype(np.int64),
         "skin_weights": _accessor_array(gltf, blob, attributes.WEIGHTS_0),

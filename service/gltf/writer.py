@@ -47,13 +47,14 @@ TYPE_WIDTHS: dict[str, int] = {gl.SCALAR: 1, gl.VEC2: 2, gl.VEC3: 3, gl.VEC4: 4,
 class SkinnedMesh:
     """A triangle mesh bound to a joint hierarchy, in metres, Y up, facing +Z.
 
-    `uvs` follow the glTF convention (origin top-left: v already flipped by the caller).
+    `uvs` follow the glTF convention (origin top-left: v already flipped by the caller); None
+    writes no TEXCOORD_0 (a mesh that came without texture coordinates).
     `parents[j] < j`, with exactly one root (-1) at index 0. `skin_weights` rows sum to 1.
     """
 
     positions: np.ndarray  # [V, 3] float
     normals: np.ndarray  # [V, 3] float, unit
-    uvs: np.ndarray  # [V, 2] float
+    uvs: np.ndarray | None  # [V, 2] float
     indices: np.ndarray  # [T, 3] int
     joint_names: list[str]  # [J]
     parents: np.ndarray  # [J] int
@@ -202,7 +203,7 @@ def _check_mesh(mesh: SkinnedMesh) -> None:
     shapes = {
         "positions": (mesh.positions, (count, 3)),
         "normals": (mesh.normals, (count, 3)),
-        "uvs": (mesh.uvs, (count, 2)),
+        **({} if mesh.uvs is None else {"uvs": (mesh.uvs, (count, 2))}),
         "skin_joints": (mesh.skin_joints, (count, 4)),
         "skin_weights": (mesh.skin_weights, (count, 4)),
         "joint_positions": (mesh.joint_positions, (len(mesh.joint_names), 3)),
@@ -212,7 +213,7 @@ def _check_mesh(mesh: SkinnedMesh) -> None:
         if np.shape(array) != shape:
             raise ValueError(f"{name} has shape {np.shape(array)}, expected {shape}")
     for name in ("positions", "normals", "uvs", "joint_positions", "skin_weights"):
-        if not np.all(np.isfinite(getattr(mesh, name))):
+        if getattr(mesh, name) is not None and not np.all(np.isfinite(getattr(mesh, name))):
             raise ValueError(f"{name} contains non-finite values")
     indices = np.asarray(mesh.indices)
     if indices.ndim != 2 or indices.shape[1] != 3 or indices.min() < 0 or indices.max() >= count:
@@ -299,7 +300,7 @@ def _add_mesh(packer: _BinPacker, mesh: SkinnedMesh, material: int) -> gl.Mesh:
     attributes = gl.Attributes(
         POSITION=packer.add(mesh.positions, gl.FLOAT, gl.VEC3, target=vertex, bounds=True),
         NORMAL=packer.add(_unit_rows(np.asarray(mesh.normals, np.float64), "normals"), gl.FLOAT, gl.VEC3, target=vertex),
-        TEXCOORD_0=_add_uvs(packer, mesh.uvs),
+        TEXCOORD_0=None if mesh.uvs is None else _add_uvs(packer, mesh.uvs),
         JOINTS_0=packer.add(joints, joint_type, gl.VEC4, target=vertex),
         WEIGHTS_0=packer.add(weights, gl.UNSIGNED_BYTE, gl.VEC4, target=vertex, normalized=True),
     )

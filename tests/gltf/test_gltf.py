@@ -172,6 +172,14 @@ def test_uvs_outside_the_unit_square_stay_float(mesh: SkinnedMesh) -> None:
     np.testing.assert_array_equal(read_glb_skinned(glb)["uvs"], tiled.uvs)
 
 
+def test_mesh_without_uvs_has_no_texcoord(mesh: SkinnedMesh, clip: Animation) -> None:
+    glb = write_glb(replace(mesh, uvs=None), clip)
+    assert_valid(glb)
+    assert gltf_json(glb).meshes[0].primitives[0].attributes.TEXCOORD_0 is None
+    assert read_glb_skinned(glb)["uvs"] is None
+    assert len(write_glb(mesh, clip)) - len(glb) >= 4 * len(mesh.positions)  # the data, and its accessor
+
+
 def test_many_joints_use_unsigned_short_joints() -> None:
     parents, positions = chain(300, 1.0)
     glb = write_glb(tube_mesh(20, 16, parents, positions))

@@ -19,6 +19,7 @@ from service.assembly.mesh_input import MAX_TRIANGLES, load_mesh
 from service.body.assets import BODY_VERTEX_COUNT, load_assets
 from service.body.template import load_template
 from service.errors import InputRejected
+from service.gltf import read_glb_skinned
 from service.rig.autorig.skeleton import HUMAN
 from service.rig.autorig.specs import load_transfers, rig_spec
 from service.rig.rig import load_rig
@@ -55,7 +56,9 @@ def test_every_rig_on_the_base_mesh_is_valid_gltf(base, rig):
     # Not fitted on this mesh (population bodies were): its joints still land near the artist's.
     error = np.linalg.norm(rigged.heads - artist.heads(load_assets().standing_base_vertices()), axis=1)
     assert np.median(error[rig_spec(rig).skinned]) < 0.04
-    assert_valid(rigged_glb(vertices, faces, rigged))
+    glb = rigged_glb(vertices, faces, rigged)
+    assert_valid(glb)
+    assert read_glb_skinned(glb)["uvs"] is None  # no made-up texture coordinates
 
 
 def test_remeshed_template_rigged_animated_valid(small, mocap_dir):
