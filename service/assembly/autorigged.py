@@ -14,6 +14,7 @@ import numpy as np
 
 from service.assembly.animate import GLB_MEDIA_TYPE, NPZ_MEDIA_TYPE, AnimationOptions, AnimationResult, skin_vertices
 from service.assembly.body_glb import vertex_normals
+from service.assembly.mesh_input import Texture
 from service.assembly.targets import _arms_and_solids, _sole_candidates
 from service.errors import InputRejected
 from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
@@ -24,7 +25,7 @@ from service.rig.autorig import AutoRig, NoInterior, NotHumanoid, autorig
 from service.rig.autorig.specs import AUTORIG_RIGS, rig_spec
 
 __all__ = ["AUTORIG_RIGS", "rig_mesh", "rigged_mesh", "rigged_glb", "animate_rigged", "rigged_target", "rig_npz",
-           "load_rig_npz", "rig_work", "rigged_animation_work", "RIG_FILE"]
+           "load_rig_npz", "rig_inputs", "rig_work", "rigged_animation_work", "RIG_FILE"]
 
 RIG_FILE = "rig.npz"  # the input file of an animation job of a rig
 
@@ -39,29 +40,38 @@ def rig_mesh(vertices: np.ndarray, faces: np.ndarray, rig: str = "game_engine") 
         raise InputRejected(str(exc)) from exc
 
 
-def rigged_mesh(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, uvs: np.ndarray | None = None,
+def rigged_mesh(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, texture: Texture | None = None,
                 name: str = "body") -> SkinnedMesh:
-    """The skinned mesh of an auto-rigged mesh (no texture coordinates when none are given)."""
+    """The skinned mesh of an auto-rigged mesh; with the input's `texture`, its vertices split at
+    the UV seams again, each copy with its merged vertex's position, normal and skin (so a seam
+    never opens when the mesh moves); without, no texture coordinates."""
     vertices = np.asarray(vertices, dtype=np.float64)
+    normals = vertex_normals(vertices, faces)
+    joints, weights, indices, uvs = rigged.skin_joints, rigged.skin_weights, faces, None
+    if texture is not None:
+        pick = texture.vertex
+        vertices, normals, joints, weights = vertices[pick], normals[pick], joints[pick], weights[pick]
+        indices, uvs = texture.faces, np.asarray(texture.uvs, np.float64)
     return SkinnedMesh(
         positions=vertices.astype(np.float32),
-        normals=vertex_normals(vertices, faces).astype(np.float32),
-        uvs=None if uvs is None else np.asarray(uvs, np.float32),
-        indices=np.asarray(faces, dtype=np.int64),
+        normals=normals.astype(np.float32),
+        uvs=uvs,
+        indices=np.asarray(indices, dtype=np.int64),
         joint_names=list(rigged.bones),
         parents=np.asarray(rigged.parents),
         joint_positions=rigged.heads,
-        skin_joints=rigged.skin_joints,
-        skin_weights=rigged.skin_weights,
+        skin_joints=joints,
+        skin_weights=weights,
         base_color=SKIN_TONE,
         name=name,
     )
 
 
-def rigged_glb(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, uvs: np.ndarray | None = None,
+def rigged_glb(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, texture: Texture | None = None,
                extras: dict | None = None, animation: Animation | None = None) -> bytes:
-    """GLB bytes of the auto-rigged mesh (optionally animated)."""
-    return write_glb(rigged_mesh(vertices, faces, rigged, uvs), animation=animation, extras=extras)
+    """GLB bytes of the auto-rigged mesh (optionally animated), with the input's texture
+    coordinates when it had some."""
+    return write_glb(rigged_mesh(vertices, faces, rigged, texture), animation=animation, extras=extras)
 
 
 def rigged_target(vertices: np.ndarray, rigged: AutoRig) -> TargetSkeleton:
@@ -76,9 +86,10 @@ def rigged_target(vertices: np.ndarray, rigged: AutoRig) -> TargetSkeleton:
 
 
 def animate_rigged(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, bvh: bytes,
-                   options: AnimationOptions = AnimationOptions(), uvs: np.ndarray | None = None) -> AnimationResult:
-    """The auto-rigged mesh playing the BVH clip: GLB, or NPZ (`vertices` [F, V, 3], `joints`,
-    `times`, `joint_names`, `parents`) as `service.assembly.animate.animate_body` writes them."""
+                   options: AnimationOptions = AnimationOptions(), texture: Texture | None = None) -> AnimationResult:
+    """The auto-rigged mesh playing the BVH clip: GLB (with `texture`'s coordinates, see
+    `rigged_mesh`), or NPZ (`vertices` [F, V, 3] of the merged vertices, `joints`, `times`,
+    `joint_names`, `parents`) as `service.assembly.animate.animate_body` writes them."""
     fmt = options.format.lower()
     if fmt not in ("glb", "npz"):
         raise InputRejected(f"format must be glb or npz, got {options.format!r}")
@@ -92,7 +103,7 @@ def animate_rigged(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, bvh
                               animated=clip.animated, name="clip")
         extras = {"animation": {"frames": len(clip.times), "duration_s": float(clip.times[-1]),
                                 "mapping": {t: s for t, s in mapping.joints.items() if s is not None}}}
-        data, media = rigged_glb(vertices, faces, rigged, uvs, extras, animation), GLB_MEDIA_TYPE
+        data, media = rigged_glb(vertices, faces, rigged, texture, extras, animation), GLB_MEDIA_TYPE
     else:
         skinned = skin_vertices(np.asarray(vertices, dtype=np.float64), rigged.skin_joints, rigged.skin_weights,
                                 target.rest, clip.world_rotations, clip.positions)
@@ -110,37 +121,65 @@ def animate_rigged(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, bvh
 _RIG_ARRAYS = ("parents", "heads", "tails", "skin_joints", "skin_weights", "simple")
 
 
-def rig_npz(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig) -> bytes:
+def _texture_arrays(texture: Texture | None) -> dict[str, np.ndarray]:
+    if texture is None:
+        return {}
+    return {"uvs": np.asarray(texture.uvs, np.float64), "texture_faces": np.asarray(texture.faces, np.int32),
+            "texture_vertex": np.asarray(texture.vertex, np.int32)}
+
+
+def _texture_of(z) -> Texture | None:
+    """The `Texture` stored by `_texture_arrays` in an NPZ, if any (rigs stored before texture
+    coordinates were kept have none)."""
+    if "uvs" not in z.files:
+        return None
+    return Texture(uvs=z["uvs"], faces=z["texture_faces"].astype(np.int64), vertex=z["texture_vertex"].astype(np.int64))
+
+
+def rig_inputs(faces: np.ndarray, texture: Texture | None = None) -> bytes:
+    """A rig job's input beside its vertices: the faces and the texture coordinates (NPZ bytes)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, faces=np.asarray(faces, np.int32), **_texture_arrays(texture))
+    return buffer.getvalue()
+
+
+def rig_npz(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, texture: Texture | None = None) -> bytes:
     """An auto-rigged mesh as NPZ bytes: what a rig job stores, and what animating it reads back."""
     buffer = io.BytesIO()
     np.savez(buffer, vertices=np.asarray(vertices, np.float64), faces=np.asarray(faces, np.int32),
              bones=np.asarray(rigged.bones), name=np.asarray(rigged.name), penalty=np.asarray(rigged.penalty),
-             **{k: np.asarray(getattr(rigged, k)) for k in _RIG_ARRAYS})
+             **{k: np.asarray(getattr(rigged, k)) for k in _RIG_ARRAYS}, **_texture_arrays(texture))
     return buffer.getvalue()
 
 
-def load_rig_npz(data: bytes) -> tuple[np.ndarray, np.ndarray, AutoRig]:
-    """(vertices [V, 3], faces [F, 3], the rig) of `rig_npz` bytes."""
+def load_rig_npz(data: bytes) -> tuple[np.ndarray, np.ndarray, AutoRig, Texture | None]:
+    """(vertices [V, 3], faces [F, 3], the rig, the texture coordinates) of `rig_npz` bytes."""
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         rigged = AutoRig(name=str(z["name"]), bones=tuple(str(b) for b in z["bones"]), penalty=float(z["penalty"]),
                          timings={}, **{k: z[k] for k in _RIG_ARRAYS})
-        return z["vertices"], z["faces"].astype(np.int64), rigged
+        return z["vertices"], z["faces"].astype(np.int64), rigged, _texture_of(z)
 
 
 def rig_work(vertices: np.ndarray, rig: str, clip: bytes, options: AnimationOptions, progress=None,
              inputs=None) -> dict:
-    """A rig job: `clip` holds the faces (an `.npy`), the mesh already normalised by `load_mesh`."""
-    faces = np.load(io.BytesIO(clip), allow_pickle=False).astype(np.int64)
+    """A rig job: `clip` holds the faces and texture coordinates (`rig_inputs`; a bare `.npy` of
+    faces from before them), the mesh already normalised by `load_mesh`."""
+    loaded = np.load(io.BytesIO(clip), allow_pickle=False)
+    if isinstance(loaded, np.ndarray):
+        faces, texture = loaded.astype(np.int64), None
+    else:
+        with loaded:
+            faces, texture = loaded["faces"].astype(np.int64), _texture_of(loaded)
     if progress is not None:
         progress(0.05)
     rigged = rig_mesh(vertices, faces, rig)
-    return {"data": rig_npz(vertices, faces, rigged), "media_type": NPZ_MEDIA_TYPE}
+    return {"data": rig_npz(vertices, faces, rigged, texture), "media_type": NPZ_MEDIA_TYPE}
 
 
 def rigged_animation_work(vertices: np.ndarray, rig: str, clip: bytes, options: AnimationOptions, progress=None,
                           inputs=None) -> AnimationResult:
     """An animation job of a rig: its `RIG_FILE` (the rig job's result) in the input folder `inputs`."""
-    mesh_vertices, faces, rigged = load_rig_npz((inputs / RIG_FILE).read_bytes())
+    mesh_vertices, faces, rigged, texture = load_rig_npz((inputs / RIG_FILE).read_bytes())
     if rigged.name != rig:
         raise InputRejected(f"the rig is {rigged.name}, not {rig}")
-    return animate_rigged(mesh_vertices, faces, rigged, clip, options)
+    return animate_rigged(mesh_vertices, faces, rigged, clip, options, texture)

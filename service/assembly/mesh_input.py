@@ -9,8 +9,10 @@ Units, the up axis and the front axis are detected unless given:
 * front is the other axis along which the feet do not separate; its sign points the toes forward
   (the lowest slab reaches further forward than the shins).
 
-Vertices are merged by position (UV seams would otherwise cut the surface the skin heat flows on),
-so the output carries no UVs. Limits: `MAX_FILE_BYTES`, `MAX_TRIANGLES`.
+Vertices are merged by position for rigging (UV seams would otherwise cut the surface the skin
+heat flows on); a mesh's texture coordinates are kept beside it (`Texture`: its vertices split at
+the seams, each naming its merged vertex), so the rigged GLB keeps them, seam copies skinned alike.
+Limits: `MAX_FILE_BYTES`, `MAX_TRIANGLES`.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from scipy import ndimage
 
 from service.errors import InputRejected
 
-__all__ = ["LoadedMesh", "load_mesh", "MESH_FORMATS", "UNITS", "AXES", "MAX_FILE_BYTES", "MAX_TRIANGLES"]
+__all__ = ["LoadedMesh", "Texture", "load_mesh", "MESH_FORMATS", "UNITS", "AXES", "MAX_FILE_BYTES", "MAX_TRIANGLES"]
 
 MESH_FORMATS = ("obj", "ply", "glb")
 UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -35,6 +37,15 @@ _HEIGHT_M = (0.5, 3.0)
 
 
 @dataclass(frozen=True)
+class Texture:
+    """A mesh's texture coordinates over its vertices split at UV seams."""
+
+    uvs: np.ndarray  # [S, 2] glTF convention (origin at the image's top left)
+    faces: np.ndarray  # [F, 3] int: triangles of split vertices, row for row the merged mesh's
+    vertex: np.ndarray  # [S] int: the merged vertex of each split one
+
+
+@dataclass(frozen=True)
 class LoadedMesh:
     vertices: np.ndarray  # [V, 3] metres, Y up, facing +Z, feet on y = 0, centred in x and z
     faces: np.ndarray  # [F, 3] int
@@ -42,6 +53,7 @@ class LoadedMesh:
     up: str
     front: str
     notes: tuple[str, ...] = field(default_factory=tuple)
+    texture: Texture | None = None  # None: the file had no texture coordinates
 
 
 def _axis(name: str) -> np.ndarray:
@@ -65,6 +77,33 @@ def _parse(data: bytes, fmt: str) -> trimesh.Trimesh:
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise InputRejected(f"the {fmt.upper()} file holds no triangle mesh")
     return loaded
+
+
+def _weld(v: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(merged vertices [V, 3], merged faces [F, 3], the merged vertex of each input one): the
+    referenced vertices merged by position rounded as trimesh's `merge_vertices` does, in order of
+    first appearance (written out because that function keeps no map from old to new vertices)."""
+    referenced = np.zeros(len(v), dtype=bool)
+    referenced[faces] = True
+    digits = trimesh.util.decimal_to_digits(trimesh.tol.merge)
+    keys = np.round(v * 10.0**digits).astype(np.int64)
+    first, inverse = trimesh.grouping.unique_rows(keys[referenced], keep_order=True)
+    vertex = np.zeros(len(v), dtype=np.int64)
+    vertex[referenced] = inverse
+    return v[np.flatnonzero(referenced)[first]], vertex[faces], vertex
+
+
+def _texture(mesh: trimesh.Trimesh, faces: np.ndarray, vertex: np.ndarray, keep: np.ndarray) -> Texture | None:
+    """The kept triangles' texture coordinates (trimesh's are OpenGL's, origin bottom left), or
+    None when the file has none."""
+    uv = getattr(mesh.visual, "uv", None)
+    if uv is None or len(uv) != len(mesh.vertices) or not np.all(np.isfinite(uv)):
+        return None
+    split = faces[keep]
+    used, split = np.unique(split, return_inverse=True)
+    uvs = np.asarray(uv, dtype=np.float64)[used]
+    return Texture(uvs=np.stack([uvs[:, 0], 1.0 - uvs[:, 1]], axis=1), faces=split.reshape(-1, 3),
+                   vertex=vertex[used])
 
 
 def _clusters(points: np.ndarray, cell: float) -> int:
@@ -124,11 +163,11 @@ def load_mesh(data: bytes, fmt: str, units: str | None = None, up: str | None = 
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if not np.all(np.isfinite(v)):
         raise InputRejected("mesh vertices contain NaN or infinite coordinates")
-    merged = trimesh.Trimesh(v, np.asarray(mesh.faces), process=False)
-    merged.merge_vertices(merge_tex=True, merge_norm=True)
-    merged.remove_unreferenced_vertices()
-    v, faces = np.asarray(merged.vertices, dtype=np.float64), np.asarray(merged.faces, dtype=np.int64)
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    split_faces = np.asarray(mesh.faces, dtype=np.int64)
+    v, faces, vertex = _weld(v, split_faces)
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces = faces[keep]
+    texture = _texture(mesh, split_faces, vertex, keep)
     height = float(np.ptp(v, axis=0).max())
     detected = units is None
     if units is None:
@@ -146,4 +185,5 @@ def load_mesh(data: bytes, fmt: str, units: str | None = None, up: str | None = 
     v -= [v[:, 0].mean(), v[:, 1].min(), v[:, 2].mean()]
     notes = (f"units {units}{' (detected)' if detected else ''}, up {_name(up_v)}{' (detected)' if up is None else ''}, "
              f"front {_name(front_v)}{' (detected)' if front is None else ''}",)
-    return LoadedMesh(vertices=v, faces=faces, units=units, up=_name(up_v), front=_name(front_v), notes=notes)
+    return LoadedMesh(vertices=v, faces=faces, units=units, up=_name(up_v), front=_name(front_v), notes=notes,
+                      texture=texture)

@@ -1,7 +1,7 @@
 """`bodies rig MESH --rig game_engine -o rigged.glb [--animate CLIP.bvh]`: auto-rig any humanoid mesh.
 
 OBJ, PLY or GLB in (any topology; units and axes detected unless given), a skinned GLB out with
-one of our rigs, optionally playing a BVH clip. Input errors print one line and exit 2.
+one of our rigs (keeping the mesh's texture coordinates), optionally playing a BVH clip. Input errors print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -40,9 +40,10 @@ def cmd_rig(args) -> int:
         extras = {"autorig": {"rig": args.rig, "units": mesh.units, "up": mesh.up, "front": mesh.front,
                               "penalty": round(rigged.penalty, 4)}}
         if args.animate:
-            data = animate_rigged(mesh.vertices, mesh.faces, rigged, Path(args.animate).read_bytes(), AnimationOptions()).data
+            data = animate_rigged(mesh.vertices, mesh.faces, rigged, Path(args.animate).read_bytes(), AnimationOptions(),
+                                  mesh.texture).data
         else:
-            data = rigged_glb(mesh.vertices, mesh.faces, rigged, extras=extras)
+            data = rigged_glb(mesh.vertices, mesh.faces, rigged, mesh.texture, extras=extras)
     except InputRejected as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

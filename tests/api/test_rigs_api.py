@@ -3,6 +3,7 @@ GLB validator-clean, animated through the animation path; refusals as 422 proble
 
 from __future__ import annotations
 
+import io
 import os
 import time
 from pathlib import Path
@@ -11,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 from gltf_validator import assert_valid
 from live_server import REPO, LiveServer
 
@@ -18,6 +20,7 @@ from service.api.routers.animations import MESH_UPLOAD_BYTES
 from service.assembly.autorig_eval import remeshed
 from service.body.assets import BODY_VERTEX_COUNT, load_assets
 from service.body.template import load_template
+from service.gltf import read_glb_skinned
 
 ALICE, BOB = {"Authorization": "Bearer alice-key"}, {"Authorization": "Bearer bob-key"}
 
@@ -97,6 +100,31 @@ def test_a_mesh_is_rigged_served_and_animated(server, mesh_obj, mocap_dir):
     assert npz["status"] == "done" and npz["result"]["frames"] == 16, npz
     wrong = c.post(f"/rigs/{rig_id}/animations", json={"clip": "walk", "rig": "cmu_mb"}, headers=ALICE)
     assert wrong.status_code == 422 and wrong.json()["errors"][0]["field"] == "rig"
+
+
+def test_a_textured_mesh_keeps_its_texture_coordinates(server, mesh_obj):
+    """An OBJ with texture coordinates (a planar map here) comes back with them, rigged and animated."""
+    mesh = trimesh.load(io.BytesIO(mesh_obj), file_type="obj", process=False)
+    v = np.asarray(mesh.vertices)
+    uv = (v[:, :2] - v[:, :2].min(axis=0)) / np.ptp(v[:, :2], axis=0)  # front projection, OpenGL's v up
+    textured = trimesh.Trimesh(v, mesh.faces, visual=trimesh.visual.TextureVisuals(uv=uv), process=False)
+    c = server.client
+    r = post_mesh(c, "textured.obj", textured.export(file_type="obj").encode())
+    assert r.status_code == 202 and r.json()["clip"]["texture_coordinates"] is True, r.text
+    job = wait_job(c, r.json()["job_id"])
+    assert job["status"] == "done", job
+    glb = c.get(f"/rigs/{job['rig_id']}.glb", headers=ALICE).content
+    assert_valid(glb)
+    read = read_glb_skinned(glb)
+    # each vertex's coordinates, found by its place (metres, feet on y = 0, centred in x and z)
+    placed = v * 0.01 - [v[:, 0].mean() * 0.01, v[:, 1].min() * 0.01, v[:, 2].mean() * 0.01]
+    distance, source = cKDTree(placed).query(read["positions"])
+    assert distance.max() < 1e-5
+    np.testing.assert_allclose(read["uvs"], np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1)[source], atol=1e-4)
+    anim = c.post(f"/rigs/{job['rig_id']}/animations", json={"clip": "walk", "end": 0.5}, headers=ALICE)
+    done = wait_job(c, anim.json()["job_id"])
+    assert done["status"] == "done", done
+    assert read_glb_skinned(c.get(done["links"]["result"], headers=ALICE).content)["uvs"].shape == read["uvs"].shape
 
 
 def test_meshes_that_cannot_be_read_are_refused_before_queuing(server):

@@ -17,11 +17,9 @@ API key that made them, like animation jobs; results are shared by content (mesh
 from __future__ import annotations
 
 import hashlib
-import io
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter, Path as PathParam, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
@@ -36,7 +34,7 @@ from service.api.quotas import client_of
 from service.api.routers.animations import (MESH_UPLOAD_BYTES, POLL_AFTER_S, REQUEST_BODY, Jobs, _iso, _job_response,
                                             _library_clip, animation_job_response, check_range, check_upload,
                                             clip_duration, submit_job, visible_job)
-from service.assembly.autorigged import AUTORIG_RIGS, RIG_FILE, load_rig_npz, rigged_glb
+from service.assembly.autorigged import AUTORIG_RIGS, RIG_FILE, load_rig_npz, rig_inputs, rigged_glb
 from service.assembly.mesh_input import AXES, MAX_FILE_BYTES, MESH_FORMATS, UNITS, LoadedMesh, load_mesh
 from service.errors import InputRejected
 from service.jobs.manager import JobManager
@@ -93,13 +91,11 @@ def _submit_rig(jobs: JobManager, data: bytes, fmt: str, fields: dict[str, str],
         mesh: LoadedMesh = load_mesh(data, fmt, fields.get("units"), fields.get("up"), fields.get("front"))
     except InputRejected as exc:
         raise _refused(exc) from None
-    faces = io.BytesIO()
-    np.save(faces, mesh.faces.astype(np.int32))
     rig = fields.get("rig", "game_engine")
     info = {"kind": RIG, "source": "upload", "filename": fields["filename"], "format": fmt, "bytes": len(data),
             "vertices": len(mesh.vertices), "triangles": len(mesh.faces), "units": mesh.units, "up": mesh.up,
-            "front": mesh.front}
-    job, _new = submit_job(jobs, f"mesh:{mesh.units}:{mesh.up}:{mesh.front}", rig, faces.getvalue(), {"format": "npz"},
+            "front": mesh.front, "texture_coordinates": mesh.texture is not None}
+    job, _new = submit_job(jobs, f"mesh:{mesh.units}:{mesh.up}:{mesh.front}", rig, rig_inputs(mesh.faces, mesh.texture), {"format": "npz"},
                            mesh.vertices, info, client=client, clip_sha256=hashlib.sha256(data).hexdigest())
     return job
 
@@ -151,8 +147,8 @@ def finished_rig(request: Request, jobs: JobManager, rig_id: str) -> Job:
 
 
 def _rig_glb(path: Path) -> bytes:
-    vertices, faces, rigged = load_rig_npz(path.read_bytes())
-    return rigged_glb(vertices, faces, rigged, extras={"autorig": {"rig": rigged.name,
+    vertices, faces, rigged, texture = load_rig_npz(path.read_bytes())
+    return rigged_glb(vertices, faces, rigged, texture, extras={"autorig": {"rig": rigged.name,
                                                                     "penalty": round(rigged.penalty, 4)}})
 
 

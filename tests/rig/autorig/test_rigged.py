@@ -99,6 +99,55 @@ def test_mesh_input_detects_units_and_axes(base, fmt, scale, units):
     np.testing.assert_allclose(np.sort(mesh.vertices, axis=0), np.sort(expected, axis=0), atol=1e-5)
 
 
+def _textured_template(scale: float = 1.0) -> trimesh.Trimesh:
+    """The hm08 template as an artist would export it: vertices split at its UV seams (14,517 of
+    them over 13,380 positions), texture coordinates in OpenGL's convention."""
+    template = load_template()
+    vertices = load_assets().standing_base_vertices()[template.split_vertex] * scale
+    uv = np.asarray(template.split_uv, np.float64)
+    return trimesh.Trimesh(vertices, template.split_triangles, process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1)))
+
+
+@pytest.mark.parametrize("fmt", ["obj", "glb"])
+def test_mesh_input_keeps_texture_coordinates(fmt):
+    data = _textured_template(100.0).export(file_type=fmt)
+    mesh = load_mesh(data.encode() if isinstance(data, str) else data, fmt)
+    template = load_template()
+    assert len(mesh.vertices) == BODY_VERTEX_COUNT and len(mesh.faces) == len(template.split_triangles)
+    texture = mesh.texture
+    assert texture.uvs.shape == (len(template.split_uv), 2)
+    np.testing.assert_array_equal(texture.vertex[texture.faces], mesh.faces)  # the same triangles, split
+    # each split vertex keeps its own coordinates (glTF's convention again) at its merged position
+    found = {tuple(np.round(uv, 6)) for uv in texture.uvs}
+    assert found == {tuple(np.round(uv, 6)) for uv in np.asarray(template.split_uv, np.float64)}
+    assert load_mesh(trimesh.Trimesh(mesh.vertices, mesh.faces).export(file_type="ply"), "ply").texture is None
+
+
+@pytest.mark.slow
+def test_rigged_glb_keeps_texture_coordinates_and_closed_seams(mocap_dir):
+    data = _textured_template().export(file_type="obj").encode()
+    mesh = load_mesh(data, "obj")
+    rigged = rig_mesh(mesh.vertices, mesh.faces)
+    texture = mesh.texture
+    glb = rigged_glb(mesh.vertices, mesh.faces, rigged, texture)
+    assert_valid(glb)
+    read = read_glb_skinned(glb)
+    assert len(read["positions"]) == len(texture.uvs)
+    assert np.abs(read["uvs"] - texture.uvs).max() <= 0.5 / 65535 + 1e-9
+    np.testing.assert_array_equal(read["indices"], texture.faces)
+    # the copies of a vertex on either side of a seam move together: same place, same skin
+    np.testing.assert_allclose(read["positions"], mesh.vertices[texture.vertex], atol=1e-6)
+    joints, weights = rigged.skin_joints[texture.vertex], rigged.skin_weights[texture.vertex]
+    assert np.all(np.rint(read["skin_weights"] * 255).sum(axis=1) == 255)
+    heaviest = np.take_along_axis(joints, np.argmax(weights, axis=1)[:, None], axis=1)[:, 0]
+    assert np.mean(read["skin_joints"][:, 0] == heaviest) > 0.99  # ties in quantisation aside
+    animated = animate_rigged(mesh.vertices, mesh.faces, rigged, (mocap_dir / "cmu_01_01.bvh").read_bytes(),
+                              AnimationOptions(end=1.0), texture)
+    assert_valid(animated.data)
+    assert read_glb_skinned(animated.data)["uvs"].shape == texture.uvs.shape
+
+
 def test_mesh_input_errors(base):
     vertices, faces = base
     obj = trimesh.Trimesh(vertices * 2.4, faces, process=False).export(file_type="obj").encode()  # 4 units tall
