@@ -64,6 +64,10 @@ class Settings(BaseSettings):
     body_timeout: float = Field(60.0, gt=0, description="seconds a client may take to send a request's body")
     keep_alive: float = Field(5.0, gt=0, description="seconds an idle keep-alive connection stays open")
     max_connections: int = Field(1000, ge=1, description="open connections per API process; more are answered 503")
+    workers: int = Field(1, ge=1, description="uvicorn worker processes of this server (set by `bodies serve`): "
+                         "`/readyz` answers 200 once all of them have loaded the model")
+    run_dir: Path | None = Field(None, description="the folder where this server's workers mark themselves ready "
+                                 "(made and set by `bodies serve`)")
 
     @field_validator("animation_work")
     @classmethod
@@ -92,6 +96,12 @@ def export_model_path(model: str | Path) -> None:
     os.environ["BODIES_MODEL"] = str(Path(model).resolve())
 
 
+def export_workers(workers: int, run_dir: Path) -> None:
+    """Hand the worker count and the server's folder to its worker processes, as the model path."""
+    os.environ["BODIES_WORKERS"] = str(workers)
+    os.environ["BODIES_RUN_DIR"] = str(run_dir)
+
+
 def single_thread_llvmpipe() -> None:
     """Mesa's CPU rasteriser (llvmpipe) on the calling thread unless the environment says
     otherwise: a dataset worker is one process per core, and llvmpipe's own thread per CPU only
@@ -99,4 +109,4 @@ def single_thread_llvmpipe() -> None:
     os.environ.setdefault("LP_NUM_THREADS", "0")
 
 
-__all__ = ["Settings", "DEFAULT_WORK", "export_model_path", "single_thread_llvmpipe"]
+__all__ = ["Settings", "DEFAULT_WORK", "export_model_path", "export_workers", "single_thread_llvmpipe"]

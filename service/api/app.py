@@ -1,7 +1,7 @@
 """The REST API: `create_app(settings)` builds the FastAPI app from its parts (FastAPI's "bigger
 applications" layout): the per-app objects on `app.state` (injected into routes by `deps`), the
 routers, the request-context middleware, the problem handlers and the OpenAPI customisation.
-The model loads once per process, in the background (`/readyz` says when)."""
+The model loads once per process, in the background (`/readyz` says when every worker has)."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from service.api.middleware import BodyGuard, RequestContext
 from service.api.openapi import install_openapi
 from service.api.problems import install_handlers
 from service.api.quotas import RateGuard
+from service.api.readiness import Siblings
 from service.api.security import install_security
 from service.api.routers import animations, batch, bodies as body_routes, clips, operations, rigs, studio
 from service.motion.library import ClipLibrary
@@ -70,7 +71,9 @@ def create_app(settings: Settings | None = None, *, bodies: BodyService | None =
                   summary="Rigged glTF human bodies from semantic body measurements (cm, kg).", lifespan=lifespan,
                   docs_url=None, redoc_url=None)  # the studio router serves /docs from local assets
     app.state.settings = settings
-    app.state.bodies = bodies if bodies is not None else BodyService(settings.model)
+    app.state.siblings = Siblings(settings.run_dir, settings.workers)
+    app.state.bodies = bodies if bodies is not None else BodyService(settings.model,
+                                                                     on_loaded=app.state.siblings.mark_ready)
     app.state.metrics = app.state.bodies.metrics
     app.state.jobs = jobs if jobs is not None else job_manager(settings)
     app.state.library = library if library is not None else ClipLibrary(settings.clips_dir)

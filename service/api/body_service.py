@@ -10,6 +10,7 @@ import hashlib
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -69,8 +70,10 @@ def _unmet_errors(model: BodyModel, sol, targets: dict[str, float]) -> list[dict
 class BodyService:
     """The per-process model and caches."""
 
-    def __init__(self, model_path: str | Path | None, metrics: Metrics | None = None):
+    def __init__(self, model_path: str | Path | None, metrics: Metrics | None = None,
+                 on_loaded: Callable[[], None] | None = None):
         self.model_path = Path(model_path) if model_path else None
+        self.on_loaded = on_loaded  # told once the model is loaded (the server's readiness, `readiness`)
         self.model: BodyModel | None = None
         self.load_error: str | None = None if model_path else "no model configured"
         self.metrics = metrics if metrics is not None else Metrics()  # the app's, shared with the request middleware
@@ -99,6 +102,8 @@ class BodyService:
             log.exception("model load failed", extra={"fields": {"event": "model_load_failed"}})
             return
         self.model = model
+        if self.on_loaded is not None:
+            self.on_loaded()
         log.info("model loaded", extra={"fields": {"event": "model_loaded", "model_version": model.version,
                                                    "path": str(self.model_path),
                                                    "seconds": round(time.perf_counter() - t0, 3)}})

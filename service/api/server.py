@@ -2,12 +2,15 @@
 
 Each worker process builds its own app with `app_factory` from `Settings()`; the model path reaches
 the workers through `export_model_path` (uvicorn's factory takes no arguments), so each worker
-loads the model once at startup.
+loads the model once at startup; the worker count and a folder of the server's, through
+`export_workers`, let `/readyz` wait for all of them (`service.api.readiness`).
 """
 
 from __future__ import annotations
 
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import uvicorn
@@ -17,7 +20,7 @@ from threadpoolctl import threadpool_limits
 from service.api.app import create_app
 from service.api.edge import PROTOCOL
 from service.api.memory import fix_malloc_thresholds
-from service.settings import Settings, export_model_path
+from service.settings import Settings, export_model_path, export_workers
 
 FACTORY = "service.api.server:app_factory"
 
@@ -66,11 +69,16 @@ def serve(host: str, port: int, workers: int, model_path: str | Path) -> int:
         print(f"error: --workers must be at least 1, got {workers}", file=sys.stderr)
         return 2
     export_model_path(model_path)  # read back by each worker's Settings()
+    run_dir = Path(tempfile.mkdtemp(prefix="bodies-serve-"))  # where the workers mark themselves ready
+    export_workers(workers, run_dir)
     # The edge protocol adds the header timeout and the connection cap (`edge`); the body timeout
     # and size limits are the app's.
-    uvicorn.run(FACTORY, factory=True, host=host, port=port, workers=workers, access_log=False,
-                log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10, http=PROTOCOL,
-                timeout_keep_alive=Settings().keep_alive)
+    try:
+        uvicorn.run(FACTORY, factory=True, host=host, port=port, workers=workers, access_log=False,
+                    log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10, http=PROTOCOL,
+                    timeout_keep_alive=Settings().keep_alive)
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
     return 0
 
 

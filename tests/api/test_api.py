@@ -22,6 +22,7 @@ from service.api.body_ids import canonical_request, decode_id, encode_id
 from service.api.body_service import BodyService
 from service.api.deps import get_bodies
 from service.api.http import MAX_BODY_BYTES
+from service.api.readiness import Siblings
 from service.body.refine import TOLERANCE
 from service.rig.rig import RIG_NAMES
 from service.settings import Settings
@@ -228,6 +229,45 @@ def test_id_stable_across_restart(server, body, small_model_dir, tmp_path):
         assert g.status_code == 200 and g.content == glb
     finally:
         second.stop()
+
+
+def test_readiness_waits_for_every_worker(small_model_dir, tmp_path):
+    """`bodies serve --workers 2`: /readyz turns 200 once both workers have loaded the model and
+    stays 200 whichever worker a new connection reaches (it flapped 200/503 for half a second)."""
+    server = LiveServer(small_model_dir, tmp_path / "workers.log", cli=True, workers=2)
+    try:
+        deadline, first = time.monotonic() + 90, None
+        while first is None and time.monotonic() < deadline:
+            try:
+                r = httpx.get(server.url + "/readyz", timeout=5)
+            except httpx.TransportError:
+                time.sleep(0.02)
+                continue
+            if r.status_code == 200:
+                first = r
+            else:
+                assert r.status_code == 503 and r.headers["retry-after"] and "loading" in r.json()["detail"], r.text
+        assert first is not None, server.log_path.read_text()[-3000:]
+        probes = [httpx.get(server.url + "/readyz", timeout=5).status_code for _ in range(100)]  # new connections
+        assert probes == [200] * len(probes), probes
+        made = [httpx.post(server.url + "/bodies", json={"measurements": {"height": 170.0 + i / 10}}, timeout=30)
+                for i in range(10)]
+        assert all(m.status_code == 201 for m in made), [m.text for m in made if m.status_code != 201]
+    finally:
+        server.stop()
+
+
+def test_sibling_markers_count_live_workers_of_this_server(tmp_path):
+    siblings = Siblings(tmp_path, workers=2)
+    assert siblings.loading() == 2
+    siblings.mark_ready()  # this process: a child of the same parent as itself
+    assert siblings.loading() == 1
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / f"ready-{dead.pid}").touch()  # a worker that died: its replacement is waited for
+    (tmp_path / "ready-1").touch()  # a live process that is no worker of this server
+    assert siblings.loading() == 1
+    assert Siblings(None, workers=4).loading() == 0  # an app made in-process: only itself
 
 
 def test_metrics(client, body):

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from starlette.responses import PlainTextResponse
 
 from service.api.body_ids import DEFAULT_RIG, DEFAULT_SOLVER
+from service.api.body_service import RETRY_AFTER_S
 from service.api.deps import Bodies, get_metrics
 from service.api.http import JSON, MAX_BODY_BYTES, OUTPUT_FORMATS
 from service.api.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE, Metrics
@@ -43,9 +44,16 @@ async def healthz():
 @router.get("/readyz", tags=["operations"], response_model=Status, summary="Readiness",
             responses={200: {"content": {JSON: {"example": {"status": "ready", "model_version": "d84aa883f3df66d8"}}}},
                        **problem_responses(503)})
-async def readyz(bodies: Bodies):
-    """200 once this worker has loaded the model; 503 problem until then (or if loading failed)."""
-    return {"status": "ready", "model_version": bodies.require_model().version}
+async def readyz(request: Request, bodies: Bodies):
+    """200 once every worker of this server has loaded the model; 503 problem until then (or if
+    loading failed)."""
+    model = bodies.require_model()
+    siblings = request.app.state.siblings
+    loading = siblings.loading()
+    if loading:
+        raise ProblemError(503, "not-ready", f"{loading} of this server's {siblings.workers} workers are still "
+                           "loading the body model", headers={"Retry-After": RETRY_AFTER_S})
+    return {"status": "ready", "model_version": model.version}
 
 
 @router.get("/metrics", tags=["operations"], summary="Prometheus metrics", response_class=PlainTextResponse,
