@@ -16,26 +16,17 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import psutil
+
 __all__ = ["Siblings"]
 
 
-def _parent_of(pid: int) -> int | None:
-    """The parent pid of `pid` (Linux's /proc), None when the process is gone or /proc is not there."""
+def _child_of(pid: int, supervisor: int) -> bool:
+    """Whether process `pid` is alive and a child of `supervisor`."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    return int(stat.rsplit(")", 1)[1].split()[1])  # the name in parentheses may hold spaces
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        return psutil.Process(pid).ppid() == supervisor
+    except psutil.Error:  # gone, or not ours to see
         return False
-    except PermissionError:
-        return True
-    return True
 
 
 class Siblings:
@@ -55,10 +46,5 @@ class Siblings:
         if self.folder is None:
             return 0
         supervisor = os.getppid()
-        ready = 0
-        for marker in self.folder.glob("ready-*"):
-            pid = int(marker.name.removeprefix("ready-"))
-            parent = _parent_of(pid)
-            if parent == supervisor or (parent is None and not Path("/proc").is_dir() and _alive(pid)):
-                ready += 1
+        ready = sum(_child_of(int(m.name.removeprefix("ready-")), supervisor) for m in self.folder.glob("ready-*"))
         return max(0, self.workers - ready)
