@@ -69,8 +69,9 @@ def serve(host: str, port: int, workers: int, model_path: str | Path) -> int:
         print(f"error: --workers must be at least 1, got {workers}", file=sys.stderr)
         return 2
     export_model_path(model_path)  # read back by each worker's Settings()
-    run_dir = Path(tempfile.mkdtemp(prefix="bodies-serve-"))  # where the workers mark themselves ready
-    export_workers(workers, run_dir)
+    run_dir = _run_dir()
+    if run_dir is not None:
+        export_workers(workers, run_dir)
     # The edge protocol adds the header timeout and the connection cap (`edge`); the body timeout
     # and size limits are the app's.
     try:
@@ -78,8 +79,21 @@ def serve(host: str, port: int, workers: int, model_path: str | Path) -> int:
                     log_config=LOG_CONFIG, proxy_headers=True, timeout_graceful_shutdown=10, http=PROTOCOL,
                     timeout_keep_alive=Settings().keep_alive)
     finally:
-        shutil.rmtree(run_dir, ignore_errors=True)
+        if run_dir is not None:
+            shutil.rmtree(run_dir, ignore_errors=True)
     return 0
+
+
+def _run_dir() -> Path | None:
+    """A folder for this server's workers to mark themselves ready in (`readiness`); None, with a
+    warning, where no temporary folder can be made (a read-only file system without a writable
+    TMPDIR): each worker then answers /readyz for itself."""
+    try:
+        return Path(tempfile.mkdtemp(prefix="bodies-serve-"))
+    except OSError as exc:
+        print(f"warning: no folder for the workers' readiness ({exc}); /readyz answers for one worker each",
+              file=sys.stderr)
+        return None
 
 
 __all__ = ["app_factory", "serve", "check_model", "LOG_CONFIG", "FACTORY"]

@@ -22,6 +22,7 @@ from service.api.body_ids import canonical_request, decode_id, encode_id
 from service.api.body_service import BodyService
 from service.api.deps import get_bodies
 from service.api.http import MAX_BODY_BYTES
+from service.api import server as server_module
 from service.api.readiness import Siblings
 from service.body.refine import TOLERANCE
 from service.rig.rig import RIG_NAMES
@@ -268,6 +269,15 @@ def test_sibling_markers_count_live_workers_of_this_server(tmp_path):
     (tmp_path / "ready-1").touch()  # a live process that is no worker of this server
     assert siblings.loading() == 1
     assert Siblings(None, workers=4).loading() == 0  # an app made in-process: only itself
+
+
+def test_serve_without_a_temporary_folder_warns_and_falls_back(monkeypatch, capsys):
+    def refuse(**_):
+        raise OSError(30, "Read-only file system")
+
+    monkeypatch.setattr(server_module.tempfile, "mkdtemp", refuse)
+    assert server_module._run_dir() is None
+    assert "answers for one worker each" in capsys.readouterr().err
 
 
 def test_metrics(client, body):
