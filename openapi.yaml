@@ -1369,10 +1369,8 @@ paths:
       tags:
       - operations
       summary: Readiness
-      description: '200 once every worker of this server has loaded the model; 503 problem until then
-        (or if
-
-        loading failed).'
+      description: 200 once every worker of this server has loaded the model; 503 problem until then (or
+        if loading failed).
       operationId: readyz_readyz_get
       responses:
         '200':

@@ -53,7 +53,8 @@ class LoadedMesh:
     up: str
     front: str
     notes: tuple[str, ...] = field(default_factory=tuple)
-    texture: Texture | None = None  # None: the file had no texture coordinates
+    texture: Texture | None = None  # None: no texture coordinates (none in the file, not on every vertex or
+    # finite, or parts of several materials)
 
 
 def _axis(name: str) -> np.ndarray:
@@ -69,14 +70,18 @@ def _name(v: np.ndarray) -> str:
     return ("+" if v[i] > 0 else "-") + "xyz"[i]
 
 
-def _parse(data: bytes, fmt: str) -> trimesh.Trimesh:
+def _parse(data: bytes, fmt: str) -> tuple[trimesh.Trimesh, int]:
+    """The file's triangles as one mesh, and how many materials its textured parts use (joining
+    parts of several materials packs their texture coordinates into one atlas of trimesh's)."""
     try:
-        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=False)
+        scene = trimesh.load_scene(io.BytesIO(data), file_type=fmt, process=False)
+        loaded = scene.to_mesh()
     except Exception as exc:  # trimesh raises many types for malformed files
         raise InputRejected(f"cannot read the {fmt.upper()} file: {exc}") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise InputRejected(f"the {fmt.upper()} file holds no triangle mesh")
-    return loaded
+    textured = {id(g.visual.material) for g in scene.geometry.values() if getattr(g.visual, "uv", None) is not None}
+    return loaded, len(textured)
 
 
 def _weld(v: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -157,7 +162,7 @@ def load_mesh(data: bytes, fmt: str, units: str | None = None, up: str | None = 
         raise InputRejected(f"mesh file is {len(data) / 2**20:.1f} MiB, over the limit of {MAX_FILE_BYTES // 2**20} MiB")
     if units is not None and units not in UNITS:
         raise InputRejected(f"units must be one of {tuple(UNITS)}, got {units!r}")
-    mesh = _parse(data, fmt)
+    mesh, materials = _parse(data, fmt)
     if len(mesh.faces) > MAX_TRIANGLES:
         raise InputRejected(f"mesh has {len(mesh.faces):,} triangles, over the limit of {MAX_TRIANGLES:,}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -167,7 +172,7 @@ def load_mesh(data: bytes, fmt: str, units: str | None = None, up: str | None = 
     v, faces, vertex = _weld(v, split_faces)
     keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     faces = faces[keep]
-    texture = _texture(mesh, split_faces, vertex, keep)
+    texture = _texture(mesh, split_faces, vertex, keep) if materials <= 1 else None
     height = float(np.ptp(v, axis=0).max())
     detected = units is None
     if units is None:
@@ -185,5 +190,8 @@ def load_mesh(data: bytes, fmt: str, units: str | None = None, up: str | None = 
     v -= [v[:, 0].mean(), v[:, 1].min(), v[:, 2].mean()]
     notes = (f"units {units}{' (detected)' if detected else ''}, up {_name(up_v)}{' (detected)' if up is None else ''}, "
              f"front {_name(front_v)}{' (detected)' if front is None else ''}",)
+    if materials > 1:
+        notes += (f"texture coordinates left out: the mesh's textured parts use {materials} materials, and the "
+                  "rigged mesh has one",)
     return LoadedMesh(vertices=v, faces=faces, units=units, up=_name(up_v), front=_name(front_v), notes=notes,
                       texture=texture)

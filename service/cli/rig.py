@@ -50,5 +50,6 @@ def cmd_rig(args) -> int:
     Path(args.output).write_bytes(data)
     stages = {k: round(v, 3) for k, v in rigged.timings.items()}
     print(json.dumps({"output": args.output, "vertices": len(mesh.vertices), "triangles": len(mesh.faces),
-                      "rig": args.rig, "units": mesh.units, "up": mesh.up, "front": mesh.front, "stages_s": stages}))
+                      "rig": args.rig, "units": mesh.units, "up": mesh.up, "front": mesh.front,
+                      "texture_coordinates": mesh.texture is not None, "notes": list(mesh.notes), "stages_s": stages}))
     return 0

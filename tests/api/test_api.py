@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+import multiprocessing
 import subprocess
 import sys
 import time
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import psutil
 import pytest
 
 from fastapi.testclient import TestClient
@@ -28,6 +30,7 @@ from service.body.refine import TOLERANCE
 from service.rig.rig import RIG_NAMES
 from service.settings import Settings
 from gltf_validator import assert_valid
+import readiness_child
 from live_server import REPO, LiveServer, free_port
 
 GLB = "model/gltf-binary"
@@ -258,17 +261,49 @@ def test_readiness_waits_for_every_worker(small_model_dir, tmp_path):
         server.stop()
 
 
-def test_sibling_markers_count_live_workers_of_this_server(tmp_path):
-    siblings = Siblings(tmp_path, workers=2)
-    assert siblings.loading() == 2
-    siblings.mark_ready()  # this process: a child of the same parent as itself
-    assert siblings.loading() == 1
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    (tmp_path / f"ready-{dead.pid}").touch()  # a worker that died: its replacement is waited for
-    (tmp_path / "ready-1").touch()  # a live process that is no worker of this server
-    assert siblings.loading() == 1
-    assert Siblings(None, workers=4).loading() == 0  # an app made in-process: only itself
+def test_readiness_counts_the_live_workers_of_this_server(tmp_path):
+    """Spawned children of this process stand in for uvicorn's workers (readiness_child)."""
+    context = multiprocessing.get_context("spawn")
+    channels = [(context.Queue(), context.Queue()) for _ in range(2)]
+    workers = [context.Process(target=readiness_child.worker, args=(str(tmp_path), 2, orders, answers))
+               for orders, answers in channels]
+    for w in workers:
+        w.start()
+    (a_orders, a_answers), (b_orders, b_answers) = channels
+
+    def ask() -> int:
+        a_orders.put("loading")
+        return a_answers.get(timeout=30)
+
+    try:
+        a_orders.put("mark")
+        assert a_answers.get(timeout=60) == "marked"
+        assert ask() == 1  # the other worker is still loading
+        b_orders.put("mark")
+        assert b_answers.get(timeout=60) == "marked"
+        assert ask() == 0
+        marker = tmp_path / f"ready-{workers[1].pid}"
+        started = marker.read_text()
+        marker.write_text("0.0")  # the pid of a process started at another time: not this worker's mark
+        assert ask() == 1
+        marker.write_text(started)
+        (tmp_path / "ready-junk").touch()  # a stray file
+        assert ask() == 0
+        marker.unlink()
+        assert ask() == 1
+        workers[1].kill()  # a worker that died, unmarked: a zombie until reaped, no longer waited for
+        deadline = time.monotonic() + 30
+        while psutil.Process(workers[1].pid).status() != psutil.STATUS_ZOMBIE and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert ask() == 0
+        workers[1].join()
+    finally:
+        for (orders, _), w in zip(channels, workers):
+            if w.is_alive():
+                orders.put("stop")
+            w.join(timeout=30)
+    assert Siblings(tmp_path, workers=1).loading() == 0  # uvicorn serves a single worker in its own process
+    assert Siblings(None, workers=4).loading() == 0  # an app made in-process
 
 
 def test_serve_without_a_temporary_folder_warns_and_falls_back(monkeypatch, capsys):

@@ -44,15 +44,13 @@ async def healthz():
 @router.get("/readyz", tags=["operations"], response_model=Status, summary="Readiness",
             responses={200: {"content": {JSON: {"example": {"status": "ready", "model_version": "d84aa883f3df66d8"}}}},
                        **problem_responses(503)})
-async def readyz(request: Request, bodies: Bodies):
-    """200 once every worker of this server has loaded the model; 503 problem until then (or if
-    loading failed)."""
+def readyz(request: Request, bodies: Bodies):
+    """200 once every worker of this server has loaded the model; 503 problem until then (or if loading failed)."""
     model = bodies.require_model()
-    siblings = request.app.state.siblings
-    loading = siblings.loading()
+    loading = request.app.state.siblings.loading()  # a look at the processes: a plain def, run off the event loop
     if loading:
-        raise ProblemError(503, "not-ready", f"{loading} of this server's {siblings.workers} workers are still "
-                           "loading the body model", headers={"Retry-After": RETRY_AFTER_S})
+        raise ProblemError(503, "not-ready", f"{loading} of this server's workers are still loading the body model",
+                           headers={"Retry-After": RETRY_AFTER_S})
     return {"status": "ready", "model_version": model.version}
 
 

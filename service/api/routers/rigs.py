@@ -85,6 +85,11 @@ async def _mesh_form(request: Request) -> tuple[bytes, str, dict[str, str]]:
         await form.close()
 
 
+#: In the rig job's key, so that an upload made again after the rig's content changed is rigged
+#: again instead of joining the old result: v2 keeps the mesh's texture coordinates.
+RIG_FORMAT = "v2"
+
+
 def _submit_rig(jobs: JobManager, data: bytes, fmt: str, fields: dict[str, str], client: str | None) -> Job:
     """Read and check the mesh (in a worker thread), then queue its auto-rig job."""
     try:
@@ -94,9 +99,10 @@ def _submit_rig(jobs: JobManager, data: bytes, fmt: str, fields: dict[str, str],
     rig = fields.get("rig", "game_engine")
     info = {"kind": RIG, "source": "upload", "filename": fields["filename"], "format": fmt, "bytes": len(data),
             "vertices": len(mesh.vertices), "triangles": len(mesh.faces), "units": mesh.units, "up": mesh.up,
-            "front": mesh.front, "texture_coordinates": mesh.texture is not None}
-    job, _new = submit_job(jobs, f"mesh:{mesh.units}:{mesh.up}:{mesh.front}", rig, rig_inputs(mesh.faces, mesh.texture), {"format": "npz"},
-                           mesh.vertices, info, client=client, clip_sha256=hashlib.sha256(data).hexdigest())
+            "front": mesh.front, "texture_coordinates": mesh.texture is not None, "notes": list(mesh.notes)}
+    job, _new = submit_job(jobs, f"mesh:{RIG_FORMAT}:{mesh.units}:{mesh.up}:{mesh.front}", rig,
+                           rig_inputs(mesh.faces, mesh.texture), {"format": "npz"}, mesh.vertices, info, client=client,
+                           clip_sha256=hashlib.sha256(data).hexdigest())
     return job
 
 

@@ -118,10 +118,25 @@ def test_mesh_input_keeps_texture_coordinates(fmt):
     texture = mesh.texture
     assert texture.uvs.shape == (len(template.split_uv), 2)
     np.testing.assert_array_equal(texture.vertex[texture.faces], mesh.faces)  # the same triangles, split
-    # each split vertex keeps its own coordinates (glTF's convention again) at its merged position
-    found = {tuple(np.round(uv, 6)) for uv in texture.uvs}
-    assert found == {tuple(np.round(uv, 6)) for uv in np.asarray(template.split_uv, np.float64)}
+    # every corner of every triangle keeps its coordinates (glTF's convention again), on both sides of a seam
+    corners = np.asarray(template.split_uv, np.float64)[template.split_triangles]
+    np.testing.assert_allclose(texture.uvs[texture.faces], corners, atol=1e-6)
     assert load_mesh(trimesh.Trimesh(mesh.vertices, mesh.faces).export(file_type="ply"), "ply").texture is None
+
+
+def test_mesh_input_leaves_out_coordinates_of_several_materials():
+    """Parts with their own materials: joined, their coordinates are packed into an atlas of
+    trimesh's that no texture of the user's fits, so none are kept (and a note says why)."""
+    body = _textured_template()
+    first, second = body.copy(), body.copy()
+    first.update_faces(np.arange(len(body.faces)) < len(body.faces) // 2)
+    second.update_faces(np.arange(len(body.faces)) >= len(body.faces) // 2)
+    for part, colour in ((first, [200, 150, 120, 255]), (second, [90, 60, 40, 255])):
+        part.visual = trimesh.visual.TextureVisuals(
+            uv=part.visual.uv, material=trimesh.visual.material.PBRMaterial(baseColorFactor=colour))
+    mesh = load_mesh(trimesh.Scene([first, second]).export(file_type="glb"), "glb")
+    assert mesh.texture is None and any("2 materials" in note for note in mesh.notes)
+    assert len(mesh.vertices) == BODY_VERTEX_COUNT  # the geometry itself is whole
 
 
 @pytest.mark.slow
