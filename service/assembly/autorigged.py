@@ -9,6 +9,7 @@ Failures caused by the mesh (no interior, not a humanoid) are `InputRejected`.
 from __future__ import annotations
 
 import io
+import json
 
 import numpy as np
 
@@ -17,7 +18,7 @@ from service.assembly.body_glb import vertex_normals
 from service.assembly.mesh_input import Texture
 from service.assembly.targets import _arms_and_solids, _sole_candidates
 from service.errors import InputRejected
-from service.gltf.writer import SKIN_TONE, Animation, SkinnedMesh, write_glb
+from service.gltf.writer import SKIN_TONE, Animation, BaseColorTexture, SkinnedMesh, write_glb
 from service.motion.io.bvh_read import parse_bvh
 from service.motion.match import match_skeleton
 from service.motion.retarget import RetargetOptions, TargetSkeleton, retarget
@@ -44,7 +45,8 @@ def rigged_mesh(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, textur
                 name: str = "body") -> SkinnedMesh:
     """The skinned mesh of an auto-rigged mesh; with the input's `texture`, its vertices split at
     the UV seams again, each copy with its merged vertex's position, normal and skin (so a seam
-    never opens when the mesh moves); without, no texture coordinates."""
+    never opens when the mesh moves), and its base colour image if it had one; without, no
+    texture coordinates."""
     vertices = np.asarray(vertices, dtype=np.float64)
     normals = vertex_normals(vertices, faces)
     joints, weights, indices, uvs = rigged.skin_joints, rigged.skin_weights, faces, None
@@ -64,6 +66,7 @@ def rigged_mesh(vertices: np.ndarray, faces: np.ndarray, rigged: AutoRig, textur
         skin_weights=weights,
         base_color=SKIN_TONE,
         name=name,
+        texture=None if texture is None else texture.image,
     )
 
 
@@ -124,8 +127,14 @@ _RIG_ARRAYS = ("parents", "heads", "tails", "skin_joints", "skin_weights", "simp
 def _texture_arrays(texture: Texture | None) -> dict[str, np.ndarray]:
     if texture is None:
         return {}
-    return {"uvs": np.asarray(texture.uvs, np.float64), "texture_faces": np.asarray(texture.faces, np.int32),
-            "texture_vertex": np.asarray(texture.vertex, np.int32)}
+    arrays = {"uvs": np.asarray(texture.uvs, np.float64), "texture_faces": np.asarray(texture.faces, np.int32),
+              "texture_vertex": np.asarray(texture.vertex, np.int32)}
+    if texture.image is not None:
+        image = texture.image
+        arrays |= {"image": np.frombuffer(image.data, np.uint8), "image_mime": np.asarray(image.mime),
+                   "image_sampler": np.asarray(json.dumps(image.sampler, sort_keys=True)),
+                   "image_factor": np.asarray(image.factor, np.float64)}
+    return arrays
 
 
 def _texture_of(z) -> Texture | None:
@@ -133,7 +142,12 @@ def _texture_of(z) -> Texture | None:
     coordinates were kept have none)."""
     if "uvs" not in z.files:
         return None
-    return Texture(uvs=z["uvs"], faces=z["texture_faces"].astype(np.int64), vertex=z["texture_vertex"].astype(np.int64))
+    image = None
+    if "image" in z.files:
+        image = BaseColorTexture(z["image"].tobytes(), str(z["image_mime"]), json.loads(str(z["image_sampler"])),
+                                 tuple(float(c) for c in z["image_factor"]))
+    return Texture(uvs=z["uvs"], faces=z["texture_faces"].astype(np.int64), vertex=z["texture_vertex"].astype(np.int64),
+                   image=image)
 
 
 def rig_inputs(faces: np.ndarray, texture: Texture | None = None) -> bytes:

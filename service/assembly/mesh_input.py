@@ -11,20 +11,22 @@ Units, the up axis and the front axis are detected unless given:
 
 Vertices are merged by position for rigging (UV seams would otherwise cut the surface the skin
 heat flows on); a mesh's texture coordinates are kept beside it (`Texture`: its vertices split at
-the seams, each naming its merged vertex), so the rigged GLB keeps them, seam copies skinned alike.
+the seams, each naming its merged vertex), so the rigged GLB keeps them, seam copies skinned alike,
+and with a GLB's base colour image (its bytes as they are) the rigged GLB is textured like the input.
 Limits: `MAX_FILE_BYTES`, `MAX_TRIANGLES`.
 """
 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
 from scipy import ndimage
 
 from service.errors import InputRejected
+from service.gltf import BaseColorTexture, base_color_texture
 
 __all__ = ["LoadedMesh", "Texture", "load_mesh", "MESH_FORMATS", "UNITS", "AXES", "MAX_FILE_BYTES", "MAX_TRIANGLES"]
 
@@ -43,6 +45,7 @@ class Texture:
     uvs: np.ndarray  # [S, 2] glTF convention (origin at the image's top left)
     faces: np.ndarray  # [F, 3] int: triangles of split vertices, row for row the merged mesh's
     vertex: np.ndarray  # [S] int: the merged vertex of each split one
+    image: BaseColorTexture | None = None  # a GLB's base colour image, passed through as it is
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,14 @@ def _texture(mesh: trimesh.Trimesh, faces: np.ndarray, vertex: np.ndarray, keep:
                    vertex=vertex[used])
 
 
+def _glb_image(data: bytes) -> BaseColorTexture | None:
+    """The base colour image of a GLB trimesh has read (None where pygltflib cannot read it)."""
+    try:
+        return base_color_texture(data)
+    except Exception:  # noqa: BLE001 - pygltflib raises many types; the mesh is still rigged, untextured
+        return None
+
+
 def _clusters(points: np.ndarray, cell: float) -> int:
     """Connected blobs of 2D points [N, 2] on an occupancy grid of `cell`."""
     if len(points) == 0:
@@ -173,6 +184,8 @@ def load_mesh(data: bytes, fmt: str, units: str | None = None, up: str | None = 
     keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     faces = faces[keep]
     texture = _texture(mesh, split_faces, vertex, keep) if materials <= 1 else None
+    if texture is not None and fmt == "glb":
+        texture = replace(texture, image=_glb_image(data))
     height = float(np.ptp(v, axis=0).max())
     detected = units is None
     if units is None:

@@ -1,17 +1,19 @@
 """A small GLB reader for checks: the skinned mesh, skeleton and first animation of a GLB we wrote
 (or any LINEAR-sampled skinned glTF), and forward kinematics of its joints over time.
 
-Tests, benchmarks and `bodies measure` use it to check what engines will see; the service itself
-never reads glTF.
+Tests, benchmarks and `bodies measure` use it to check what engines will see; the service reads
+only an uploaded GLB's base colour image with it (`base_color_texture`, for the auto-rigger).
 """
 
 from __future__ import annotations
+
+import base64
 
 import numpy as np
 import pygltflib as gl
 
 from service.geometry import quat
-from service.gltf.writer import COMPONENT_DTYPES, TYPE_WIDTHS
+from service.gltf.writer import COMPONENT_DTYPES, TYPE_WIDTHS, BaseColorTexture
 
 
 def _accessor_array(gltf: gl.GLTF2, blob: bytes, index: int) -> np.ndarray:
@@ -95,6 +97,46 @@ def _read_animation(gltf: gl.GLTF2, blob: bytes, joints: list[int]) -> dict | No
                 }
             )
     return {"name": animation.name, "channels": channels}
+
+
+def base_color_texture(data: bytes) -> BaseColorTexture | None:
+    """The base colour image of a GLB whose every primitive uses one material, with its sampler
+    and factor; None when there is none, when the primitives use several materials, when it maps
+    by another texture coordinate set than the first, or when its image is not inside the file."""
+    gltf = gl.GLTF2.load_from_bytes(data)
+    used = {p.material for m in gltf.meshes for p in m.primitives}
+    if len(used) != 1 or None in used:
+        return None
+    pbr = gltf.materials[used.pop()].pbrMetallicRoughness
+    info = pbr.baseColorTexture if pbr is not None else None
+    if info is None or (info.texCoord or 0) != 0:
+        return None
+    texture = gltf.textures[info.index]
+    if texture.source is None:
+        return None
+    image = gltf.images[texture.source]
+    if image.bufferView is not None:
+        view = gltf.bufferViews[image.bufferView]
+        start = view.byteOffset or 0
+        raw = gltf.binary_blob()[start:start + view.byteLength]
+    elif image.uri and image.uri.startswith("data:"):
+        raw = base64.b64decode(image.uri.split(",", 1)[1])
+    else:  # an image file beside the GLB: not uploaded with it
+        return None
+    mime = _image_type(bytes(raw[:8]))
+    if mime is None:
+        return None
+    sampler = gltf.samplers[texture.sampler] if texture.sampler is not None else None
+    fields = {} if sampler is None else {k: getattr(sampler, k) for k in ("magFilter", "minFilter", "wrapS", "wrapT")
+                                          if getattr(sampler, k) is not None}
+    return BaseColorTexture(bytes(raw), mime, fields, tuple(float(c) for c in pbr.baseColorFactor or (1, 1, 1, 1)))
+
+
+def _image_type(head: bytes) -> str | None:
+    """PNG or JPEG by their signatures (what core glTF allows), else None."""
+    if head == b"\x89PNG\r\n\x1a\n":
+        return "image/png"
+    return "image/jpeg" if head[:3] == b"\xff\xd8\xff" else None
 
 
 def read_glb_skinned(data: bytes) -> dict:

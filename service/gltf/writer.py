@@ -17,7 +17,7 @@ Layout of what `write_glb` emits:
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -29,6 +29,7 @@ GENERATOR = "semantic-bodies"
 # Linear-space base colour of a neutral light-medium skin tone (about sRGB #DEB09A).
 SKIN_TONE: tuple[float, float, float, float] = (0.74, 0.44, 0.33, 1.0)
 SKIN_ROUGHNESS = 0.6
+IMAGE_TYPES = ("image/png", "image/jpeg")  # the image types of core glTF
 # Joint rest offsets are written to the JSON rounded to a micrometre: readable numbers,
 # and far below any mesh resolution.
 _OFFSET_DECIMALS = 6
@@ -41,6 +42,17 @@ COMPONENT_DTYPES: dict[int, str] = {
     gl.UNSIGNED_INT: "<u4",
 }
 TYPE_WIDTHS: dict[str, int] = {gl.SCALAR: 1, gl.VEC2: 2, gl.VEC3: 3, gl.VEC4: 4, gl.MAT4: 16}
+
+
+@dataclass(frozen=True)
+class BaseColorTexture:
+    """An image for the material's base colour, as its file's bytes (PNG or JPEG, passed through
+    undecoded), the sampler's glTF fields and the colour factor it is multiplied by."""
+
+    data: bytes
+    mime: str  # "image/png" or "image/jpeg"
+    sampler: dict = field(default_factory=dict)  # magFilter, minFilter, wrapS, wrapT (glTF enums)
+    factor: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
 
 
 @dataclass
@@ -63,6 +75,7 @@ class SkinnedMesh:
     skin_weights: np.ndarray  # [V, 4] float
     base_color: tuple[float, float, float, float] = SKIN_TONE
     name: str = "body"
+    texture: BaseColorTexture | None = None  # mapped by `uvs` (which it needs)
 
 
 @dataclass
@@ -144,6 +157,14 @@ class _BinPacker:
         self.accessors.append(accessor)
         return len(self.accessors) - 1
 
+    def add_bytes(self, data: bytes) -> int:
+        """Append raw bytes (an image) as their own bufferView; return its index."""
+        padding = -self._length % 4
+        self._chunks += [b"\0" * padding, data]
+        self.views.append(gl.BufferView(buffer=0, byteOffset=self._length + padding, byteLength=len(data)))
+        self._length += padding + len(data)
+        return len(self.views) - 1
+
     def blob(self) -> bytes:
         """The BIN chunk payload, zero-padded to a multiple of 4 bytes."""
         return b"".join(self._chunks) + b"\0" * (-self._length % 4)
@@ -215,6 +236,8 @@ def _check_mesh(mesh: SkinnedMesh) -> None:
     for name in ("positions", "normals", "uvs", "joint_positions", "skin_weights"):
         if getattr(mesh, name) is not None and not np.all(np.isfinite(getattr(mesh, name))):
             raise ValueError(f"{name} contains non-finite values")
+    if mesh.texture is not None and (mesh.uvs is None or mesh.texture.mime not in IMAGE_TYPES):
+        raise ValueError(f"a texture needs uvs and one of {IMAGE_TYPES}")
     indices = np.asarray(mesh.indices)
     if indices.ndim != 2 or indices.shape[1] != 3 or indices.min() < 0 or indices.max() >= count:
         raise ValueError("indices must be [T, 3] vertex indices")
@@ -345,6 +368,17 @@ def _add_animation(packer: _BinPacker, animation: Animation, joint_nodes: list[i
     return gl.Animation(name=animation.name, samplers=samplers, channels=channels)
 
 
+def _add_texture(packer: _BinPacker, texture: BaseColorTexture | None,
+                 material: gl.Material) -> tuple[list[gl.Image], list[gl.Sampler], list[gl.Texture]]:
+    """The base colour image in the BIN chunk, and the material pointed at it (with its factor)."""
+    if texture is None:
+        return [], [], []
+    image = gl.Image(bufferView=packer.add_bytes(texture.data), mimeType=texture.mime)
+    material.pbrMetallicRoughness.baseColorTexture = gl.TextureInfo(index=0)
+    material.pbrMetallicRoughness.baseColorFactor = [float(c) for c in texture.factor]
+    return [image], [gl.Sampler(**texture.sampler)], [gl.Texture(sampler=0, source=0)]
+
+
 def write_glb(mesh: SkinnedMesh, animation: Animation | None = None, extras: dict | None = None) -> bytes:
     """Encode a skinned body (and optionally one animation clip) as GLB bytes.
 
@@ -374,6 +408,7 @@ def write_glb(mesh: SkinnedMesh, animation: Animation | None = None, extras: dic
             baseColorFactor=[float(c) for c in mesh.base_color], metallicFactor=0.0, roughnessFactor=SKIN_ROUGHNESS
         ),
     )
+    images, samplers, textures = _add_texture(packer, mesh.texture, material)
     blob = packer.blob()
     gltf = gl.GLTF2(
         asset=gl.Asset(version="2.0", generator=GENERATOR),
@@ -384,6 +419,9 @@ def write_glb(mesh: SkinnedMesh, animation: Animation | None = None, extras: dic
         skins=[gl.Skin(name="skin", joints=joint_nodes, skeleton=joint_nodes[0], inverseBindMatrices=ibm)],
         materials=[material],
         animations=animations,
+        images=images,
+        samplers=samplers,
+        textures=textures,
         accessors=packer.accessors,
         bufferViews=packer.views,
         buffers=[gl.Buffer(byteLength=len(blob))],

@@ -20,7 +20,8 @@ from service.api.routers.animations import MESH_UPLOAD_BYTES
 from service.assembly.autorig_eval import remeshed
 from service.body.assets import BODY_VERTEX_COUNT, load_assets
 from service.body.template import load_template
-from service.gltf import read_glb_skinned
+from service.datasets.encode import png
+from service.gltf import BaseColorTexture, SkinnedMesh, base_color_texture, read_glb_skinned, write_glb
 
 ALICE, BOB = {"Authorization": "Bearer alice-key"}, {"Authorization": "Bearer bob-key"}
 
@@ -125,6 +126,28 @@ def test_a_textured_mesh_keeps_its_texture_coordinates(server, mesh_obj):
     done = wait_job(c, anim.json()["job_id"])
     assert done["status"] == "done", done
     assert read_glb_skinned(c.get(done["links"]["result"], headers=ALICE).content)["uvs"].shape == read["uvs"].shape
+
+
+def test_a_textured_glb_comes_back_with_its_image(server, mesh_obj):
+    """A GLB with a base colour image: the rig's GLB and its animations carry the same image."""
+    mesh = trimesh.load(io.BytesIO(mesh_obj), file_type="obj", process=False)
+    v = np.asarray(mesh.vertices) * 0.01
+    uv = (v[:, :2] - v[:, :2].min(axis=0)) / np.ptp(v[:, :2], axis=0)
+    image = BaseColorTexture(png(np.full((16, 16, 3), 200, np.uint8)), "image/png", {"wrapT": 10497, "wrapS": 10497})
+    upload = write_glb(SkinnedMesh(
+        positions=v.astype(np.float32), normals=mesh.vertex_normals.astype(np.float32), uvs=uv,
+        indices=np.asarray(mesh.faces), joint_names=["root"], parents=np.array([-1]), joint_positions=np.zeros((1, 3)),
+        skin_joints=np.zeros((len(v), 4), int), skin_weights=np.tile([1.0, 0, 0, 0], (len(v), 1)), texture=image))
+    c = server.client
+    r = post_mesh(c, "textured.glb", upload)
+    assert r.status_code == 202, r.text
+    job = wait_job(c, r.json()["job_id"])
+    assert job["status"] == "done", job
+    assert base_color_texture(c.get(f"/rigs/{job['rig_id']}.glb", headers=ALICE).content) == image
+    anim = c.post(f"/rigs/{job['rig_id']}/animations", json={"clip": "walk", "end": 0.5}, headers=ALICE)
+    done = wait_job(c, anim.json()["job_id"])
+    assert done["status"] == "done", done
+    assert base_color_texture(c.get(done["links"]["result"], headers=ALICE).content) == image
 
 
 def test_meshes_that_cannot_be_read_are_refused_before_queuing(server):

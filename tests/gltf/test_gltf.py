@@ -13,7 +13,9 @@ import trimesh
 from gltf_validator import assert_valid
 from scipy.spatial.transform import Rotation, Slerp
 
-from service.gltf import Animation, SkinnedMesh, forward_kinematics_glb, quantize_weights, read_glb_skinned, write_glb
+from service.datasets.encode import png
+from service.gltf import (Animation, BaseColorTexture, SkinnedMesh, base_color_texture, forward_kinematics_glb,
+                          quantize_weights, read_glb_skinned, write_glb)
 
 # A small rig: a spine chain up a 1 m tube plus a side branch off the chest.
 NAMES = ["root", "spine", "chest", "head", "arm"]
@@ -178,6 +180,26 @@ def test_mesh_without_uvs_has_no_texcoord(mesh: SkinnedMesh, clip: Animation) ->
     assert gltf_json(glb).meshes[0].primitives[0].attributes.TEXCOORD_0 is None
     assert read_glb_skinned(glb)["uvs"] is None
     assert len(write_glb(mesh, clip)) - len(glb) >= 4 * len(mesh.positions)  # the data, and its accessor
+
+
+def _checker_png() -> bytes:
+    squares = (np.add.outer(np.arange(64) // 8, np.arange(64) // 8) % 2 * 200 + 30).astype(np.uint8)
+    return png(np.stack([squares, squares // 2, 255 - squares], axis=-1))
+
+
+def test_base_color_texture_is_embedded_and_read_back(mesh: SkinnedMesh, clip: Animation) -> None:
+    sampler = {"magFilter": 9729, "wrapS": 33071, "wrapT": 10497}
+    texture = BaseColorTexture(_checker_png(), "image/png", sampler, (1.0, 0.9, 0.8, 1.0))
+    glb = write_glb(replace(mesh, texture=texture), clip)
+    report = assert_valid(glb)  # the validator decodes the image and checks its type
+    image = next(r for r in report["info"]["resources"] if r["pointer"] == "/images/0")
+    assert image["mimeType"] == "image/png" and (image["image"]["width"], image["image"]["height"]) == (64, 64)
+    gltf = gltf_json(glb)
+    assert gltf.materials[0].pbrMetallicRoughness.baseColorTexture.index == 0
+    assert base_color_texture(glb) == texture  # bytes, type, sampler and factor, as given
+    assert base_color_texture(write_glb(mesh)) is None
+    with pytest.raises(ValueError, match="a texture needs uvs"):
+        write_glb(replace(mesh, uvs=None, texture=texture))
 
 
 def test_many_joints_use_unsigned_short_joints() -> None:

@@ -14,12 +14,14 @@ from gltf_validator import assert_valid
 
 from service.assembly.animate import AnimationOptions
 from service.assembly.autorig_eval import remeshed
-from service.assembly.autorigged import AUTORIG_RIGS, animate_rigged, rig_mesh, rigged_glb, rigged_target
+from service.assembly.autorigged import (AUTORIG_RIGS, animate_rigged, load_rig_npz, rig_mesh, rig_npz, rigged_glb,
+                                        rigged_target)
 from service.assembly.mesh_input import MAX_TRIANGLES, load_mesh
 from service.body.assets import BODY_VERTEX_COUNT, load_assets
 from service.body.template import load_template
 from service.errors import InputRejected
-from service.gltf import read_glb_skinned
+from service.datasets.encode import png
+from service.gltf import BaseColorTexture, SkinnedMesh, base_color_texture, read_glb_skinned, write_glb
 from service.rig.autorig.skeleton import HUMAN
 from service.rig.autorig.specs import load_transfers, rig_spec
 from service.rig.rig import load_rig
@@ -137,6 +139,39 @@ def test_mesh_input_leaves_out_coordinates_of_several_materials():
     mesh = load_mesh(trimesh.Scene([first, second]).export(file_type="glb"), "glb")
     assert mesh.texture is None and any("2 materials" in note for note in mesh.notes)
     assert len(mesh.vertices) == BODY_VERTEX_COUNT  # the geometry itself is whole
+
+
+def _textured_glb(texture: BaseColorTexture) -> bytes:
+    """The seam-split template as a GLB with a base colour image: one joint holds it all."""
+    body = _textured_template()
+    uv = np.asarray(body.visual.uv)
+    mesh = SkinnedMesh(positions=np.asarray(body.vertices, np.float32), normals=body.vertex_normals.astype(np.float32),
+                       uvs=np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1), indices=np.asarray(body.faces),
+                       joint_names=["root"], parents=np.array([-1]), joint_positions=np.zeros((1, 3)),
+                       skin_joints=np.zeros((len(uv), 4), int), skin_weights=np.tile([1.0, 0, 0, 0], (len(uv), 1)),
+                       texture=texture)
+    return write_glb(mesh)
+
+
+@pytest.mark.slow
+def test_a_textured_glb_is_rigged_with_its_image(mocap_dir):
+    squares = (np.add.outer(np.arange(32) // 4, np.arange(32) // 4) % 2 * 180 + 40).astype(np.uint8)
+    image = BaseColorTexture(png(np.stack([squares, squares, squares // 2], axis=-1)), "image/png",
+                             {"magFilter": 9728, "minFilter": 9728, "wrapS": 33071, "wrapT": 33071},
+                             (0.9, 0.8, 0.7, 1.0))
+    mesh = load_mesh(_textured_glb(image), "glb")
+    assert mesh.texture.image == image  # the file's bytes, sampler and factor, undecoded
+    rigged = rig_mesh(mesh.vertices, mesh.faces)
+    glb = rigged_glb(mesh.vertices, mesh.faces, rigged, mesh.texture)
+    assert assert_valid(glb)["info"]["hasTextures"]
+    assert base_color_texture(glb) == image
+    stored = load_rig_npz(rig_npz(mesh.vertices, mesh.faces, rigged, mesh.texture))[3]  # what a rig job keeps
+    assert stored.image == image and np.array_equal(stored.uvs, mesh.texture.uvs)
+    animated = animate_rigged(mesh.vertices, mesh.faces, rigged, (mocap_dir / "cmu_01_01.bvh").read_bytes(),
+                              AnimationOptions(end=0.5), stored)
+    assert base_color_texture(animated.data) == image
+    # an OBJ's images live in files beside it (not uploaded): coordinates only
+    assert load_mesh(_textured_template().export(file_type="obj").encode(), "obj").texture.image is None
 
 
 @pytest.mark.slow
