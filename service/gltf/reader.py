@@ -102,14 +102,15 @@ def _read_animation(gltf: gl.GLTF2, blob: bytes, joints: list[int]) -> dict | No
 def base_color_texture(data: bytes) -> BaseColorTexture | None:
     """The base colour image of a GLB whose every primitive uses one material, with its sampler
     and factor; None when there is none, when the primitives use several materials, when it maps
-    by another texture coordinate set than the first, or when its image is not inside the file."""
+    by another texture coordinate set than the first or through an extension (a texture
+    transform, which the rigged GLB would not carry), or when its image is not inside the file."""
     gltf = gl.GLTF2.load_from_bytes(data)
     used = {p.material for m in gltf.meshes for p in m.primitives}
     if len(used) != 1 or None in used:
         return None
     pbr = gltf.materials[used.pop()].pbrMetallicRoughness
     info = pbr.baseColorTexture if pbr is not None else None
-    if info is None or (info.texCoord or 0) != 0:
+    if info is None or (info.texCoord or 0) != 0 or info.extensions:  # e.g. KHR_texture_transform: not carried
         return None
     texture = gltf.textures[info.index]
     if texture.source is None:

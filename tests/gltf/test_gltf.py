@@ -198,6 +198,10 @@ def test_base_color_texture_is_embedded_and_read_back(mesh: SkinnedMesh, clip: A
     assert gltf.materials[0].pbrMetallicRoughness.baseColorTexture.index == 0
     assert base_color_texture(glb) == texture  # bytes, type, sampler and factor, as given
     assert base_color_texture(write_glb(mesh)) is None
+    transformed = gltf_json(glb)  # a texture transform (an extension) would be lost: the image is not taken
+    transformed.materials[0].pbrMetallicRoughness.baseColorTexture.extensions = {"KHR_texture_transform": {"scale": [2, 2]}}
+    transformed.extensionsUsed = ["KHR_texture_transform"]
+    assert base_color_texture(b"".join(transformed.save_to_bytes())) is None
     with pytest.raises(ValueError, match="a texture needs uvs"):
         write_glb(replace(mesh, uvs=None, texture=texture))
 
