@@ -1,7 +1,8 @@
 """`bodies rig MESH --rig game_engine -o rigged.glb [--animate CLIP.bvh]`: auto-rig any humanoid mesh.
 
 OBJ, PLY or GLB in (any topology; units and axes detected unless given), a skinned GLB out with
-one of our rigs (keeping the mesh's texture coordinates), optionally playing a BVH clip. Input errors print one line and exit 2.
+one of our rigs (keeping the mesh's texture coordinates), optionally playing a BVH clip. Input
+errors print one line and exit 2.
 """
 
 from __future__ import annotations

@@ -129,23 +129,9 @@ class _BinPacker:
         stored = np.ascontiguousarray(array, dtype=COMPONENT_DTYPES[component_type])
         count = stored.shape[0]
         elements = stored.reshape(count, TYPE_WIDTHS[accessor_type])
-        padding = -self._length % 4
-        self._chunks.append(b"\0" * padding)
-        self._length += padding
-        data = elements.tobytes()
-        self.views.append(
-            gl.BufferView(
-                buffer=0,
-                byteOffset=self._length,
-                byteLength=len(data),
-                byteStride=elements.itemsize * elements.shape[1] if target == gl.ARRAY_BUFFER else None,
-                target=target,
-            )
-        )
-        self._chunks.append(data)
-        self._length += len(data)
+        stride = elements.itemsize * elements.shape[1] if target == gl.ARRAY_BUFFER else None
         accessor = gl.Accessor(
-            bufferView=len(self.views) - 1,
+            bufferView=self.add_bytes(elements.tobytes(), stride, target),
             componentType=component_type,
             normalized=normalized or None,
             count=count,
@@ -157,11 +143,13 @@ class _BinPacker:
         self.accessors.append(accessor)
         return len(self.accessors) - 1
 
-    def add_bytes(self, data: bytes) -> int:
-        """Append raw bytes (an image) as their own bufferView; return its index."""
+    def add_bytes(self, data: bytes, stride: int | None = None, target: int | None = None) -> int:
+        """Append `data` (an accessor's elements, or an image) as its own 4-byte aligned
+        bufferView; return its index."""
         padding = -self._length % 4
         self._chunks += [b"\0" * padding, data]
-        self.views.append(gl.BufferView(buffer=0, byteOffset=self._length + padding, byteLength=len(data)))
+        self.views.append(gl.BufferView(buffer=0, byteOffset=self._length + padding, byteLength=len(data),
+                                        byteStride=stride, target=target))
         self._length += padding + len(data)
         return len(self.views) - 1
 
